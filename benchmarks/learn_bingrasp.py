@@ -1,0 +1,170 @@
+"""Does it learn to grasp?  Train QT-Opt, Q2R-Opt and Q2F-Opt on BinGrasp-v0 within a CPU budget.
+
+Each variant trains online on the *train* objects at 64x64 (scripted exploration first, then
+epsilon-greedy CEM, as in the paper's simulation setup) for ``--timesteps`` environment steps, is
+evaluated every ``--eval-freq`` steps, and at the end is scored on unseen *test* objects with
+deterministic CEM. The scripted exploration policy, scored on the same test episodes, is the anchor.
+
+    python benchmarks/learn_bingrasp.py                       # the table in docs/results.md
+    python benchmarks/learn_bingrasp.py --timesteps 20000 --variants q2f --risk "wang(-0.75)"
+
+Writes ``<out>/results.md`` (the table), ``<out>/<variant>/eval.csv`` and a plot of all learning
+curves, ``<out>/learning_curves.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def scripted_success(env_kwargs: dict, episodes: int, seed: int) -> float:
+    import gymnasium as gym
+
+    import grasp_gym
+
+    env = gym.make("BinGrasp-v0", **env_kwargs)
+    policy = grasp_gym.ScriptedGraspPolicy(env, seed=seed)
+    successes = []
+    obs, _ = env.reset(seed=seed)
+    state, start = None, np.array([True])
+    while len(successes) < episodes:
+        action, state = policy.predict(obs, state=state, episode_start=start)
+        obs, _, terminated, truncated, info = env.step(action)
+        start = np.array([terminated or truncated])
+        if terminated or truncated:
+            successes.append(bool(info.get("is_success", False)))
+            obs, _ = env.reset()
+    env.close()
+    return float(np.mean(successes))
+
+
+def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out: Path) -> dict:
+    from stable_baselines3.common.callbacks import EvalCallback
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.logger import configure
+
+    import grasp_gym  # noqa: F401
+    from sb3_q2opt import Q2Opt
+    from sb3_q2opt.cli import _EvalCsvCallback, _run_episodes
+
+    name = variant + (f"-{risk}" if risk else "")
+    run_dir = out / name.replace("(", "").replace(")", "")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    train_kwargs = {"image_size": args.image_size, "object_split": "train"}
+    test_kwargs = {"image_size": args.image_size, "object_split": "test"}
+    env = make_vec_env("BinGrasp-v0", n_envs=1, seed=args.seed, env_kwargs=train_kwargs)
+    eval_env = make_vec_env("BinGrasp-v0", n_envs=1, seed=args.seed + 1, env_kwargs=train_kwargs)
+    model = Q2Opt(
+        "CnnPolicy",
+        env,
+        variant=variant,
+        risk=risk,
+        exploration_steps=args.exploration_steps,
+        batch_size=args.batch_size,
+        seed=args.seed,
+        verbose=0,
+    )
+    model.set_logger(configure(str(run_dir / "logs"), ["csv"]))
+    rows = _EvalCsvCallback(run_dir / "eval.csv")
+    cb = EvalCallback(
+        eval_env,
+        n_eval_episodes=args.eval_episodes,
+        eval_freq=args.eval_freq,
+        deterministic=True,
+        callback_after_eval=rows.make(),
+        verbose=0,
+    )
+    t0 = time.time()
+    model.learn(total_timesteps=args.timesteps, callback=cb, progress_bar=not args.no_progress)
+    train_s = time.time() - t0
+    model.save(run_dir / "model.zip")
+    test_env = make_vec_env("BinGrasp-v0", n_envs=1, seed=args.seed + 2, env_kwargs=test_kwargs)
+    test = _run_episodes(model, test_env, args.test_episodes)
+    for e in (env, eval_env, test_env):
+        e.close()
+    return {
+        "name": name,
+        "test_success": float(np.mean(test)),
+        "best_eval": max((r["success_rate"] for r in rows.rows), default=float("nan")),
+        "train_s": train_s,
+        "csv": run_dir / "eval.csv",
+    }
+
+
+def plot(results: list[dict], scripted: float, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=100)
+    for r in results:
+        with open(r["csv"]) as fh:
+            rows = list(csv.DictReader(fh))
+        ax.plot(
+            [int(x["timesteps"]) for x in rows],
+            [float(x["success_rate"]) for x in rows],
+            marker="o",
+            ms=3,
+            label=r["name"],
+        )
+    ax.axhline(scripted, color="gray", ls="--", label=f"scripted ({scripted:.0%}, test objects)")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("success rate (train objects, deterministic)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--variants", nargs="+", default=["qtopt", "q2r", "q2f"])
+    p.add_argument("--risk", default=None, help="risk spec for q2f/q2r runs")
+    p.add_argument("--timesteps", type=int, default=6000)
+    p.add_argument("--exploration-steps", type=int, default=2000)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--eval-freq", type=int, default=1000)
+    p.add_argument("--eval-episodes", type=int, default=20)
+    p.add_argument("--test-episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="runs/learn_bingrasp")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    test_kwargs = {"image_size": args.image_size, "object_split": "test"}
+    scripted = scripted_success(test_kwargs, args.test_episodes, args.seed + 2)
+    results = [train_variant(v, args.risk, args, out) for v in args.variants]
+    lines = [
+        f"BinGrasp-v0 {args.image_size}x{args.image_size}, {args.timesteps} env steps "
+        f"({args.exploration_steps} scripted), batch {args.batch_size}, seed {args.seed}; "
+        f"test objects, {args.test_episodes} episodes",
+        "",
+        "| policy | test success | best eval (train objects) | train time (s) |",
+        "|---|---|---|---|",
+        f"| scripted exploration | {scripted:.2f} | | |",
+    ]
+    for r in results:
+        lines.append(
+            f"| {r['name']} | {r['test_success']:.2f} | {r['best_eval']:.2f} | {r['train_s']:.0f} |"
+        )
+    table = "\n".join(lines)
+    (out / "results.md").write_text(table + "\n")
+    plot(results, scripted, out / "learning_curves.png")
+    print(table)
+
+
+if __name__ == "__main__":
+    main()
