@@ -1,0 +1,526 @@
+"""The only module of grasp_gym that imports pybullet.
+
+:class:`Sim` owns one pybullet physics client (``pybullet.DIRECT``, never the global client),
+so that several environments can live in one process. It chooses the renderer (the EGL plugin
+when it loads, else TinyRenderer), steps the physics with a fixed time step, keeps bodies by
+name, builds procedural objects from their convex parts and caches their collision and visual
+shapes for the life of the client (pybullet leaks memory when shapes are recreated, so bodies
+that persist across episodes are loaded once and only objects are removed and re-added).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import pkgutil
+import shutil
+import sys
+import tempfile
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pybullet
+import pybullet_data
+from pybullet_utils import bullet_client
+
+RENDERERS = ("auto", "egl", "tiny")
+
+# Below this image size TinyRenderer is faster than EGL on llvmpipe (measured on a 2-core CPU:
+# 64x64 TinyRenderer ~3 ms vs EGL ~10 ms for this scene; 472x472 TinyRenderer ~60 ms vs EGL ~25 ms).
+AUTO_EGL_MIN_SIZE = 160
+
+
+@contextlib.contextmanager
+def _silenced_stdout() -> Iterator[None]:
+    """Silence C-level stdout (the EGL plugin prints its GL strings on load)."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(fd)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), fd)
+        yield
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A fixed pinhole camera.
+
+    Args:
+        eye: camera position (m).
+        target: point the camera looks at (m).
+        up: up vector.
+        fov: vertical field of view (degrees).
+        near: near clipping plane (m).
+        far: far clipping plane (m).
+    """
+
+    eye: tuple[float, float, float]
+    target: tuple[float, float, float]
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    fov: float = 50.0
+    near: float = 0.05
+    far: float = 3.0
+
+
+@dataclass(frozen=True)
+class Contact:
+    """One contact point reported by the physics engine."""
+
+    body_a: int
+    body_b: int
+    link_a: int
+    link_b: int
+    normal_force: float
+
+
+class Sim:
+    """One pybullet client with a fixed time step, named bodies and a renderer.
+
+    Args:
+        renderer: ``"auto"`` (EGL for images of at least :data:`AUTO_EGL_MIN_SIZE` pixels when
+            the plugin loads, else TinyRenderer), ``"egl"`` (error if the plugin cannot load) or
+            ``"tiny"``.
+        image_size: the side of the square images :meth:`render` will mostly produce; only used
+            by ``renderer="auto"`` to pick the faster renderer.
+        time_step: physics time step (s).
+        solver_iterations: constraint-solver iterations per time step.
+        gravity: gravitational acceleration along z (m/s^2).
+
+    Raises:
+        ValueError: unknown renderer, or ``"egl"`` requested where the plugin does not load.
+    """
+
+    def __init__(
+        self,
+        renderer: str = "auto",
+        image_size: int = 472,
+        time_step: float = 1.0 / 240.0,
+        solver_iterations: int = 20,
+        gravity: float = -9.81,
+    ) -> None:
+        if renderer not in RENDERERS:
+            raise ValueError(f"renderer must be one of {RENDERERS}, got {renderer!r}")
+        if not time_step > 0:
+            raise ValueError(f"time_step must be positive, got {time_step!r}")
+        if int(solver_iterations) < 1:
+            raise ValueError(f"solver_iterations must be >= 1, got {solver_iterations!r}")
+        self.time_step = float(time_step)
+        self.bodies: dict[str, int] = {}
+        self._shape_cache: dict[str, list[tuple[int, int, np.ndarray, float]]] = {}
+        self._mesh_dir: str | None = None
+        self._mesh_count = 0
+        self._camera_cache: dict[tuple[Camera, int], tuple[list[float], list[float]]] = {}
+        self.client: bullet_client.BulletClient | None = bullet_client.BulletClient(
+            connection_mode=pybullet.DIRECT
+        )
+        self._egl_plugin = -1
+        want_egl = renderer == "egl" or (renderer == "auto" and image_size >= AUTO_EGL_MIN_SIZE)
+        if want_egl:
+            self._egl_plugin = self._load_egl()
+            if self._egl_plugin < 0 and renderer == "egl":
+                self.close()
+                raise ValueError(
+                    "renderer='egl' was requested but pybullet's EGL renderer plugin did not load "
+                    "(needs libEGL, e.g. Mesa's libegl1 + libgl1-mesa-dri); use renderer='tiny' "
+                    "or 'auto'"
+                )
+        self.renderer = "egl" if self._egl_plugin >= 0 else "tiny"
+        c = self.client
+        c.setAdditionalSearchPath(pybullet_data.getDataPath())
+        c.setGravity(0.0, 0.0, float(gravity))
+        c.setTimeStep(self.time_step)
+        c.setPhysicsEngineParameter(
+            numSolverIterations=int(solver_iterations), deterministicOverlappingPairs=1
+        )
+
+    # ------------------------------------------------------------------ client
+    def _load_egl(self) -> int:
+        loader = pkgutil.get_loader("eglRenderer")
+        if loader is None:
+            return -1
+        try:
+            with _silenced_stdout():
+                plugin = self.client.loadPlugin(loader.get_filename(), "_eglRendererPlugin")
+        except Exception:  # noqa: BLE001 - any failure means "not available"
+            return -1
+        return int(plugin)
+
+    @property
+    def connected(self) -> bool:
+        """Whether the client is still open."""
+        return self.client is not None
+
+    def _c(self) -> bullet_client.BulletClient:
+        if self.client is None:
+            raise RuntimeError("the simulation has been closed")
+        return self.client
+
+    def close(self) -> None:
+        """Disconnect the client (safe to call more than once)."""
+        if self.client is None:
+            return
+        client, self.client = self.client, None
+        try:
+            if self._egl_plugin >= 0:
+                client.unloadPlugin(self._egl_plugin)
+            client.disconnect()
+        except pybullet.error:
+            pass
+        self._egl_plugin = -1
+        self.bodies.clear()
+        self._shape_cache.clear()
+        if self._mesh_dir is not None:
+            shutil.rmtree(self._mesh_dir, ignore_errors=True)
+            self._mesh_dir = None
+
+    def __del__(self) -> None:
+        with contextlib.suppress(Exception):
+            self.close()
+
+    # ------------------------------------------------------------------ physics
+    def step(self, n: int = 1) -> None:
+        """Advance the physics by ``n`` fixed time steps."""
+        c = self._c()
+        for _ in range(int(n)):
+            c.stepSimulation()
+
+    def save_state(self) -> int:
+        """Snapshot the physics state in memory; returns its id for :meth:`restore_state`."""
+        return int(self._c().saveState())
+
+    def restore_state(self, state_id: int) -> None:
+        """Restore a snapshot made by :meth:`save_state`."""
+        self._c().restoreState(stateId=int(state_id))
+
+    def remove_state(self, state_id: int) -> None:
+        """Free a snapshot made by :meth:`save_state`."""
+        self._c().removeState(int(state_id))
+
+    # ------------------------------------------------------------------ bodies
+    def _register(self, name: str, body: int) -> int:
+        if name in self.bodies:
+            raise ValueError(f"a body named {name!r} already exists")
+        self.bodies[name] = body
+        return body
+
+    def load_urdf(
+        self,
+        name: str,
+        path: str,
+        position: Sequence[float] = (0.0, 0.0, 0.0),
+        orientation: Sequence[float] = (0.0, 0.0, 0.0, 1.0),
+        fixed_base: bool = False,
+        scale: float = 1.0,
+    ) -> int:
+        """Load a URDF (absolute, or relative to ``pybullet_data``) as body ``name``."""
+        body = self._c().loadURDF(
+            path,
+            basePosition=list(position),
+            baseOrientation=list(orientation),
+            useFixedBase=bool(fixed_base),
+            globalScaling=float(scale),
+        )
+        return self._register(name, body)
+
+    def create_box(
+        self,
+        name: str,
+        half_extents: Sequence[float],
+        position: Sequence[float],
+        rgba: Sequence[float] = (0.6, 0.6, 0.6, 1.0),
+        mass: float = 0.0,
+    ) -> int:
+        """Create a box body (static when ``mass == 0``)."""
+        c = self._c()
+        col = c.createCollisionShape(pybullet.GEOM_BOX, halfExtents=list(half_extents))
+        vis = c.createVisualShape(pybullet.GEOM_BOX, halfExtents=list(half_extents), rgbaColor=rgba)
+        body = c.createMultiBody(
+            baseMass=float(mass),
+            baseCollisionShapeIndex=col,
+            baseVisualShapeIndex=vis,
+            basePosition=list(position),
+        )
+        return self._register(name, body)
+
+    def _object_shapes(self, spec: Any) -> list[tuple[int, int, np.ndarray, float]]:
+        """Per convex part: collision id, visual id, centroid and volume; cached per name.
+
+        Built once per ``spec.name`` and reused for the life of the client.
+        """
+        cached = self._shape_cache.get(spec.name)
+        if cached is not None:
+            return cached
+        c = self._c()
+        shapes = []
+        for i, raw in enumerate(spec.parts):
+            part = np.asarray(raw, dtype=np.float64)
+            if part.ndim != 2 or part.shape[1] != 3 or len(part) < 4:
+                raise ValueError(
+                    f"object {spec.name!r}: part {i} must be a (V>=4, 3) vertex array, "
+                    f"got shape {part.shape}"
+                )
+            # The hull's triangles make the visual mesh (pybullet needs explicit indices).
+            verts, tris, centroid, volume = _hull(part)
+            col = c.createCollisionShape(pybullet.GEOM_MESH, vertices=verts.tolist())
+            # The visual is the hull written as a small OBJ file (flat-shaded faces): the EGL
+            # renderer does not draw meshes passed as vertex lists, TinyRenderer draws both.
+            obj_path = self._write_obj(verts, tris)
+            vis = c.createVisualShape(
+                pybullet.GEOM_MESH,
+                fileName=obj_path,
+                rgbaColor=list(spec.rgba),
+                specularColor=[0.1, 0.1, 0.1],
+            )
+            if col < 0 or vis < 0:
+                raise RuntimeError(f"pybullet could not build part {i} of object {spec.name!r}")
+            shapes.append((col, vis, centroid, volume))
+        self._shape_cache[spec.name] = shapes
+        return shapes
+
+    def _write_obj(self, verts: np.ndarray, tris: np.ndarray) -> str:
+        if self._mesh_dir is None:
+            self._mesh_dir = tempfile.mkdtemp(prefix="grasp_gym_meshes_")
+        path = os.path.join(self._mesh_dir, f"part{self._mesh_count}.obj")
+        self._mesh_count += 1
+        a, b, cc = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
+        normals = np.cross(b - a, cc - a)
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in verts]
+        lines += [f"vn {x:.6f} {y:.6f} {z:.6f}" for x, y, z in normals]
+        lines += [
+            f"f {t[0] + 1}//{k + 1} {t[1] + 1}//{k + 1} {t[2] + 1}//{k + 1}"
+            for k, t in enumerate(tris)
+        ]
+        with open(path, "w") as fh:
+            fh.write("\n".join(lines) + "\n")
+        return path
+
+    def load_object(
+        self,
+        name: str,
+        spec: Any,
+        position: Sequence[float],
+        orientation: Sequence[float] = (0.0, 0.0, 0.0, 1.0),
+    ) -> int:
+        """Add an object (an ``ObjectSpec``) as body ``name``.
+
+        A procedural object (``spec.parts``) becomes one rigid multibody: its first convex part
+        is the base, every further part a link on a fixed joint, all sharing the object frame;
+        the mass is split over the parts by volume, each part's mass at its centroid. Shapes are
+        cached per ``spec.name`` for the life of the client. ``random_urdfs`` objects are loaded
+        from ``spec.urdf`` (relative to ``pybullet_data``).
+        """
+        c = self._c()
+        if spec.parts:
+            shapes = self._object_shapes(spec)
+            total = sum(s[3] for s in shapes)
+            masses = [float(spec.mass) * s[3] / total for s in shapes]
+            extra = shapes[1:]
+            n = len(extra)
+            body = c.createMultiBody(
+                baseMass=masses[0],
+                baseCollisionShapeIndex=shapes[0][0],
+                baseVisualShapeIndex=shapes[0][1],
+                basePosition=list(position),
+                baseOrientation=list(orientation),
+                baseInertialFramePosition=shapes[0][2].tolist(),
+                linkMasses=masses[1:],
+                linkCollisionShapeIndices=[s[0] for s in extra],
+                linkVisualShapeIndices=[s[1] for s in extra],
+                linkPositions=[[0.0, 0.0, 0.0]] * n,
+                linkOrientations=[[0.0, 0.0, 0.0, 1.0]] * n,
+                linkInertialFramePositions=[s[2].tolist() for s in extra],
+                linkInertialFrameOrientations=[[0.0, 0.0, 0.0, 1.0]] * n,
+                linkParentIndices=[0] * n,
+                linkJointTypes=[pybullet.JOINT_FIXED] * n,
+                linkJointAxis=[[0.0, 0.0, 1.0]] * n,
+            )
+            links = range(-1, n)
+        elif spec.urdf:
+            body = c.loadURDF(
+                spec.urdf, basePosition=list(position), baseOrientation=list(orientation)
+            )
+            c.changeDynamics(body, -1, mass=float(spec.mass))
+            links = range(-1, c.getNumJoints(body))
+        else:
+            raise ValueError(f"object {spec.name!r} has neither parts nor a urdf")
+        if body < 0:
+            raise RuntimeError(f"pybullet could not create object {spec.name!r}")
+        for link in links:
+            c.changeDynamics(
+                body,
+                link,
+                lateralFriction=float(spec.lateral_friction),
+                spinningFriction=float(getattr(spec, "spinning_friction", 0.001)),
+                rollingFriction=float(getattr(spec, "rolling_friction", 0.0001)),
+            )
+        return self._register(name, body)
+
+    def remove_body(self, name: str) -> None:
+        """Remove body ``name`` (its cached shapes stay for reuse)."""
+        body = self.bodies.pop(name)
+        self._c().removeBody(body)
+
+    def body(self, name: str) -> int:
+        """The pybullet id of body ``name``."""
+        try:
+            return self.bodies[name]
+        except KeyError:
+            raise KeyError(f"no body named {name!r}; bodies: {sorted(self.bodies)}") from None
+
+    def set_dynamics(self, name: str, link: int = -1, **kwargs: Any) -> None:
+        """``changeDynamics`` on body ``name`` (e.g. lateralFriction=1.0)."""
+        self._c().changeDynamics(self.body(name), link, **kwargs)
+
+    def base_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """Position (3,) and quaternion (4,, xyzw) of the base of body ``name``."""
+        pos, orn = self._c().getBasePositionAndOrientation(self.body(name))
+        return np.asarray(pos), np.asarray(orn)
+
+    def set_base_pose(
+        self, name: str, position: Sequence[float], orientation: Sequence[float]
+    ) -> None:
+        """Teleport the base of body ``name`` (used only while setting a scene up)."""
+        self._c().resetBasePositionAndOrientation(
+            self.body(name), list(position), list(orientation)
+        )
+
+    def base_velocity(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """Linear and angular velocity (3,), (3,) of the base of body ``name``."""
+        lin, ang = self._c().getBaseVelocity(self.body(name))
+        return np.asarray(lin), np.asarray(ang)
+
+    def num_links(self, name: str) -> int:
+        """Number of links (joints) of body ``name``, not counting the base."""
+        return int(self._c().getNumJoints(self.body(name)))
+
+    def aabb(self, name: str, link: int = -1) -> tuple[np.ndarray, np.ndarray]:
+        """Axis-aligned bounding box (min, max) of a link of body ``name``."""
+        lo, hi = self._c().getAABB(self.body(name), link)
+        return np.asarray(lo), np.asarray(hi)
+
+    # ------------------------------------------------------------------ joints
+    def joint_names(self, name: str) -> list[str]:
+        """Joint names of body ``name`` in index order."""
+        c = self._c()
+        b = self.body(name)
+        return [c.getJointInfo(b, j)[1].decode() for j in range(c.getNumJoints(b))]
+
+    def joint_positions(self, name: str, joints: Sequence[int]) -> np.ndarray:
+        """Positions of the given joints of body ``name``."""
+        states = self._c().getJointStates(self.body(name), list(joints))
+        return np.array([s[0] for s in states])
+
+    def joint_velocities(self, name: str, joints: Sequence[int]) -> np.ndarray:
+        """Velocities of the given joints of body ``name``."""
+        states = self._c().getJointStates(self.body(name), list(joints))
+        return np.array([s[1] for s in states])
+
+    def reset_joints(self, name: str, joints: Sequence[int], positions: Sequence[float]) -> None:
+        """Teleport joints (zero velocity); used only at reset."""
+        c = self._c()
+        b = self.body(name)
+        for j, q in zip(joints, positions, strict=True):
+            c.resetJointState(b, int(j), float(q), 0.0)
+
+    def set_joint_targets(
+        self,
+        name: str,
+        joints: Sequence[int],
+        positions: Sequence[float],
+        forces: Sequence[float],
+        max_velocities: Sequence[float],
+        position_gain: float = 0.3,
+    ) -> None:
+        """Position-control the given joints (each with its force and velocity cap)."""
+        c = self._c()
+        b = self.body(name)
+        for j, q, f, v in zip(joints, positions, forces, max_velocities, strict=True):
+            c.setJointMotorControl2(
+                b,
+                int(j),
+                pybullet.POSITION_CONTROL,
+                targetPosition=float(q),
+                force=float(f),
+                maxVelocity=float(v),
+                positionGain=float(position_gain),
+            )
+
+    def disable_joint_damping(self, name: str) -> None:
+        """Zero linear/angular damping on every link of body ``name``."""
+        c = self._c()
+        b = self.body(name)
+        for j in range(-1, c.getNumJoints(b)):
+            c.changeDynamics(b, j, linearDamping=0.0, angularDamping=0.0)
+
+    # ------------------------------------------------------------------ contacts
+    def contacts(self, name: str, other: str | None = None) -> list[Contact]:
+        """Contact points of body ``name`` (optionally only with body ``other``)."""
+        c = self._c()
+        if other is None:
+            pts = c.getContactPoints(bodyA=self.body(name))
+        else:
+            pts = c.getContactPoints(bodyA=self.body(name), bodyB=self.body(other))
+        return [Contact(p[1], p[2], p[3], p[4], float(p[9])) for p in pts]
+
+    # ------------------------------------------------------------------ rendering
+    def render(self, camera: Camera, size: int) -> np.ndarray:
+        """Render an RGB uint8 image (size, size, 3) from ``camera``."""
+        c = self._c()
+        key = (camera, int(size))
+        mats = self._camera_cache.get(key)
+        if mats is None:
+            view = c.computeViewMatrix(list(camera.eye), list(camera.target), list(camera.up))
+            proj = c.computeProjectionMatrixFOV(camera.fov, 1.0, camera.near, camera.far)
+            mats = (view, proj)
+            self._camera_cache[key] = mats
+        renderer = (
+            pybullet.ER_BULLET_HARDWARE_OPENGL
+            if self.renderer == "egl"
+            else pybullet.ER_TINY_RENDERER
+        )
+        _, _, rgba, _, _ = c.getCameraImage(
+            int(size),
+            int(size),
+            viewMatrix=mats[0],
+            projectionMatrix=mats[1],
+            shadow=0,
+            lightDirection=[0.4, -0.6, 1.0],
+            renderer=renderer,
+            flags=pybullet.ER_NO_SEGMENTATION_MASK,
+        )
+        img = np.asarray(rgba, dtype=np.uint8).reshape(int(size), int(size), 4)
+        return np.ascontiguousarray(img[:, :, :3])
+
+
+def _hull(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Convex hull of ``points``: vertices, outward-wound triangles, centroid and volume."""
+    from scipy.spatial import ConvexHull
+
+    hull = ConvexHull(points)
+    verts = points[hull.vertices]
+    remap = {int(v): i for i, v in enumerate(hull.vertices)}
+    tris = np.array([[remap[int(i)] for i in s] for s in hull.simplices], dtype=np.int64)
+    inside = verts.mean(axis=0)
+    a, b, cc = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
+    flip = np.einsum("ij,ij->i", np.cross(b - a, cc - a), a - inside) < 0
+    tris[flip] = tris[flip][:, ::-1]
+    a, b, cc = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
+    # Signed tetrahedra (inside point, triangle) give the volume and the centroid.
+    vols = np.einsum("ij,ij->i", a - inside, np.cross(b - inside, cc - inside)) / 6.0
+    volume = float(vols.sum())
+    centroid = inside + ((a + b + cc - 3 * inside) / 4.0 * vols[:, None]).sum(axis=0) / volume
+    return verts, tris, centroid, volume
+
+
+__all__ = ["AUTO_EGL_MIN_SIZE", "Camera", "Contact", "RENDERERS", "Sim"]
