@@ -137,6 +137,23 @@ class CEM:
         self.continuous_dims = tuple(
             d for d in range(self.action_dim) if d not in set(self.binary_dims)
         )
+        self._mask_cache: dict[str, torch.Tensor] = {}
+
+    def _binary_mask(self, device: torch.device) -> torch.Tensor:
+        """(A,) bool mask of the binary dimensions on ``device``, cached per device."""
+        key = str(device)
+        mask = self._mask_cache.get(key)
+        if mask is None:
+            mask = torch.zeros(self.action_dim, dtype=torch.bool)
+            mask[list(self.binary_dims)] = True
+            mask = mask.to(device)
+            self._mask_cache[key] = mask
+        return mask
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_mask_cache"] = {}  # device tensors are not part of the settings
+        return state
 
     def __repr__(self) -> str:
         return (
@@ -175,21 +192,23 @@ class CEM:
         device = torch.device(device)
         _check_generator(generator, device)
         n_samples, n_elites, n_dims = self.samples, self.elites, self.action_dim
-        cont = torch.tensor(self.continuous_dims, dtype=torch.long, device=device)
-        bins = torch.tensor(self.binary_dims, dtype=torch.long, device=device)
         n_cont, n_bin = len(self.continuous_dims), len(self.binary_dims)
+        is_binary = self._binary_mask(device)  # (A,) True on the Bernoulli dimensions
+        shape = (batch, n_samples, n_dims)
 
-        mean = torch.zeros(batch, n_cont, device=device, dtype=dtype)
+        # per-state distribution, kept full width (A) so that no dimension gather is needed: the
+        # Gaussian entries of binary dimensions and the Bernoulli entries of continuous ones are
+        # ignored
+        mean = torch.zeros(batch, n_dims, device=device, dtype=dtype)
         std = torch.full_like(mean, 1.0 if self.init_std is None else self.init_std)
-        prob = torch.full((batch, n_bin), 0.5, device=device, dtype=dtype)
+        prob = torch.full_like(mean, 0.5)
         best_actions = torch.zeros(batch, n_dims, device=device, dtype=dtype)
         best_scores: torch.Tensor | None = None
         best_rank: torch.Tensor | None = None
 
         for iteration in range(self.iterations):
-            actions = torch.empty(batch, n_samples, n_dims, device=device, dtype=dtype)
+            cont_samples = bin_samples = None
             if n_cont:
-                shape = (batch, n_samples, n_cont)
                 if iteration == 0 and self.init_std is None:
                     # first iteration: uniform on the box [-1, 1]
                     cont_samples = torch.rand(
@@ -200,13 +219,17 @@ class CEM:
                     # a = clip(mu + sigma * eps, -1, 1), eps ~ N(0, I)
                     eps = torch.randn(shape, generator=generator, device=device, dtype=dtype)
                     cont_samples = (mean.unsqueeze(1) + std.unsqueeze(1) * eps).clamp(-1.0, 1.0)
-                actions[:, :, cont] = cont_samples
             if n_bin:
                 # b = +1 with probability p, else -1
-                u = torch.rand(
-                    (batch, n_samples, n_bin), generator=generator, device=device, dtype=dtype
-                )
-                actions[:, :, bins] = torch.where(u < prob.unsqueeze(1), 1.0, -1.0).to(dtype)
+                u = torch.rand(shape, generator=generator, device=device, dtype=dtype)
+                bin_samples = torch.where(u < prob.unsqueeze(1), 1.0, -1.0).to(dtype)
+            if cont_samples is None:
+                actions = bin_samples
+            elif bin_samples is None:
+                actions = cont_samples
+            else:
+                actions = torch.where(is_binary, bin_samples, cont_samples)
+            assert actions is not None
 
             scores = score_fn(actions)
             if not isinstance(scores, torch.Tensor) or scores.shape != (batch, n_samples):
@@ -216,25 +239,23 @@ class CEM:
                     f"{(batch, n_samples)}, got {got}"
                 )
             scores = scores.detach()
-            rank = torch.nan_to_num(scores.to(dtype), nan=-math.inf)
+            rank = torch.nan_to_num(scores, nan=-math.inf)
 
-            # elites: the n_elites best samples of each state, (B, E, A)
-            top = rank.topk(n_elites, dim=1).indices
-            elite = actions.gather(1, top.unsqueeze(2).expand(batch, n_elites, n_dims))
+            # elites: the n_elites best samples of each state, (B, E, A), best first
+            top = rank.topk(n_elites, dim=1)
+            elite = actions.gather(1, top.indices.unsqueeze(2).expand(batch, n_elites, n_dims))
             if n_cont:
                 # refit mu, sigma to the elites (population std), sigma >= min_std
-                elite_cont = elite[:, :, cont]
-                mean = elite_cont.mean(dim=1)
-                std = elite_cont.std(dim=1, correction=0).clamp_min(self.min_std)
+                mean = elite.mean(dim=1)
+                std = elite.std(dim=1, correction=0).clamp_min(self.min_std)
             if n_bin:
                 # refit p to the elite frequency of +1
-                prob = (elite[:, :, bins] > 0).to(dtype).mean(dim=1)
+                prob = (elite > 0).to(dtype).mean(dim=1)
 
             # keep the best sample seen over all iterations
-            it_best = top[:, 0]
-            it_rank = rank.gather(1, it_best.unsqueeze(1)).squeeze(1)
-            it_score = scores.gather(1, it_best.unsqueeze(1)).squeeze(1)
-            it_action = actions[torch.arange(batch, device=device), it_best]
+            it_rank = top.values[:, 0]
+            it_score = scores.gather(1, top.indices[:, :1]).squeeze(1)
+            it_action = elite[:, 0]
             if best_rank is None or best_scores is None:
                 best_rank, best_scores, best_actions = it_rank, it_score, it_action
             else:
