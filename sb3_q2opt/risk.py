@@ -259,10 +259,26 @@ def _bisect_inverse(beta: Distortion, v: torch.Tensor, iterations: int = 80) -> 
     return hi
 
 
+#: Largest Norm eta whose Bates CDF is evaluated exactly; above it, an Edgeworth expansion.
+_BATES_EXACT_MAX = 64
+
+
 def _bates_cdf(k: int, v: torch.Tensor) -> torch.Tensor:
-    """CDF of the mean of ``k`` independent U[0, 1] variables (Bates distribution) at ``v``, via the
-    Irwin-Hall formula P(S <= x) = 1/k! * sum_{j <= floor(x)} (-1)^j C(k, j) (x - j)^k evaluated in
-    exact rational arithmetic (no cancellation error), then rounded to float64."""
+    """CDF of the mean of ``k`` independent U[0, 1] variables (Bates distribution) at ``v``.
+
+    For ``k <= 64``: the Irwin-Hall formula P(S <= x) = 1/k! * sum_{j <= floor(x)} (-1)^j C(k, j)
+    (x - j)^k evaluated in exact rational arithmetic (no cancellation error), then rounded to
+    float64. For larger ``k`` (where that gets slow): the Edgeworth expansion around the normal
+    limit N(1/2, 1/(12k)) with the excess kurtosis -6/(5k) (the skewness is 0),
+    F(z) = Phi(z) - phi(z) * kurt / 24 * (z^3 - 3z), accurate to O(1/k^2)."""
+    if k > _BATES_EXACT_MAX:
+        x = v.to(torch.float64)
+        z = (x - 0.5) * math.sqrt(12.0 * k)
+        kurt = -6.0 / (5.0 * k)
+        pdf = torch.exp(-0.5 * z * z) / math.sqrt(2.0 * math.pi)
+        cdf = torch.special.ndtr(z) - pdf * kurt / 24.0 * (z.pow(3) - 3.0 * z)
+        cdf = torch.where(x <= 0, 0.0, torch.where(x >= 1, 1.0, cdf))
+        return cdf.clamp(0.0, 1.0)
     out = []
     for value in v.flatten().tolist():
         x = Fraction(value) * k  # exact: value is a float64

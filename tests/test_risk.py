@@ -336,3 +336,16 @@ def test_quantile_weights_bad_args():
 def test_distortion_class_is_exported():
     assert isinstance(distortion("cvar(0.4)"), Distortion)
     assert math.isclose(distortion("cvar(0.4)").eta, 0.4)
+
+
+def test_norm_weights_large_eta_edgeworth_matches_exact(monkeypatch):
+    from sb3_q2opt import risk
+
+    exact = quantile_weights("norm(40)", 50)
+    monkeypatch.setattr(risk, "_BATES_EXACT_MAX", 0)  # force the Edgeworth expansion
+    approx = quantile_weights("norm(40)", 50)
+    torch.testing.assert_close(approx, exact, rtol=0, atol=5e-3)
+    monkeypatch.undo()
+    big = quantile_weights("norm(500)", 100)  # fast path, symmetric around 1/2
+    torch.testing.assert_close(big, big.flip(0), rtol=0, atol=1e-4)
+    assert float(big.mean()) == pytest.approx(1.0, abs=1e-6)
