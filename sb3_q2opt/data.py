@@ -457,9 +457,11 @@ def _info_arrays(infos: list[dict[str, Any]], keys: tuple[str, ...]) -> dict[str
     out: dict[str, np.ndarray] = {}
     for key in keys:
         present = [info[key] for info in infos if key in info]
-        if not present and key not in _INFO_DEFAULTS:
+        if not present:  # never reported by this env: not recorded
             continue
-        default = _INFO_DEFAULTS.get(key, np.zeros_like(np.asarray(present[0])))
+        default = _INFO_DEFAULTS.get(key)
+        if default is None:
+            default = np.zeros_like(np.asarray(present[0]))
         values = [np.asarray(info.get(key, default)) for info in infos]
         dtype = np.result_type(*[np.asarray(default)] + values)
         out[key] = np.stack(values).astype(dtype)
@@ -990,9 +992,8 @@ def export_replay_buffer(
             dones = buffer.dones[order, e] > 0.5
             timeouts = buffer.timeouts[order, e] > 0.5
             ends = np.flatnonzero(dones)
-            bounds = list(
-                zip(np.concatenate([[0], ends[:-1] + 1]).astype(int), ends + 1, strict=True)
-            )
+            starts = np.concatenate([[0], ends + 1])[: len(ends)].astype(int)
+            bounds = [(int(a), int(b)) for a, b in zip(starts, ends + 1, strict=True)]
             if len(ends) == 0 or ends[-1] + 1 < len(order):
                 bounds.append((int(ends[-1] + 1) if len(ends) else 0, len(order)))
             for k, (a, b) in enumerate(bounds):
@@ -1489,7 +1490,8 @@ class DatasetReplay:
         for key, want in want_leaves.items():
             have = ds_leaves[key]
             frame_bytes = int(np.prod(want.shape or (1,))) * np.dtype(want.dtype).itemsize
-            small = frame_bytes * total_frames <= (64 << 20) and frame_bytes < 4096
+            # low-dimensional observations (not images) are read whole at construction
+            small = len(want.shape or ()) < 3 and frame_bytes * total_frames <= (64 << 20)
             capacity = total_frames if small else budget // max(1, frame_bytes)
             store = _FrameStore(
                 self._reader,

@@ -1,0 +1,632 @@
+"""Tests of sb3_q2opt.data: Minari datasets, crash safety, export, streaming sampler, offline RL.
+
+Tiny envs defined here (importable by spawned workers as ``test_data:...``) keep the tests fast;
+every dataset lives in a temporary ``MINARI_DATASETS_PATH``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import h5py
+import minari
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+
+from sb3_q2opt import data
+from sb3_q2opt.data import DatasetError, DatasetReplay
+
+TESTS_DIR = Path(__file__).resolve().parent
+IMAGE_ID = "test_data:Q2DataTinyImage-v0"
+BOX_ID = "test_data:Q2DataTinyBox-v0"
+
+
+class TinyImageEnv(gym.Env):
+    """uint8 (16, 16, 3) images, BinGrasp-like actions, infos and episode end.
+
+    The episode ends (terminated) when ``action[5] > 0`` or after ``max_steps`` steps, or is
+    truncated after ``truncate_at`` steps; success when the summed ``action[0]`` is positive.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(
+        self,
+        image_size: int = 16,
+        max_steps: int = 5,
+        truncate_at: int | None = None,
+        step_delay: float = 0.0,
+        interrupt_at_step: int | None = None,
+    ):
+        self.image_size = image_size
+        self.max_steps = max_steps
+        self.truncate_at = truncate_at
+        self.step_delay = step_delay
+        self.interrupt_at_step = interrupt_at_step
+        self.observation_space = spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)
+        self.action_space = spaces.Box(-1.0, 1.0, (6,), np.float32)
+        self.binary_action_dims = (4, 5)
+        self.gamma = 0.9
+        self._total_steps = 0
+
+    def _obs(self) -> np.ndarray:
+        img = self._base.copy()
+        img[self._t % self.image_size, :, 0] = np.uint8(min(255, int(40 * (self._x + 3))))
+        return img
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self._base = self.np_random.integers(0, 256, self.observation_space.shape, dtype=np.uint8)
+        self._t, self._x = 0, 0.0
+        return self._obs(), {}
+
+    def step(self, action):
+        if self.step_delay:
+            time.sleep(self.step_delay)
+        self._total_steps += 1
+        if self.interrupt_at_step is not None and self._total_steps >= self.interrupt_at_step:
+            raise KeyboardInterrupt
+        action = np.asarray(action, dtype=np.float32)
+        self._t += 1
+        self._x += float(action[0])
+        force = float(abs(action[2]) * 10.0)
+        end = bool(action[5] > 0) or self._t >= self.max_steps
+        truncated = self.truncate_at is not None and self._t >= self.truncate_at and not end
+        success = end and self._x > 0
+        reward = -0.01 + (1.0 if success else 0.0)
+        info = {"max_contact_force": force, "high_force_contacts": int(force > 9.0)}
+        if end:
+            info["is_success"] = success
+        return self._obs(), reward, end, truncated, info
+
+
+class TinyBoxEnv(gym.Env):
+    """Float (4,) observations and a Box(-2, 2, (2,)) action (tests action scaling)."""
+
+    def __init__(self, max_steps: int = 4):
+        self.max_steps = max_steps
+        self.observation_space = spaces.Box(-np.inf, np.inf, (4,), np.float32)
+        self.action_space = spaces.Box(-2.0, 2.0, (2,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self._s = self.np_random.normal(size=4).astype(np.float32)
+        self._t = 0
+        return self._s.copy(), {}
+
+    def step(self, action):
+        self._t += 1
+        self._s = (self._s + np.concatenate([action, action])).astype(np.float32)
+        return self._s.copy(), float(action[0]), self._t >= self.max_steps, False, {}
+
+
+for _id, _entry in [
+    ("Q2DataTinyImage-v0", "test_data:TinyImageEnv"),
+    ("Q2DataTinyBox-v0", "test_data:TinyBoxEnv"),
+]:
+    if _id not in gym.registry:
+        gym.register(id=_id, entry_point=_entry)
+
+
+class FixedPolicy:
+    """An SB3-style predict() object: a fixed action sequence (terminate at step 3)."""
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=False):
+        t = 0 if state is None else state
+        action = np.array([0.5, 0.0, -0.95, 0.0, 1.0, 1.0 if t >= 2 else -1.0], np.float32)
+        return action, t + 1
+
+
+@pytest.fixture(autouse=True)
+def datasets_path(tmp_path, monkeypatch):
+    root = tmp_path / "datasets"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    return root
+
+
+def _episodes(dataset) -> list:
+    return list(dataset.iterate_episodes())
+
+
+def _assert_same_episode(a, b) -> None:
+    assert a.observations.dtype == b.observations.dtype == np.uint8
+    assert a.observations.tobytes() == b.observations.tobytes()
+    np.testing.assert_array_equal(a.actions, b.actions)
+    np.testing.assert_array_equal(a.rewards, b.rewards)
+    np.testing.assert_array_equal(a.terminations, b.terminations)
+    np.testing.assert_array_equal(a.truncations, b.truncations)
+    for key in data.INFO_KEYS:
+        np.testing.assert_array_equal(a.infos[key], b.infos[key])
+
+
+def _by_collection_index(dataset) -> list:
+    metas = list(dataset.storage.get_episode_metadata(dataset.episode_indices))
+    order = np.argsort([m["collection_index"] for m in metas])
+    eps = _episodes(dataset)
+    return [eps[i] for i in order]
+
+
+# ------------------------------------------------------------------------------------------- #
+# recording
+# ------------------------------------------------------------------------------------------- #
+
+
+def test_collect_round_trip_same_bytes_as_a_replay():
+    ds = data.collect(
+        IMAGE_ID, policy="random", epsilon=0.0, episodes=4, dataset_id="tiny/rt-v0",
+        seed=3, progress_bar=False,
+    )
+    # Minari's own loader reads it
+    loaded = minari.load_dataset("tiny/rt-v0")
+    assert loaded.total_episodes == ds.total_episodes == 4
+    eps = _episodes(loaded)
+    assert loaded.total_steps == sum(len(e) for e in eps)
+    seeds = data._episode_seeds(3, 4)
+    metas = list(loaded.storage.get_episode_metadata(range(4)))
+    env = gym.make(IMAGE_ID)
+    for j, (ep, meta) in enumerate(zip(eps, metas, strict=True)):
+        assert meta["seed"] == seeds[j][0] and meta["collection_index"] == j
+        assert meta["total_steps"] == len(ep)
+        assert ep.observations.shape == (len(ep) + 1, 16, 16, 3)
+        assert ep.actions.dtype == np.float32 and ep.actions.shape == (len(ep), 6)
+        # replaying the stored actions from the stored seed gives the stored frames byte for byte
+        obs, _ = env.reset(seed=meta["seed"])
+        frames, rewards = [obs], []
+        for a in ep.actions:
+            obs, r, term, trunc, info = env.step(a)
+            frames.append(obs)
+            rewards.append(r)
+        assert np.stack(frames).tobytes() == ep.observations.tobytes()
+        np.testing.assert_array_equal(ep.rewards, rewards)
+        assert ep.terminations[-1] and not ep.terminations[:-1].any()
+        assert ep.infos["is_success"].shape == (len(ep) + 1,)
+        assert ep.infos["is_success"][-1] == info["is_success"]
+        assert ep.infos["max_contact_force"][-1] == info["max_contact_force"]
+        assert ep.infos["high_force_contacts"].dtype.kind == "i"
+    meta = loaded.storage.metadata
+    q2 = meta["q2opt"]
+    assert q2["status"] == "complete" and q2["policy"] == "random" and q2["seed"] == 3
+    assert q2["epsilon"] == 0.0 and q2["image_size"] == 16 and q2["env_id"] == IMAGE_ID
+    assert meta["jpeg_encoding"] is False and meta["observation_space"] == env.observation_space
+    assert loaded.env_spec.id == "Q2DataTinyImage-v0"
+    # determinism: the same call gives the same bytes
+    again = data.collect(
+        IMAGE_ID, policy="random", episodes=4, dataset_id="tiny/rt-v1", seed=3,
+        progress_bar=False,
+    )
+    for a, b in zip(_episodes(again), eps, strict=True):
+        _assert_same_episode(a, b)
+
+
+def test_collect_with_predict_object_epsilon_and_kwargs():
+    ds = data.collect(
+        IMAGE_ID, env_kwargs={"max_steps": 8}, policy=FixedPolicy(), epsilon=0.0,
+        episodes=2, dataset_id="tiny/obj-v0", progress_bar=True,
+    )
+    for ep in _episodes(ds):
+        assert len(ep) == 3  # FixedPolicy terminates at its third step
+        np.testing.assert_allclose(ep.actions[:, 0], 0.5)
+    assert data.dataset_env_kwargs("tiny/obj-v0") == {"max_steps": 8}
+    noisy = data.collect(
+        IMAGE_ID, env_kwargs={"max_steps": 8}, policy=FixedPolicy(), epsilon=1.0,
+        episodes=2, dataset_id="tiny/obj-v1", progress_bar=False,
+    )
+    acts = np.concatenate([ep.actions for ep in _episodes(noisy)])
+    assert not np.allclose(acts[:, 0], 0.5)  # epsilon = 1: every action random
+
+
+def test_two_workers_give_the_same_episodes():
+    one = data.collect(IMAGE_ID, policy="random", episodes=5, dataset_id="tiny/w1-v0",
+                       seed=11, progress_bar=False)
+    two = data.collect(IMAGE_ID, policy="random", episodes=5, dataset_id="tiny/w2-v0",
+                       seed=11, workers=2, progress_bar=False)
+    data.validate(two)
+    assert two.total_episodes == 5 and two.total_steps == one.total_steps
+    metas = list(two.storage.get_episode_metadata(range(5)))
+    assert sorted(m["worker"] for m in metas)[-1] <= 1
+    for a, b in zip(_by_collection_index(one), _by_collection_index(two), strict=True):
+        _assert_same_episode(a, b)
+    assert not list((Path(two.storage.data_path) / "episodes").glob(".tmp-*"))
+
+
+def test_keyboard_interrupt_keeps_finished_episodes():
+    # max_steps 5, random terminate: the interrupt lands inside a later episode
+    with pytest.raises(data.CollectionInterrupted) as info:
+        data.collect(IMAGE_ID, env_kwargs={"interrupt_at_step": 9}, policy="random",
+                     episodes=50, dataset_id="tiny/int-v0", seed=5, progress_bar=False)
+    assert isinstance(info.value, KeyboardInterrupt)
+    kept = info.value.episodes
+    assert kept >= 1
+    ds = data.load("tiny/int-v0")
+    assert ds.total_episodes == kept and ds.storage.metadata["q2opt"]["status"] == "interrupted"
+    full = data.collect(IMAGE_ID, policy="random", episodes=kept, dataset_id="tiny/int-v1",
+                        seed=5, progress_bar=False)
+    for a, b in zip(_episodes(ds), _episodes(full), strict=True):
+        _assert_same_episode(a, b)
+
+
+_KILL_SCRIPT = """
+import sys
+sys.path.insert(0, {tests!r})
+from sb3_q2opt.data import collect
+collect({env!r}, env_kwargs={{"step_delay": 0.02}}, policy="random", episodes=10_000,
+        dataset_id="tiny/kill-v0", seed=2, workers={workers}, progress_bar=False)
+"""
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_sigkill_keeps_finished_episodes_and_dataset_loads(datasets_path, workers):
+    script = _KILL_SCRIPT.format(tests=str(TESTS_DIR), env=IMAGE_ID, workers=workers)
+    proc = subprocess.Popen([sys.executable, "-c", script], env=dict(os.environ))
+    meta = datasets_path / "tiny/kill-v0/data/metadata.json"
+    deadline = time.monotonic() + 60
+    try:
+        while time.monotonic() < deadline:
+            if meta.exists() and json.loads(meta.read_text())["total_episodes"] >= 4:
+                break
+            assert proc.poll() is None, "collection process ended early"
+            time.sleep(0.05)
+        else:
+            pytest.fail("collection did not write 4 episodes in time")
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    time.sleep(0.5)  # workers die with their parent: nothing is added afterwards
+    ds = data.load("tiny/kill-v0")  # validates every episode
+    n = ds.total_episodes
+    assert n >= 4
+    assert minari.load_dataset("tiny/kill-v0").total_episodes == n
+    assert json.loads(meta.read_text())["total_episodes"] == n
+    ref = data.collect(IMAGE_ID, policy="random", episodes=n, dataset_id="tiny/kill-v1",
+                       seed=2, progress_bar=False)
+    got = {e.rewards.tobytes() + e.observations.tobytes(): e for e in _by_collection_index(ds)}
+    if workers == 1:
+        for a, b in zip(_episodes(ds), _episodes(ref), strict=True):
+            _assert_same_episode(a, b)
+    else:  # two workers finish episodes out of order; each kept one equals its reference
+        ref_by_index = _by_collection_index(data.collect(
+            IMAGE_ID, policy="random", episodes=n + 4, dataset_id="tiny/kill-v2", seed=2,
+            progress_bar=False))
+        metas = list(ds.storage.get_episode_metadata(ds.episode_indices))
+        for ep, m in zip(_episodes(ds), metas, strict=True):
+            _assert_same_episode(ep, ref_by_index[m["collection_index"]])
+    assert len(got) == n
+
+
+# ------------------------------------------------------------------------------------------- #
+# replay-buffer export
+# ------------------------------------------------------------------------------------------- #
+
+
+def _fill_buffer(buffer, n_envs: int, steps: int, seed: int = 0):
+    """Step n_envs TinyImage envs with random actions into ``buffer`` (SB3's add protocol)."""
+    envs = [TinyImageEnv() for _ in range(n_envs)]
+    rng = np.random.default_rng(seed)
+    obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)])
+    episodes = [[{"obs": [obs[i]], "act": [], "rew": [], "term": []}] for i in range(n_envs)]
+    for _ in range(steps):
+        acts = rng.uniform(-1, 1, (n_envs, 6)).astype(np.float32)
+        nxt, rews, dones, infos = [], [], [], []
+        for i, e in enumerate(envs):
+            o, r, term, trunc, _ = e.step(acts[i])
+            cur = episodes[i][-1]
+            cur["obs"].append(o)
+            cur["act"].append(acts[i])
+            cur["rew"].append(r)
+            cur["term"].append(term)
+            nxt.append(o)
+            rews.append(r)
+            dones.append(term or trunc)
+            infos.append({"TimeLimit.truncated": trunc and not term})
+            if term or trunc:
+                o, _ = e.reset()
+                episodes[i].append({"obs": [o], "act": [], "rew": [], "term": []})
+        buffer.add(obs, np.stack(nxt), acts, np.array(rews), np.array(dones), infos)
+        obs = np.stack([ep[-1]["obs"][-1] for ep in episodes])
+    return episodes
+
+
+@pytest.mark.parametrize("optimize", [False, True])
+def test_export_replay_buffer_episodes(optimize):
+    from stable_baselines3.common.buffers import ReplayBuffer
+
+    env = TinyImageEnv()
+    buf = ReplayBuffer(200, env.observation_space, env.action_space, n_envs=2,
+                       optimize_memory_usage=optimize, handle_timeout_termination=not optimize)
+    truth = _fill_buffer(buf, 2, 23)
+    ds = data.export_replay_buffer(buf, "tiny/export-v0", env=IMAGE_ID)
+    data.validate(ds, env.observation_space, env.action_space)
+    eps = _episodes(ds)
+    metas = list(ds.storage.get_episode_metadata(ds.episode_indices))
+    expected = [(i, ep) for i in range(2) for ep in truth[i] if ep["act"]]
+    assert len(eps) == len(expected) and ds.total_steps == 46
+    for ep, meta, (i, want) in zip(eps, metas, expected, strict=True):
+        assert meta["env_index"] == i
+        n = len(want["act"])
+        np.testing.assert_array_equal(ep.actions, np.stack(want["act"]))
+        np.testing.assert_allclose(ep.rewards, want["rew"], rtol=1e-6)
+        np.testing.assert_array_equal(ep.terminations, want["term"])
+        finished = bool(want["term"][-1])
+        assert ep.truncations[-1] == (not finished)
+        frames = np.stack(want["obs"])
+        if optimize and finished:  # the terminal frame is not in the buffer
+            assert meta["terminal_observation_missing"]
+            assert ep.observations[:n].tobytes() == frames[:n].tobytes()
+            assert ep.observations[n].tobytes() == frames[n - 1].tobytes()
+        else:
+            assert ep.observations.tobytes() == frames.tobytes()
+    assert ds.storage.metadata["q2opt"]["collector"] == "export_replay_buffer"
+
+
+def test_export_wrapped_buffer_keeps_the_newest_transitions():
+    from stable_baselines3.common.buffers import ReplayBuffer
+
+    env = TinyImageEnv()
+    buf = ReplayBuffer(7, env.observation_space, env.action_space, n_envs=1,
+                       handle_timeout_termination=True)
+    truth = _fill_buffer(buf, 1, 18)
+    assert buf.full
+    ds = data.export_replay_buffer(buf, "tiny/wrap-v0", env=IMAGE_ID)
+    assert ds.total_steps == 7
+    flat_act = np.concatenate([np.stack(ep["act"]) for ep in truth[0] if ep["act"]])
+    got = np.concatenate([ep.actions for ep in _episodes(ds)])
+    np.testing.assert_array_equal(got, flat_act[-7:])
+    first = next(iter(ds.storage.get_episode_metadata([0])))
+    assert first["starts_mid_episode"]
+
+
+def test_export_unscales_actions_and_transposes_channel_first_images():
+    from stable_baselines3.common.buffers import ReplayBuffer
+
+    box = TinyBoxEnv()
+    buf = ReplayBuffer(10, box.observation_space, box.action_space, n_envs=1)
+    obs, _ = box.reset(seed=0)
+    scaled = np.array([[0.5, -1.0]], np.float32)  # SB3 stores actions scaled to [-1, 1]
+    nxt, r, term, _, _ = box.step(np.array([1.0, -2.0], np.float32))
+    buf.add(obs[None], nxt[None], scaled, np.array([r]), np.array([term]), [{}])
+    ds = data.export_replay_buffer(buf, "tiny/scale-v0", env=BOX_ID)
+    np.testing.assert_allclose(_episodes(ds)[0].actions, [[1.0, -2.0]])
+
+    img = TinyImageEnv()
+    chw = spaces.Box(0, 255, (3, 16, 16), np.uint8)
+    buf = ReplayBuffer(10, chw, img.action_space, n_envs=1)
+    o0, _ = img.reset(seed=1)
+    o1, r, term, _, _ = img.step(np.zeros(6, np.float32))
+    t = lambda x: np.transpose(x, (2, 0, 1))[None]  # noqa: E731
+    buf.add(t(o0), t(o1), np.zeros((1, 6), np.float32), np.array([r]), np.array([True]), [{}])
+    ds = data.export_replay_buffer(buf, "tiny/chw-v0", env=IMAGE_ID)
+    ep = _episodes(ds)[0]
+    assert ep.observations.tobytes() == np.stack([o0, o1]).tobytes()
+
+
+# ------------------------------------------------------------------------------------------- #
+# the streaming sampler
+# ------------------------------------------------------------------------------------------- #
+
+
+@pytest.fixture
+def tiny_dataset():
+    return data.collect(IMAGE_ID, env_kwargs={"truncate_at": 2, "max_steps": 5},
+                        policy="random", episodes=12, dataset_id="tiny/sample-v0", seed=1,
+                        progress_bar=False)
+
+
+def test_sampler_transitions_match_the_episodes(tiny_dataset):
+    rb = DatasetReplay(tiny_dataset, device="cpu", seed=0)
+    eps = _episodes(tiny_dataset)
+    assert rb.size() == tiny_dataset.total_steps
+    k = 0
+    saw_truncation = False
+    for ep in eps:
+        for t in range(len(ep)):
+            tr = rb.transitions(np.array([k]))
+            assert tr["observations"][0].tobytes() == ep.observations[t].tobytes()
+            assert tr["next_observations"][0].tobytes() == ep.observations[t + 1].tobytes()
+            np.testing.assert_array_equal(tr["actions"][0], ep.actions[t])
+            assert tr["rewards"][0, 0] == np.float32(ep.rewards[t])
+            # done = termination only; a truncated end bootstraps from its final frame
+            assert tr["dones"][0, 0] == float(ep.terminations[t])
+            saw_truncation |= bool(ep.truncations[t])
+            k += 1
+    assert saw_truncation
+    s = rb.sample(32)
+    assert s.observations.dtype == th.uint8 and s.observations.shape == (32, 16, 16, 3)
+    assert s.next_observations.shape == (32, 16, 16, 3)
+    assert s.actions.shape == (32, 6) and s.actions.dtype == th.float32
+    assert s.rewards.shape == (32, 1) and s.dones.shape == (32, 1)
+    assert rb.fully_cached and rb.disk_reads <= sum(len(e) + 1 for e in eps)
+    with pytest.raises(RuntimeError, match="read-only"):
+        rb.add()
+
+
+def test_sampler_seeded_and_streaming_equals_cached(tiny_dataset):
+    frame = 16 * 16 * 3
+    cached = DatasetReplay(tiny_dataset, device="cpu", seed=42, preload=True)
+    streamed = DatasetReplay(tiny_dataset, device="cpu", seed=42, cache_bytes=3 * frame)
+    assert cached.fully_cached and not streamed.fully_cached
+    again = DatasetReplay(tiny_dataset, device="cpu", seed=42)
+    for _ in range(5):
+        a, b, c = cached.sample(64), streamed.sample(64), again.sample(64)
+        for x, y, z in zip(a, b, c, strict=True):
+            if x is None:
+                continue
+            assert th.equal(x, y) and th.equal(x, z)
+    assert streamed._stores[""].capacity == 3  # the cache holds 3 frames, the rest streams
+    assert streamed.disk_reads > cached.disk_reads
+
+
+def test_sampler_channel_first_and_action_scaling():
+    box = data.collect(BOX_ID, policy="random", episodes=2, dataset_id="tiny/box-v0",
+                       progress_bar=False)
+    rb = DatasetReplay(box, device="cpu", seed=0)
+    ep = _episodes(box)[0]
+    tr = rb.transitions(np.array([0]))
+    np.testing.assert_allclose(tr["actions"][0], ep.actions[0] / 2.0, rtol=1e-6)  # [-2,2]->[-1,1]
+    np.testing.assert_array_equal(tr["observations"][0], ep.observations[0])
+
+    img = data.collect(IMAGE_ID, policy="random", episodes=2, dataset_id="tiny/img-v0",
+                       progress_bar=False)
+    chw = spaces.Box(0, 255, (3, 16, 16), np.uint8)
+    rb = DatasetReplay(img, chw, spaces.Box(-1, 1, (6,), np.float32), device="cpu")
+    ep = _episodes(img)[0]
+    s = rb.transitions(np.array([0]))
+    np.testing.assert_array_equal(s["observations"][0], np.transpose(ep.observations[0], (2, 0, 1)))
+    np.testing.assert_array_equal(s["next_observations"][0], ep.observations[1].transpose(2, 0, 1))
+
+
+# ------------------------------------------------------------------------------------------- #
+# bad input
+# ------------------------------------------------------------------------------------------- #
+
+
+def test_unknown_and_malformed_ids(tiny_dataset):
+    with pytest.raises(DatasetError, match="unknown dataset 'tiny/nope-v0'.*tiny/sample-v0"):
+        data.load("tiny/nope-v0")
+    with pytest.raises(DatasetError, match="malformed dataset id 'no version'"):
+        data.load("no version")
+    with pytest.raises(DatasetError, match="'tiny/sample-v0' already exists"):
+        data.collect(IMAGE_ID, policy="random", episodes=1, dataset_id="tiny/sample-v0",
+                     progress_bar=False)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"policy": "greedy"}, "unknown policy 'greedy'"),
+        ({"policy": "missing.zip"}, "'missing.zip' does not exist"),
+        ({"policy": 3}, "has no predict"),
+        ({"epsilon": 1.5}, "epsilon must be in"),
+        ({"episodes": 0}, "episodes must be"),
+        ({"workers": 0}, "workers must be"),
+        ({"env_kwargs": {"bogus": 1}}, "cannot make env"),
+    ],
+)
+def test_collect_bad_arguments(kwargs, match):
+    args = {"policy": "random", "episodes": 1, **kwargs}
+    with pytest.raises(DatasetError, match=match) as info:
+        data.collect(IMAGE_ID, dataset_id="tiny/bad-v0", progress_bar=False, **args)
+    assert "tiny/bad-v0" in str(info.value)
+    assert not (Path(os.environ["MINARI_DATASETS_PATH"]) / "tiny/bad-v0").exists()
+
+
+def _episode_file(ds, i: int) -> Path:
+    return Path(ds.storage.data_path) / "episodes" / f"episode_{i:07d}.hdf5"
+
+
+def test_truncated_episode_file(tiny_dataset):
+    path = _episode_file(tiny_dataset, 2)
+    size = path.stat().st_size
+    with open(path, "r+b") as f:
+        f.truncate(size // 2)
+    with pytest.raises(DatasetError, match="dataset 'tiny/sample-v0', episode 2"):
+        data.load("tiny/sample-v0")
+
+
+def test_truncated_main_file_and_corrupt_metadata(tiny_dataset):
+    data_dir = Path(tiny_dataset.storage.data_path)
+    (data_dir / "metadata.json").write_text('{"total_episodes": ')
+    with pytest.raises(DatasetError, match="'tiny/sample-v0': corrupt metadata.json"):
+        data.load("tiny/sample-v0")
+    other = data.collect(IMAGE_ID, policy="random", episodes=2, dataset_id="tiny/main-v0",
+                         progress_bar=False)
+    main = Path(other.storage.data_path) / "main_data.hdf5"
+    with open(main, "r+b") as f:
+        f.truncate(100)
+    with pytest.raises(DatasetError, match="tiny/main-v0"):
+        data.load("tiny/main-v0")
+
+
+def test_mismatched_lengths(tiny_dataset):
+    with h5py.File(_episode_file(tiny_dataset, 1), "r+") as f:
+        g = f["episode"]
+        rewards = g["rewards"][()]
+        del g["rewards"]
+        g.create_dataset("rewards", data=rewards[:-1])
+    with pytest.raises(DatasetError, match="episode 1: .* actions but .* rewards"):
+        data.load("tiny/sample-v0")
+
+
+def test_space_mismatch(tiny_dataset):
+    wrong_img = spaces.Box(0, 255, (32, 32, 3), np.uint8)
+    act = spaces.Box(-1, 1, (6,), np.float32)
+    with pytest.raises(DatasetError, match="16x16 images .* expects 32x32 images"):
+        data.validate(tiny_dataset, wrong_img, act)
+    with pytest.raises(DatasetError, match="'tiny/sample-v0': action space"):
+        data.validate(tiny_dataset, tiny_dataset.observation_space,
+                      spaces.Box(-1, 1, (4,), np.float32))
+    with pytest.raises(DatasetError, match="16x16"):
+        DatasetReplay(tiny_dataset, wrong_img, act)
+
+
+# ------------------------------------------------------------------------------------------- #
+# offline training with Q2Opt
+# ------------------------------------------------------------------------------------------- #
+
+
+def _critic_params(model) -> th.Tensor:
+    return th.cat([p.detach().flatten().clone() for p in model.policy.critic.parameters()])
+
+
+def test_learn_offline_changes_the_critic_without_env_steps():
+    ds = data.collect(IMAGE_ID, env_kwargs={"image_size": 36}, policy="random", episodes=4,
+                      dataset_id="tiny/offline-v0", progress_bar=False)
+    from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+
+    q2opt = pytest.importorskip("sb3_q2opt.q2opt", reason="Q2Opt has not landed yet")
+    from stable_baselines3.common.env_util import make_vec_env
+
+    env = make_vec_env(IMAGE_ID, n_envs=1, seed=0, env_kwargs={"image_size": 36})
+    model = q2opt.Q2Opt("CnnPolicy", env, variant="q2r", batch_size=8, learning_starts=0,
+                        exploration_policy="random", cem_samples=8, cem_iterations=1,
+                        seed=0, device="cpu")
+    buffer_before = model.replay_buffer
+
+    class Count(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.started = self.ended = False
+
+        def _on_training_start(self):
+            self.started = True
+
+        def _on_step(self):
+            return True
+
+        def _on_training_end(self):
+            self.ended = True
+
+    before = _critic_params(model)
+    cb = Count()
+    eval_env = make_vec_env(IMAGE_ID, n_envs=1, seed=1, env_kwargs={"image_size": 36})
+    ev = EvalCallback(eval_env, eval_freq=2, n_eval_episodes=1, verbose=0)
+    out = data.learn_offline(model, ds, 3, callback=[cb, ev])
+    assert out is model
+    assert model.num_timesteps == 0
+    assert not th.equal(before, _critic_params(model))
+    assert cb.started and cb.ended and cb.n_calls == 3
+    assert np.isfinite(ev.last_mean_reward)  # it evaluated (after gradient step 2)
+    if hasattr(type(model), "learn_offline"):  # the algorithm's entry point delegates here
+        before = _critic_params(model)
+        model.learn_offline("tiny/offline-v0", gradient_steps=2)
+        assert not th.equal(before, _critic_params(model)) and model.num_timesteps == 0
+    assert model.replay_buffer is buffer_before
+    # a dataset that does not fit the model: DatasetError before any gradient step
+    small = data.collect(IMAGE_ID, policy="random", episodes=1, dataset_id="tiny/offline-v1",
+                         progress_bar=False)
+    before = _critic_params(model)
+    with pytest.raises(DatasetError, match="tiny/offline-v1"):
+        data.learn_offline(model, small, 2)
+    assert th.equal(before, _critic_params(model))
+    with pytest.raises(DatasetError, match="unknown dataset"):
+        data.learn_offline(model, "tiny/none-v0", 2)
