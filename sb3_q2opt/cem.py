@@ -137,22 +137,24 @@ class CEM:
         self.continuous_dims = tuple(
             d for d in range(self.action_dim) if d not in set(self.binary_dims)
         )
-        self._mask_cache: dict[str, torch.Tensor] = {}
+        self._index_cache: dict[str, torch.Tensor] = {}
 
-    def _binary_mask(self, device: torch.device) -> torch.Tensor:
-        """(A,) bool mask of the binary dimensions on ``device``, cached per device."""
+    def _inverse_order(self, device: torch.device) -> torch.Tensor | None:
+        """Index putting the sorted layout [continuous..., binary...] back in action order, or
+        ``None`` when the two layouts coincide; cached per device."""
+        order = self.continuous_dims + self.binary_dims
+        if order == tuple(range(self.action_dim)):
+            return None
         key = str(device)
-        mask = self._mask_cache.get(key)
-        if mask is None:
-            mask = torch.zeros(self.action_dim, dtype=torch.bool)
-            mask[list(self.binary_dims)] = True
-            mask = mask.to(device)
-            self._mask_cache[key] = mask
-        return mask
+        index = self._index_cache.get(key)
+        if index is None:
+            index = torch.argsort(torch.tensor(order)).to(device)
+            self._index_cache[key] = index
+        return index
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        state["_mask_cache"] = {}  # device tensors are not part of the settings
+        state["_index_cache"] = {}  # device tensors are not part of the settings
         return state
 
     def __repr__(self) -> str:
@@ -193,43 +195,40 @@ class CEM:
         _check_generator(generator, device)
         n_samples, n_elites, n_dims = self.samples, self.elites, self.action_dim
         n_cont, n_bin = len(self.continuous_dims), len(self.binary_dims)
-        is_binary = self._binary_mask(device)  # (A,) True on the Bernoulli dimensions
-        shape = (batch, n_samples, n_dims)
+        # samples are drawn in the "sorted" layout [continuous dims..., binary dims...] and put
+        # back in the action layout by one index_select (none when binary dims come last, as in
+        # BinGrasp)
+        to_action_layout = self._inverse_order(device)
 
-        # per-state distribution, kept full width (A) so that no dimension gather is needed: the
-        # Gaussian entries of binary dimensions and the Bernoulli entries of continuous ones are
-        # ignored
-        mean = torch.zeros(batch, n_dims, device=device, dtype=dtype)
+        mean = torch.zeros(batch, n_cont, device=device, dtype=dtype)
         std = torch.full_like(mean, 1.0 if self.init_std is None else self.init_std)
-        prob = torch.full_like(mean, 0.5)
-        best_actions = torch.zeros(batch, n_dims, device=device, dtype=dtype)
+        prob = torch.full((batch, n_bin), 0.5, device=device, dtype=dtype)
+        best_sorted = torch.zeros(batch, n_dims, device=device, dtype=dtype)
         best_scores: torch.Tensor | None = None
         best_rank: torch.Tensor | None = None
 
         for iteration in range(self.iterations):
-            cont_samples = bin_samples = None
+            parts = []
             if n_cont:
+                shape = (batch, n_samples, n_cont)
                 if iteration == 0 and self.init_std is None:
                     # first iteration: uniform on the box [-1, 1]
-                    cont_samples = torch.rand(
-                        shape, generator=generator, device=device, dtype=dtype
-                    )
-                    cont_samples = cont_samples * 2.0 - 1.0
+                    cont = torch.rand(shape, generator=generator, device=device, dtype=dtype)
+                    parts.append(cont.mul_(2.0).sub_(1.0))
                 else:
                     # a = clip(mu + sigma * eps, -1, 1), eps ~ N(0, I)
                     eps = torch.randn(shape, generator=generator, device=device, dtype=dtype)
-                    cont_samples = (mean.unsqueeze(1) + std.unsqueeze(1) * eps).clamp(-1.0, 1.0)
+                    parts.append((mean.unsqueeze(1) + std.unsqueeze(1) * eps).clamp_(-1.0, 1.0))
             if n_bin:
                 # b = +1 with probability p, else -1
+                shape = (batch, n_samples, n_bin)
                 u = torch.rand(shape, generator=generator, device=device, dtype=dtype)
-                bin_samples = torch.where(u < prob.unsqueeze(1), 1.0, -1.0).to(dtype)
-            if cont_samples is None:
-                actions = bin_samples
-            elif bin_samples is None:
-                actions = cont_samples
+                parts.append(torch.lt(u, prob.unsqueeze(1)).to(dtype).mul_(2.0).sub_(1.0))
+            sorted_actions = parts[0] if len(parts) == 1 else torch.cat(parts, dim=2)
+            if to_action_layout is None:
+                actions = sorted_actions
             else:
-                actions = torch.where(is_binary, bin_samples, cont_samples)
-            assert actions is not None
+                actions = sorted_actions.index_select(2, to_action_layout)
 
             scores = score_fn(actions)
             if not isinstance(scores, torch.Tensor) or scores.shape != (batch, n_samples):
@@ -241,27 +240,31 @@ class CEM:
             scores = scores.detach()
             rank = torch.nan_to_num(scores, nan=-math.inf)
 
-            # elites: the n_elites best samples of each state, (B, E, A), best first
+            # elites: the n_elites best samples of each state, (B, E, A) sorted layout, best first
             top = rank.topk(n_elites, dim=1)
-            elite = actions.gather(1, top.indices.unsqueeze(2).expand(batch, n_elites, n_dims))
+            index = top.indices.unsqueeze(2).expand(batch, n_elites, n_dims)
+            elite = sorted_actions.gather(1, index)
             if n_cont:
                 # refit mu, sigma to the elites (population std), sigma >= min_std
-                mean = elite.mean(dim=1)
-                std = elite.std(dim=1, correction=0).clamp_min(self.min_std)
+                elite_cont = elite[:, :, :n_cont]
+                mean = elite_cont.mean(dim=1)
+                centered = elite_cont - mean.unsqueeze(1)
+                std = centered.square().mean(dim=1).sqrt().clamp_min(self.min_std)
             if n_bin:
                 # refit p to the elite frequency of +1
-                prob = (elite > 0).to(dtype).mean(dim=1)
+                prob = (elite[:, :, n_cont:] > 0).to(dtype).mean(dim=1)
 
             # keep the best sample seen over all iterations
             it_rank = top.values[:, 0]
             it_score = scores.gather(1, top.indices[:, :1]).squeeze(1)
             it_action = elite[:, 0]
             if best_rank is None or best_scores is None:
-                best_rank, best_scores, best_actions = it_rank, it_score, it_action
+                best_rank, best_scores, best_sorted = it_rank, it_score, it_action
             else:
                 better = it_rank > best_rank
                 best_rank = torch.where(better, it_rank, best_rank)
                 best_scores = torch.where(better, it_score, best_scores)
-                best_actions = torch.where(better.unsqueeze(1), it_action, best_actions)
+                best_sorted = torch.where(better.unsqueeze(1), it_action, best_sorted)
+        best_actions = best_sorted if to_action_layout is None else best_sorted[:, to_action_layout]
         assert best_scores is not None
         return best_actions, best_scores

@@ -215,3 +215,26 @@ def test_random_actions():
     assert torch.equal(acts, again)
     with pytest.raises(ValueError, match="out of range"):
         random_actions(2, 3, (3,))
+
+
+def test_binary_dims_in_the_middle_keep_their_columns():
+    # layout [c, b, c, b, c]: sampling reorders internally, actions must come back in this layout
+    c_star = torch.tensor([[0.6, -0.4, 0.2]])
+    b_star = torch.tensor([[-1.0, 1.0]])
+    seen = []
+
+    def score(actions):
+        seen.append(actions)
+        cont = actions[..., [0, 2, 4]]
+        match = (actions[..., [1, 3]] == b_star.unsqueeze(1)).all(-1)
+        return -(cont - c_star.unsqueeze(1)).pow(2).sum(-1) + BONUS * match.to(actions.dtype)
+
+    cem = CEM(5, [3, 1], iterations=3, samples=256)
+    assert cem.binary_dims == (1, 3) and cem.continuous_dims == (0, 2, 4)
+    actions, scores = cem.optimize(score, 1, "cpu", torch.Generator().manual_seed(0))
+    for acts in seen:
+        assert ((acts[..., [1, 3]] == 1) | (acts[..., [1, 3]] == -1)).all()
+        assert not ((acts[..., [0, 2, 4]] == 1) | (acts[..., [0, 2, 4]] == -1)).all()
+    assert torch.equal(actions[:, [1, 3]], b_star)
+    assert float((actions[:, [0, 2, 4]] - c_star).norm()) < 0.1
+    torch.testing.assert_close(scores, score(actions.unsqueeze(1))[:, 0])
