@@ -142,8 +142,10 @@ def _worker_vec(size: int, steps: int, seed: int, renderer: str, n_envs: int) ->
     for _ in range(per_env):
         vec.step(_bingrasp_action(act_rng, n_envs))  # auto-resets at episode ends are timed
     seconds = time.perf_counter() - start
+    rend = str(vec.get_attr("renderer")[0])
     vec.close()
-    return {"steps": per_env * n_envs, "seconds": seconds, "resets": [], "lengths": []}
+    out = {"steps": per_env * n_envs, "seconds": seconds, "resets": [], "lengths": []}
+    return out | {"renderer": rend}
 
 
 def _worker_main(spec: str) -> None:
@@ -251,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     for size in args.sizes:
         for kind in kinds:
             runs = results[(kind, size)]
-            rend = runs[0].get("renderer", "tiny (pybullet default)") if runs else "-"
+            rend = runs[0].get("renderer", "?") if runs else "-"
             if kind == "anchor":
                 rend = "pybullet default (TinyRenderer)"
             length = ep_len(kind, size) if kind != "vec" else MAX_STEPS
