@@ -40,7 +40,7 @@ class ScriptedGraspPolicy:
     """
 
     def __init__(
-        self, env: Any, seed: int | None = None, margin: float = 0.02, grasp_height: float = 0.01
+        self, env: Any, seed: int | None = None, margin: float = 0.02, grasp_height: float = 0.005
     ) -> None:
         base = _bin_grasp_env(env)
         from grasp_gym.envs.bin_grasp import BIN_FLOOR_Z, HOME_TCP

@@ -116,9 +116,10 @@ class Sim:
             raise ValueError(f"solver_iterations must be >= 1, got {solver_iterations!r}")
         self.time_step = float(time_step)
         self.bodies: dict[str, int] = {}
-        self._shape_cache: dict[str, list[tuple[int, int, np.ndarray, float]]] = {}
+        self._shape_cache: dict[str, list[tuple[int, int, np.ndarray, float, np.ndarray]]] = {}
         self._mesh_dir: str | None = None
         self._mesh_count = 0
+        self._body_vertices: dict[str, np.ndarray] = {}  # hull vertices of procedural bodies
         self._camera_cache: dict[tuple[Camera, int], tuple[list[float], list[float]]] = {}
         self.client: bullet_client.BulletClient | None = bullet_client.BulletClient(
             connection_mode=pybullet.DIRECT
@@ -252,8 +253,8 @@ class Sim:
         )
         return self._register(name, body)
 
-    def _object_shapes(self, spec: Any) -> list[tuple[int, int, np.ndarray, float]]:
-        """Per convex part: collision id, visual id, centroid and volume; cached per name.
+    def _object_shapes(self, spec: Any) -> list[tuple[int, int, np.ndarray, float, np.ndarray]]:
+        """Per convex part: collision id, visual id, centroid, volume, hull vertices; cached.
 
         Built once per ``spec.name`` and reused for the life of the client.
         """
@@ -283,7 +284,7 @@ class Sim:
             )
             if col < 0 or vis < 0:
                 raise RuntimeError(f"pybullet could not build part {i} of object {spec.name!r}")
-            shapes.append((col, vis, centroid, volume))
+            shapes.append((col, vis, centroid, volume, verts))
         self._shape_cache[spec.name] = shapes
         return shapes
 
@@ -346,6 +347,7 @@ class Sim:
                 linkJointAxis=[[0.0, 0.0, 1.0]] * n,
             )
             links = range(-1, n)
+            self._body_vertices[name] = np.concatenate([s[4] for s in shapes])
         elif spec.urdf:
             body = c.loadURDF(
                 spec.urdf, basePosition=list(position), baseOrientation=list(orientation)
@@ -369,6 +371,7 @@ class Sim:
     def remove_body(self, name: str) -> None:
         """Remove body ``name`` (its cached shapes stay for reuse)."""
         body = self.bodies.pop(name)
+        self._body_vertices.pop(name, None)
         self._c().removeBody(body)
 
     def body(self, name: str) -> int:
@@ -403,6 +406,30 @@ class Sim:
     def num_links(self, name: str) -> int:
         """Number of links (joints) of body ``name``, not counting the base."""
         return int(self._c().getNumJoints(self.body(name)))
+
+    def total_mass(self, name: str) -> float:
+        """Sum of the masses of all links of body ``name`` (kg)."""
+        c = self._c()
+        b = self.body(name)
+        return float(sum(c.getDynamicsInfo(b, j)[0] for j in range(-1, c.getNumJoints(b))))
+
+    def bounds(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """Tight world-frame bounds (min, max) of body ``name``.
+
+        Exact from the hull vertices for procedural objects; for other bodies the union of the
+        links' AABBs (pybullet pads mesh AABBs by their collision margin, a few mm).
+        """
+        verts = self._body_vertices.get(name)
+        if verts is not None:
+            pos, orn = self._c().getBasePositionAndOrientation(self.body(name))
+            rot = np.asarray(self._c().getMatrixFromQuaternion(orn)).reshape(3, 3)
+            world = verts @ rot.T + np.asarray(pos)
+            return world.min(axis=0), world.max(axis=0)
+        lo, hi = self.aabb(name)
+        for link in range(self.num_links(name)):
+            llo, lhi = self.aabb(name, link)
+            lo, hi = np.minimum(lo, llo), np.maximum(hi, lhi)
+        return lo, hi
 
     def aabb(self, name: str, link: int = -1) -> tuple[np.ndarray, np.ndarray]:
         """Axis-aligned bounding box (min, max) of a link of body ``name``."""
@@ -455,6 +482,25 @@ class Sim:
                 maxVelocity=float(v),
                 positionGain=float(position_gain),
             )
+
+    def couple_joints(
+        self, name: str, joint_a: int, joint_b: int, ratio: float = -1.0, max_force: float = 100.0
+    ) -> int:
+        """Gear-couple two joints of body ``name`` (e.g. the fingers of a parallel gripper)."""
+        c = self._c()
+        b = self.body(name)
+        constraint = c.createConstraint(
+            b,
+            int(joint_a),
+            b,
+            int(joint_b),
+            jointType=pybullet.JOINT_GEAR,
+            jointAxis=[1, 0, 0],
+            parentFramePosition=[0, 0, 0],
+            childFramePosition=[0, 0, 0],
+        )
+        c.changeConstraint(constraint, gearRatio=float(ratio), erp=0.2, maxForce=float(max_force))
+        return int(constraint)
 
     def disable_joint_damping(self, name: str) -> None:
         """Zero linear/angular damping on every link of body ``name``."""

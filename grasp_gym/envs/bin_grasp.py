@@ -22,7 +22,7 @@ BIN_FLOOR_Z = 0.015
 #: Half side of the square area of the floor that spawned objects' footprints stay inside (m).
 SPAWN_HALF_EXTENT = 0.15
 #: The fixed over-the-shoulder camera: from behind and above the gripper, it sees the whole bin.
-CAMERA = Camera(eye=(0.0, -0.52, 0.66), target=(0.0, 0.04, 0.04), fov=55.0)
+CAMERA = Camera(eye=(0.0, -0.47, 0.72), target=(0.0, 0.04, 0.09), fov=58.0)
 #: Gripper start: above the bin centre, open, fingers along x.
 HOME_TCP = (0.0, 0.0, 0.25)
 
@@ -379,10 +379,7 @@ class BinGraspEnv(gym.Env, EzPickle):
             park = np.array([0.0, 0.0, 2.0])
             sim.load_object(name, spec, park, orn)
             self._object_names.append(name)
-            lo, hi = sim.aabb(name)
-            for link in range(sim.num_links(name)):
-                llo, lhi = sim.aabb(name, link)
-                lo, hi = np.minimum(lo, llo), np.maximum(hi, lhi)
+            lo, hi = sim.bounds(name)
             half = (hi - lo) / 2.0
             centre_off = park - (lo + hi) / 2.0  # base position relative to the AABB centre
             room = np.maximum(SPAWN_HALF_EXTENT - half[:2], 0.0)
@@ -427,6 +424,7 @@ class BinGraspEnv(gym.Env, EzPickle):
         robot_body = self.robot.body
         force = 0.0
         for n in range(max_substeps):
+            self.robot.tick(sim.time_step)
             sim.step()
             per_pair: dict[tuple[int, int], float] = {}
             for c in sim.contacts(ROBOT_NAME):
@@ -441,7 +439,9 @@ class BinGraspEnv(gym.Env, EzPickle):
     def _lift_substeps(self) -> int:
         cfg = self.robot_config
         height = cfg.lift_height - float(self.robot.tcp()[2])
-        return int(np.ceil(max(height, 0.0) / cfg.lift_speed / self._require_sim().time_step)) + 24
+        ramp = cfg.lift_speed / cfg.lift_acceleration  # time to reach the top speed
+        duration = max(height, 0.0) / cfg.lift_speed + ramp
+        return int(np.ceil(duration / self._require_sim().time_step)) + 24
 
     def _held_object(self) -> str | None:
         """The object held clear of the bin after the lift, if any."""
@@ -451,9 +451,7 @@ class BinGraspEnv(gym.Env, EzPickle):
             contacts = sim.contacts(ROBOT_NAME, name)
             links = {c.link_a for c in contacts}
             if left in links and right in links:
-                lo, _ = sim.aabb(name)
-                for link in range(sim.num_links(name)):
-                    lo = np.minimum(lo, sim.aabb(name, link)[0])
+                lo, _ = sim.bounds(name)
                 if lo[2] > self.rim_height:
                     return name
         return None

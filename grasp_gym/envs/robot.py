@@ -47,12 +47,14 @@ class RobotConfig:
         finger_speed: finger speed cap (m/s).
         finger_friction: lateral friction of the finger pads.
         lift_height: TCP height after the end-of-episode lift (m).
-        lift_speed: TCP speed during the lift (m/s).
+        lift_speed: top TCP speed during the lift (m/s).
+        lift_acceleration: the lift ramps its speed up at this rate (m/s^2), so that a held
+            object is not jerked out of the fingers.
     """
 
     max_translation: float = 0.05
     max_rotation: float = 0.25
-    workspace_low: tuple[float, float, float] = (-0.15, -0.15, 0.017)
+    workspace_low: tuple[float, float, float] = (-0.15, -0.15, 0.010)
     workspace_high: tuple[float, float, float] = (0.15, 0.15, 0.30)
     arm_speed: float = 0.8
     yaw_speed: float = 4.0
@@ -61,9 +63,10 @@ class RobotConfig:
     finger_open: float = 0.045
     finger_force: float = 20.0
     finger_speed: float = 0.4
-    finger_friction: float = 1.2
+    finger_friction: float = 2.0
     lift_height: float = 0.30
-    lift_speed: float = 0.6
+    lift_speed: float = 0.8
+    lift_acceleration: float = 6.0
 
     def validate(self) -> None:
         """Raise ValueError on a non-physical setting."""
@@ -78,6 +81,7 @@ class RobotConfig:
             "finger_force",
             "finger_speed",
             "lift_speed",
+            "lift_acceleration",
         ):
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0:
@@ -114,6 +118,8 @@ class GantryGripper:
         self.finger_links = tuple(self.finger_joints)  # link index == joint index in pybullet
         self.links = frozenset(range(-1, len(names)))
         sim.disable_joint_damping(ROBOT_NAME)
+        # A parallel gripper: the fingers move together (their joint axes are mirrored).
+        sim.couple_joints(ROBOT_NAME, self.finger_joints[0], self.finger_joints[1], ratio=-1.0)
         for link in self.finger_links:
             sim.set_dynamics(
                 ROBOT_NAME, link, lateralFriction=config.finger_friction, spinningFriction=0.01
@@ -122,6 +128,7 @@ class GantryGripper:
         self._hi = np.asarray(config.workspace_high, dtype=np.float64)
         self.target = np.zeros(4)  # x, y, z, yaw
         self.closed = False
+        self._lift_time: float | None = None  # seconds since the lift started, while lifting
 
     @property
     def body(self) -> int:
@@ -132,6 +139,7 @@ class GantryGripper:
         """Teleport the arm to ``tcp`` (x, y, z) and ``yaw``, gripper open, motors holding."""
         self.target = np.array([*np.clip(tcp, self._lo, self._hi), float(yaw)])
         self.closed = False
+        self._lift_time = None
         open_q = self.config.finger_open
         self.sim.reset_joints(
             ROBOT_NAME, self.arm_joints + self.finger_joints, [*self.target, open_q, open_q]
@@ -162,17 +170,29 @@ class GantryGripper:
         yaw = float(np.clip(current[3] + cfg.max_rotation * motion[3], -np.pi, np.pi))
         self.target = np.array([*xyz, yaw])
         self.closed = bool(close)
+        self._lift_time = None
         self._command()
 
     def start_lift(self) -> None:
         """Command the TCP straight up to ``lift_height`` (gripper state unchanged)."""
         current = self.tcp()
         self.target = np.array([current[0], current[1], self.config.lift_height, current[3]])
-        self._command(lift=True)
+        self._lift_time = 0.0
+        self._command()
 
-    def _command(self, lift: bool = False) -> None:
+    def tick(self, dt: float) -> None:
+        """Advance the lift's speed ramp by one physics step of ``dt`` s (no-op otherwise)."""
+        if self._lift_time is None:
+            return
+        self._lift_time += dt
+        self._command()
+
+    def _command(self) -> None:
         cfg = self.config
-        speed = cfg.lift_speed if lift else cfg.arm_speed
+        if self._lift_time is None:
+            speed = cfg.arm_speed
+        else:
+            speed = min(cfg.lift_speed, cfg.lift_acceleration * max(self._lift_time, 1e-3))
         self.sim.set_joint_targets(
             ROBOT_NAME,
             self.arm_joints,
