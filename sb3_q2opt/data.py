@@ -1357,7 +1357,7 @@ class _FrameStore:
 class _EpisodeReader:
     """Reads episode arrays through ``main_data.hdf5`` (opened once), with an LRU of open groups."""
 
-    def __init__(self, path: Path, episode_indices: np.ndarray, max_open: int = 128):
+    def __init__(self, path: Path, episode_indices: np.ndarray, max_open: int = 512):
         self.path = path
         self.ids = episode_indices
         self.file = h5py.File(path, "r")
