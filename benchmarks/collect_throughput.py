@@ -2,7 +2,8 @@
 
 Anchor: the same env and policy stepped in a bare loop without recording (same episodes, same
 seeds), so the table shows what recording costs and what a second worker buys. Env creation is
-counted (each run makes its envs); on this 2-core machine shared with others, numbers are noisy.
+counted (each run makes its envs, workers are spawned processes that import torch and the env);
+after an untimed warm-up episode pair. On a 2-core machine shared with others, numbers are noisy.
 
     python benchmarks/collect_throughput.py [--env BinGrasp-v0] [--image-size 64]
         [--policy scripted|random] [--episodes 12]
@@ -32,6 +33,11 @@ def main() -> None:
     env_kwargs = {"image_size": args.image_size}
     spec = data._parse_policy(args.policy, "bench/none-v0", True)
 
+    # warm-up (imports, object generation caches), not timed
+    env = gym.make(args.env, **env_kwargs)
+    for reset_seed, policy_seed in data._episode_seeds(1, 2):
+        data._run_episode(env, data._Actor(spec, env, 0.0), reset_seed, policy_seed, ())
+    env.close()
     # anchor: bare loop, same seeds and policy, nothing stored
     start = time.perf_counter()
     env = gym.make(args.env, **env_kwargs)
