@@ -271,9 +271,10 @@ def _mass_properties(
     """
     vols, cents = [], []
     for v, f in zip(verts, faces, strict=True):
-        mesh = trimesh.Trimesh(vertices=v, faces=f, process=False)
-        vols.append(mesh.volume)
-        cents.append(mesh.center_mass)
+        # trimesh's closed-surface integrals, without building (and caching in) a Trimesh.
+        props = trimesh.triangles.mass_properties(v[f], skip_inertia=True)
+        vols.append(props.volume)
+        cents.append(props.center_mass)
     vol = float(np.sum(vols))
     moment = np.sum(np.asarray(cents) * np.asarray(vols)[:, None], axis=0)
     # Overlaps can only lie where two parts' bounding boxes intersect: grid that region only.
@@ -296,10 +297,9 @@ def _mass_properties(
         count = np.zeros(len(cand), dtype=np.int64)
         for eq, box in zip(eqs, in_box, strict=True):
             sel = np.flatnonzero(box[cand])
-            p = pts[sel]
-            dist = p[:, :1] * eq[:, 0] + p[:, 1:2] * eq[:, 1] + p[:, 2:3] * eq[:, 2] + eq[:, 3]
-            inside = np.all(dist <= 0.0, axis=1)
-            count[sel[inside]] += 1
+            for plane in eq:  # plane by plane, dropping points outside (small temporaries)
+                sel = sel[pts[sel] @ plane[:3] + plane[3] <= 0.0]
+            count[sel] += 1
         excess = np.maximum(count - 1, 0).astype(np.float64)
         dv = float(np.prod(cell))
         vol -= dv * float(excess.sum())
