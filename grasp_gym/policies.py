@@ -106,6 +106,7 @@ class ScriptedGraspPolicy:
         scale = np.array([self.max_translation] * 3 + [self.max_rotation])
         steps_left = self.max_steps - int(plan[9])
         action = np.zeros(6)
+        action[5] = -1.0  # binary dimensions as -1 / +1 (CEM's encoding): do not terminate
         remaining = target - expected
         if plan[8] == 0 and np.any(np.abs(remaining) > 1e-6) and steps_left > 2:
             move = np.clip(remaining / scale, -1.0, 1.0)

@@ -211,7 +211,7 @@ class GantryGripper:
             position_gain=0.5,
         )
 
-    def motion_done(self, tol: float = 1e-3, yaw_tol: float = 1e-2, vel_tol: float = 0.02) -> bool:
+    def motion_done(self, tol: float = 1e-3, yaw_tol: float = 2e-3, vel_tol: float = 0.02) -> bool:
         """Whether the arm reached (or stalled short of) its target and the fingers stopped."""
         q = self.sim.joint_positions(ROBOT_NAME, self.arm_joints)
         qd = self.sim.joint_velocities(ROBOT_NAME, self.arm_joints + self.finger_joints)

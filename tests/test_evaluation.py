@@ -1,0 +1,57 @@
+"""Grasping without replacement: grasped objects leave the bin; bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from grasp_gym import ScriptedGraspPolicy, WithoutReplacementResult, evaluate_without_replacement
+from grasp_gym.envs.bin_grasp import BinGraspEnv
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = BinGraspEnv(image_size=32)
+    yield e
+    e.close()
+
+
+def test_grasped_objects_leave_the_bin(env):
+    policy = ScriptedGraspPolicy(env, seed=0)
+    result = evaluate_without_replacement(policy, env, objects=4, attempts=4, rounds=2, seed=1)
+    assert isinstance(result, WithoutReplacementResult)
+    assert result.successes.shape == (2, 4) and result.successes.dtype == bool
+    assert result.attempts == 8
+    assert result.success_rate == pytest.approx(result.successes.mean())
+    assert result.successes.any(), "the seeded rounds must contain a grasp for this test to bite"
+    left = result.objects_left
+    assert np.all(left[:, 0] == 4)
+    for r in range(2):
+        for k in range(3):
+            # A successful attempt removes its object (others may also have been knocked out).
+            assert left[r, k + 1] <= left[r, k] - int(result.successes[r, k])
+
+
+def test_reproducible(env):
+    a = evaluate_without_replacement(ScriptedGraspPolicy(env, seed=3), env, 3, 2, 1, seed=4)
+    b = evaluate_without_replacement(ScriptedGraspPolicy(env, seed=3), env, 3, 2, 1, seed=4)
+    np.testing.assert_array_equal(a.successes, b.successes)
+    np.testing.assert_array_equal(a.objects_left, b.objects_left)
+
+
+@pytest.mark.parametrize("kwargs", [{"objects": 0}, {"attempts": 0}, {"rounds": -1}])
+def test_bad_counts(env, kwargs):
+    with pytest.raises(ValueError, match=next(iter(kwargs))):
+        evaluate_without_replacement(ScriptedGraspPolicy(env), env, **kwargs)
+
+
+def test_rejects_vec_env_and_other_envs(env):
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    venv = DummyVecEnv([lambda: env])
+    with pytest.raises(ValueError, match="VecEnv"):
+        evaluate_without_replacement(ScriptedGraspPolicy(env), venv)
+    import gymnasium as gym
+
+    with pytest.raises(ValueError, match="BinGrasp"):
+        evaluate_without_replacement(ScriptedGraspPolicy(env), gym.make("CartPole-v1"))
