@@ -43,6 +43,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--num-objects", type=int, default=10)
     parser.add_argument("--renderer", default="auto")
+    parser.add_argument(
+        "--object-split",
+        default="train",
+        help="train (900 objects) or test (100: caches fill fast)",
+    )
     parser.add_argument("--every", type=int, default=50, help="print the RSS every N resets")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--quick", action="store_true", help="--resets 100 --warmup 10")
@@ -57,7 +62,11 @@ def main(argv: list[str] | None = None) -> int:
 
     start_rss = rss_mb()
     env = gym.make(
-        ENV_ID, image_size=args.image_size, num_objects=args.num_objects, renderer=args.renderer
+        ENV_ID,
+        image_size=args.image_size,
+        num_objects=args.num_objects,
+        renderer=args.renderer,
+        object_split=args.object_split,
     )
     rng = np.random.default_rng(args.seed)
     env.reset(seed=args.seed)
@@ -77,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     renderer = getattr(env.unwrapped, "renderer", "?")
     print(
         f"BinGrasp-v0 {args.image_size}x{args.image_size}, {args.num_objects} objects, renderer "
-        f"{renderer}, {args.steps} steps per reset; RSS before the env {start_rss:.1f} MB, "
+        f"{renderer}, {args.object_split} objects, {args.steps} steps per reset; "
+        f"RSS before the env {start_rss:.1f} MB, "
         f"after {args.warmup} warm-up resets {base:.1f} MB"
     )
     samples = [(0, base)]
