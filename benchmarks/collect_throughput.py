@@ -47,21 +47,36 @@ def main() -> None:
         steps += len(data._run_episode(env, actor, reset_seed, policy_seed, data.INFO_KEYS))
     env.close()
     bare = steps / (time.perf_counter() - start)
-    print(f"{args.env} {args.image_size}x{args.image_size}, policy {args.policy}, "
-          f"{args.episodes} episodes, {steps} steps")
+    print(
+        f"{args.env} {args.image_size}x{args.image_size}, policy {args.policy}, "
+        f"{args.episodes} episodes, {steps} steps"
+    )
     print(f"{'run':<22} {'steps/s':>8} {'ratio':>6}")
     print(f"{'bare loop (anchor)':<22} {bare:>8.1f} {1.0:>5.2f}x")
     with tempfile.TemporaryDirectory() as root:
         for workers in (1, 2):
             start = time.perf_counter()
-            ds = data.collect(args.env, env_kwargs=env_kwargs, policy=args.policy,
-                              episodes=args.episodes, dataset_id=f"bench/collect-w{workers}-v0",
-                              workers=workers, seed=0, progress_bar=False, data_path=root)
+            ds = data.collect(
+                args.env,
+                env_kwargs=env_kwargs,
+                policy=args.policy,
+                episodes=args.episodes,
+                dataset_id=f"bench/collect-w{workers}-v0",
+                workers=workers,
+                seed=0,
+                progress_bar=False,
+                data_path=root,
+            )
             rate = ds.total_steps / (time.perf_counter() - start)
-            size = sum(os.path.getsize(os.path.join(d, f))
-                       for d, _, fs in os.walk(ds.storage.data_path) for f in fs)
-            print(f"{f'collect, {workers} worker(s)':<22} {rate:>8.1f} {rate / bare:>5.2f}x"
-                  f"   ({ds.total_steps} steps, {size / 1e6:.1f} MB on disk)")
+            size = sum(
+                os.path.getsize(os.path.join(d, f))
+                for d, _, fs in os.walk(ds.storage.data_path)
+                for f in fs
+            )
+            print(
+                f"{f'collect, {workers} worker(s)':<22} {rate:>8.1f} {rate / bare:>5.2f}x"
+                f"   ({ds.total_steps} steps, {size / 1e6:.1f} MB on disk)"
+            )
 
 
 if __name__ == "__main__":

@@ -52,8 +52,14 @@ def main() -> None:
     for t in range(args.transitions):
         nxt = rng.integers(0, 256, (1, size, size, 3), dtype=np.uint8)
         done = (t + 1) % args.episode_steps == 0
-        buf.add(obs, nxt, rng.uniform(-1, 1, (1, 6)).astype(np.float32),
-                np.array([-0.01]), np.array([done]), [{}])
+        buf.add(
+            obs,
+            nxt,
+            rng.uniform(-1, 1, (1, 6)).astype(np.float32),
+            np.array([-0.01]),
+            np.array([done]),
+            [{}],
+        )
         obs = rng.integers(0, 256, (1, size, size, 3), dtype=np.uint8) if done else nxt
 
     with tempfile.TemporaryDirectory() as root:
@@ -62,27 +68,34 @@ def main() -> None:
 
         t0 = time.perf_counter()
         ds = data.export_replay_buffer(buf, "bench/sampling-v0", env=None)
-        print(f"exported {ds.total_steps} transitions ({ds.total_episodes} episodes) "
-              f"in {time.perf_counter() - t0:.1f} s")
+        print(
+            f"exported {ds.total_steps} transitions ({ds.total_episodes} episodes) "
+            f"in {time.perf_counter() - t0:.1f} s"
+        )
         frame = size * size * 3
         cached = data.DatasetReplay(ds, obs_space, act_space, device="cpu", seed=0, preload=True)
         n_frames = ds.total_steps + ds.total_episodes
-        streamed = data.DatasetReplay(ds, obs_space, act_space, device="cpu", seed=0,
-                                      cache_bytes=n_frames * frame // 10)
+        streamed = data.DatasetReplay(
+            ds, obs_space, act_space, device="cpu", seed=0, cache_bytes=n_frames * frame // 10
+        )
         fast = ReplayBuffer(args.transitions, obs_space, act_space, device="cpu", n_envs=1)
         for name in ("observations", "next_observations", "actions", "rewards", "dones"):
             setattr(fast, name, getattr(buf, name))
         fast.full, fast.pos = buf.full, buf.pos
         fast.to_torch = lambda array, copy=True: th.from_numpy(np.ascontiguousarray(array))
-        print(f"{'batch':>6} {'buffer/s':>9} {'buf(np)/s':>9} {'dataset/s':>9} "
-              f"{'ratio':>6} {'vs np':>6} {'streamed/s':>10} {'ratio':>6}")
+        print(
+            f"{'batch':>6} {'buffer/s':>9} {'buf(np)/s':>9} {'dataset/s':>9} "
+            f"{'ratio':>6} {'vs np':>6} {'streamed/s':>10} {'ratio':>6}"
+        )
         for batch in (64, 256):
             r_buf = _rate(lambda b=batch: buf.sample(b), args.seconds)
             r_np = _rate(lambda b=batch: fast.sample(b), args.seconds)
             r_ds = _rate(lambda b=batch: cached.sample(b), args.seconds)
             r_st = _rate(lambda b=batch: streamed.sample(b), args.seconds)
-            print(f"{batch:>6} {r_buf:>9.0f} {r_np:>9.0f} {r_ds:>9.0f} {r_ds / r_buf:>5.2f}x "
-                  f"{r_ds / r_np:>5.2f}x {r_st:>10.0f} {r_st / r_buf:>5.2f}x")
+            print(
+                f"{batch:>6} {r_buf:>9.0f} {r_np:>9.0f} {r_ds:>9.0f} {r_ds / r_buf:>5.2f}x "
+                f"{r_ds / r_np:>5.2f}x {r_st:>10.0f} {r_st / r_buf:>5.2f}x"
+            )
         cached.close()
         streamed.close()
 

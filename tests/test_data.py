@@ -60,7 +60,7 @@ class TinyImageEnv(gym.Env):
 
     def _obs(self) -> np.ndarray:
         img = self._base.copy()
-        img[self._t % self.image_size, :, 0] = np.uint8(min(255, int(40 * (self._x + 3))))
+        img[self._t % self.image_size, :, 0] = np.uint8(np.clip(int(40 * (self._x + 3)), 0, 255))
         return img
 
     def reset(self, *, seed=None, options=None):
@@ -162,8 +162,13 @@ def _by_collection_index(dataset) -> list:
 
 def test_collect_round_trip_same_bytes_as_a_replay():
     ds = data.collect(
-        IMAGE_ID, policy="random", epsilon=0.0, episodes=4, dataset_id="tiny/rt-v0",
-        seed=3, progress_bar=False,
+        IMAGE_ID,
+        policy="random",
+        epsilon=0.0,
+        episodes=4,
+        dataset_id="tiny/rt-v0",
+        seed=3,
+        progress_bar=False,
     )
     # Minari's own loader reads it
     loaded = minari.load_dataset("tiny/rt-v0")
@@ -200,7 +205,11 @@ def test_collect_round_trip_same_bytes_as_a_replay():
     assert loaded.env_spec.id == "Q2DataTinyImage-v0"
     # determinism: the same call gives the same bytes
     again = data.collect(
-        IMAGE_ID, policy="random", episodes=4, dataset_id="tiny/rt-v1", seed=3,
+        IMAGE_ID,
+        policy="random",
+        episodes=4,
+        dataset_id="tiny/rt-v1",
+        seed=3,
         progress_bar=False,
     )
     for a, b in zip(_episodes(again), eps, strict=True):
@@ -209,26 +218,44 @@ def test_collect_round_trip_same_bytes_as_a_replay():
 
 def test_collect_with_predict_object_epsilon_and_kwargs():
     ds = data.collect(
-        IMAGE_ID, env_kwargs={"max_steps": 8}, policy=FixedPolicy(), epsilon=0.0,
-        episodes=2, dataset_id="tiny/obj-v0", progress_bar=True,
+        IMAGE_ID,
+        env_kwargs={"max_steps": 8},
+        policy=FixedPolicy(),
+        epsilon=0.0,
+        episodes=2,
+        dataset_id="tiny/obj-v0",
+        progress_bar=True,
     )
     for ep in _episodes(ds):
         assert len(ep) == 3  # FixedPolicy terminates at its third step
         np.testing.assert_allclose(ep.actions[:, 0], 0.5)
     assert data.dataset_env_kwargs("tiny/obj-v0") == {"max_steps": 8}
     noisy = data.collect(
-        IMAGE_ID, env_kwargs={"max_steps": 8}, policy=FixedPolicy(), epsilon=1.0,
-        episodes=2, dataset_id="tiny/obj-v1", progress_bar=False,
+        IMAGE_ID,
+        env_kwargs={"max_steps": 8},
+        policy=FixedPolicy(),
+        epsilon=1.0,
+        episodes=2,
+        dataset_id="tiny/obj-v1",
+        progress_bar=False,
     )
     acts = np.concatenate([ep.actions for ep in _episodes(noisy)])
     assert not np.allclose(acts[:, 0], 0.5)  # epsilon = 1: every action random
 
 
 def test_two_workers_give_the_same_episodes():
-    one = data.collect(IMAGE_ID, policy="random", episodes=5, dataset_id="tiny/w1-v0",
-                       seed=11, progress_bar=False)
-    two = data.collect(IMAGE_ID, policy="random", episodes=5, dataset_id="tiny/w2-v0",
-                       seed=11, workers=2, progress_bar=False)
+    one = data.collect(
+        IMAGE_ID, policy="random", episodes=5, dataset_id="tiny/w1-v0", seed=11, progress_bar=False
+    )
+    two = data.collect(
+        IMAGE_ID,
+        policy="random",
+        episodes=5,
+        dataset_id="tiny/w2-v0",
+        seed=11,
+        workers=2,
+        progress_bar=False,
+    )
     data.validate(two)
     assert two.total_episodes == 5 and two.total_steps == one.total_steps
     metas = list(two.storage.get_episode_metadata(range(5)))
@@ -241,15 +268,28 @@ def test_two_workers_give_the_same_episodes():
 def test_keyboard_interrupt_keeps_finished_episodes():
     # max_steps 5, random terminate: the interrupt lands inside a later episode
     with pytest.raises(data.CollectionInterrupted) as info:
-        data.collect(IMAGE_ID, env_kwargs={"interrupt_at_step": 9}, policy="random",
-                     episodes=50, dataset_id="tiny/int-v0", seed=5, progress_bar=False)
+        data.collect(
+            IMAGE_ID,
+            env_kwargs={"interrupt_at_step": 9},
+            policy="random",
+            episodes=50,
+            dataset_id="tiny/int-v0",
+            seed=5,
+            progress_bar=False,
+        )
     assert isinstance(info.value, KeyboardInterrupt)
     kept = info.value.episodes
     assert kept >= 1
     ds = data.load("tiny/int-v0")
     assert ds.total_episodes == kept and ds.storage.metadata["q2opt"]["status"] == "interrupted"
-    full = data.collect(IMAGE_ID, policy="random", episodes=kept, dataset_id="tiny/int-v1",
-                        seed=5, progress_bar=False)
+    full = data.collect(
+        IMAGE_ID,
+        policy="random",
+        episodes=kept,
+        dataset_id="tiny/int-v1",
+        seed=5,
+        progress_bar=False,
+    )
     for a, b in zip(_episodes(ds), _episodes(full), strict=True):
         _assert_same_episode(a, b)
 
@@ -288,16 +328,24 @@ def test_sigkill_keeps_finished_episodes_and_dataset_loads(datasets_path, worker
     assert n >= 4
     assert minari.load_dataset("tiny/kill-v0").total_episodes == n
     assert json.loads(meta.read_text())["total_episodes"] == n
-    ref = data.collect(IMAGE_ID, policy="random", episodes=n, dataset_id="tiny/kill-v1",
-                       seed=2, progress_bar=False)
+    ref = data.collect(
+        IMAGE_ID, policy="random", episodes=n, dataset_id="tiny/kill-v1", seed=2, progress_bar=False
+    )
     got = {e.rewards.tobytes() + e.observations.tobytes(): e for e in _by_collection_index(ds)}
     if workers == 1:
         for a, b in zip(_episodes(ds), _episodes(ref), strict=True):
             _assert_same_episode(a, b)
     else:  # two workers finish episodes out of order; each kept one equals its reference
-        ref_by_index = _by_collection_index(data.collect(
-            IMAGE_ID, policy="random", episodes=n + 4, dataset_id="tiny/kill-v2", seed=2,
-            progress_bar=False))
+        ref_by_index = _by_collection_index(
+            data.collect(
+                IMAGE_ID,
+                policy="random",
+                episodes=n + 4,
+                dataset_id="tiny/kill-v2",
+                seed=2,
+                progress_bar=False,
+            )
+        )
         metas = list(ds.storage.get_episode_metadata(ds.episode_indices))
         for ep, m in zip(_episodes(ds), metas, strict=True):
             _assert_same_episode(ep, ref_by_index[m["collection_index"]])
@@ -342,8 +390,14 @@ def test_export_replay_buffer_episodes(optimize):
     from stable_baselines3.common.buffers import ReplayBuffer
 
     env = TinyImageEnv()
-    buf = ReplayBuffer(200, env.observation_space, env.action_space, n_envs=2,
-                       optimize_memory_usage=optimize, handle_timeout_termination=not optimize)
+    buf = ReplayBuffer(
+        200,
+        env.observation_space,
+        env.action_space,
+        n_envs=2,
+        optimize_memory_usage=optimize,
+        handle_timeout_termination=not optimize,
+    )
     truth = _fill_buffer(buf, 2, 23)
     ds = data.export_replay_buffer(buf, "tiny/export-v0", env=IMAGE_ID)
     data.validate(ds, env.observation_space, env.action_space)
@@ -373,8 +427,9 @@ def test_export_wrapped_buffer_keeps_the_newest_transitions():
     from stable_baselines3.common.buffers import ReplayBuffer
 
     env = TinyImageEnv()
-    buf = ReplayBuffer(7, env.observation_space, env.action_space, n_envs=1,
-                       handle_timeout_termination=True)
+    buf = ReplayBuffer(
+        7, env.observation_space, env.action_space, n_envs=1, handle_timeout_termination=True
+    )
     truth = _fill_buffer(buf, 1, 18)
     assert buf.full
     ds = data.export_replay_buffer(buf, "tiny/wrap-v0", env=IMAGE_ID)
@@ -417,9 +472,15 @@ def test_export_unscales_actions_and_transposes_channel_first_images():
 
 @pytest.fixture
 def tiny_dataset():
-    return data.collect(IMAGE_ID, env_kwargs={"truncate_at": 2, "max_steps": 5},
-                        policy="random", episodes=12, dataset_id="tiny/sample-v0", seed=1,
-                        progress_bar=False)
+    return data.collect(
+        IMAGE_ID,
+        env_kwargs={"truncate_at": 2, "max_steps": 5},
+        policy="random",
+        episodes=12,
+        dataset_id="tiny/sample-v0",
+        seed=1,
+        progress_bar=False,
+    )
 
 
 def test_sampler_transitions_match_the_episodes(tiny_dataset):
@@ -467,16 +528,18 @@ def test_sampler_seeded_and_streaming_equals_cached(tiny_dataset):
 
 
 def test_sampler_channel_first_and_action_scaling():
-    box = data.collect(BOX_ID, policy="random", episodes=2, dataset_id="tiny/box-v0",
-                       progress_bar=False)
+    box = data.collect(
+        BOX_ID, policy="random", episodes=2, dataset_id="tiny/box-v0", progress_bar=False
+    )
     rb = DatasetReplay(box, device="cpu", seed=0)
     ep = _episodes(box)[0]
     tr = rb.transitions(np.array([0]))
     np.testing.assert_allclose(tr["actions"][0], ep.actions[0] / 2.0, rtol=1e-6)  # [-2,2]->[-1,1]
     np.testing.assert_array_equal(tr["observations"][0], ep.observations[0])
 
-    img = data.collect(IMAGE_ID, policy="random", episodes=2, dataset_id="tiny/img-v0",
-                       progress_bar=False)
+    img = data.collect(
+        IMAGE_ID, policy="random", episodes=2, dataset_id="tiny/img-v0", progress_bar=False
+    )
     chw = spaces.Box(0, 255, (3, 16, 16), np.uint8)
     rb = DatasetReplay(img, chw, spaces.Box(-1, 1, (6,), np.float32), device="cpu")
     ep = _episodes(img)[0]
@@ -496,8 +559,9 @@ def test_unknown_and_malformed_ids(tiny_dataset):
     with pytest.raises(DatasetError, match="malformed dataset id 'no version'"):
         data.load("no version")
     with pytest.raises(DatasetError, match="'tiny/sample-v0' already exists"):
-        data.collect(IMAGE_ID, policy="random", episodes=1, dataset_id="tiny/sample-v0",
-                     progress_bar=False)
+        data.collect(
+            IMAGE_ID, policy="random", episodes=1, dataset_id="tiny/sample-v0", progress_bar=False
+        )
 
 
 @pytest.mark.parametrize(
@@ -538,8 +602,9 @@ def test_truncated_main_file_and_corrupt_metadata(tiny_dataset):
     (data_dir / "metadata.json").write_text('{"total_episodes": ')
     with pytest.raises(DatasetError, match="'tiny/sample-v0': corrupt metadata.json"):
         data.load("tiny/sample-v0")
-    other = data.collect(IMAGE_ID, policy="random", episodes=2, dataset_id="tiny/main-v0",
-                         progress_bar=False)
+    other = data.collect(
+        IMAGE_ID, policy="random", episodes=2, dataset_id="tiny/main-v0", progress_bar=False
+    )
     main = Path(other.storage.data_path) / "main_data.hdf5"
     with open(main, "r+b") as f:
         f.truncate(100)
@@ -563,8 +628,9 @@ def test_space_mismatch(tiny_dataset):
     with pytest.raises(DatasetError, match="16x16 images .* expects 32x32 images"):
         data.validate(tiny_dataset, wrong_img, act)
     with pytest.raises(DatasetError, match="'tiny/sample-v0': action space"):
-        data.validate(tiny_dataset, tiny_dataset.observation_space,
-                      spaces.Box(-1, 1, (4,), np.float32))
+        data.validate(
+            tiny_dataset, tiny_dataset.observation_space, spaces.Box(-1, 1, (4,), np.float32)
+        )
     with pytest.raises(DatasetError, match="16x16"):
         DatasetReplay(tiny_dataset, wrong_img, act)
 
@@ -579,17 +645,32 @@ def _critic_params(model) -> th.Tensor:
 
 
 def test_learn_offline_changes_the_critic_without_env_steps():
-    ds = data.collect(IMAGE_ID, env_kwargs={"image_size": 36}, policy="random", episodes=4,
-                      dataset_id="tiny/offline-v0", progress_bar=False)
+    ds = data.collect(
+        IMAGE_ID,
+        env_kwargs={"image_size": 36},
+        policy="random",
+        episodes=4,
+        dataset_id="tiny/offline-v0",
+        progress_bar=False,
+    )
     from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 
     q2opt = pytest.importorskip("sb3_q2opt.q2opt", reason="Q2Opt has not landed yet")
     from stable_baselines3.common.env_util import make_vec_env
 
     env = make_vec_env(IMAGE_ID, n_envs=1, seed=0, env_kwargs={"image_size": 36})
-    model = q2opt.Q2Opt("CnnPolicy", env, variant="q2r", batch_size=8, learning_starts=0,
-                        exploration_policy="random", cem_samples=8, cem_iterations=1,
-                        seed=0, device="cpu")
+    model = q2opt.Q2Opt(
+        "CnnPolicy",
+        env,
+        variant="q2r",
+        batch_size=8,
+        learning_starts=0,
+        exploration_policy="random",
+        cem_samples=8,
+        cem_iterations=1,
+        seed=0,
+        device="cpu",
+    )
     buffer_before = model.replay_buffer
 
     class Count(BaseCallback):
@@ -622,8 +703,9 @@ def test_learn_offline_changes_the_critic_without_env_steps():
         assert not th.equal(before, _critic_params(model)) and model.num_timesteps == 0
     assert model.replay_buffer is buffer_before
     # a dataset that does not fit the model: DatasetError before any gradient step
-    small = data.collect(IMAGE_ID, policy="random", episodes=1, dataset_id="tiny/offline-v1",
-                         progress_bar=False)
+    small = data.collect(
+        IMAGE_ID, policy="random", episodes=1, dataset_id="tiny/offline-v1", progress_bar=False
+    )
     before = _critic_params(model)
     with pytest.raises(DatasetError, match="tiny/offline-v1"):
         data.learn_offline(model, small, 2)
