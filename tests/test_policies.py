@@ -1,0 +1,160 @@
+"""Critic heads, trunks and CEM acting of Q2OptPolicy."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.torch_layers import NatureCNN
+
+from sb3_q2opt.policies import (
+    AutoCNN,
+    CnnPolicy,
+    CosineEmbedding,
+    MlpPolicy,
+    MultiInputPolicy,
+    QTOptCNN,
+)
+
+OBS = spaces.Box(-1, 1, (3,), np.float32)
+ACT = spaces.Box(-1, 1, (4,), np.float32)
+
+
+def lr(_):
+    return 1e-3
+
+
+def make(variant="q2f", obs=OBS, act=ACT, cls=MlpPolicy, **kw):
+    th.manual_seed(0)
+    return cls(obs, act, lr, variant=variant, binary_action_dims=(3,), cem_samples=16, **kw)
+
+
+def test_cosine_embedding_matches_the_formula():
+    emb = CosineEmbedding(5, n_cos=64)
+    taus = th.tensor([[0.0, 0.3, 1.0]])
+    w, b = emb.linear.weight, emb.linear.bias  # (5, 64), (5,)
+    for k, tau in enumerate(taus[0].tolist()):
+        basis = th.tensor([math.cos(math.pi * i * tau) for i in range(64)])
+        th.testing.assert_close(emb(taus)[0, k], th.relu(w @ basis + b))
+
+
+@pytest.mark.parametrize(
+    ("variant", "k"), [("qtopt", 1), ("q2r", 100), ("q2f", 7)], ids=["qtopt", "q2r", "q2f"]
+)
+def test_critic_output_shapes(variant, k):
+    policy = make(variant)
+    critic = policy.critic
+    emb = critic.embed_state(th.zeros(2, 3))
+    taus = th.rand(2, 7) if variant == "q2f" else None
+    out = critic.quantiles(emb, th.zeros(2, 5, 4), taus)
+    assert out.shape == (2, 5, k)
+    # forward on single actions agrees with the batched form
+    single = critic(th.zeros(2, 3), th.zeros(2, 4), taus)
+    th.testing.assert_close(single, out[:, 0])
+
+
+def test_q2f_needs_taus():
+    critic = make("q2f").critic
+    with pytest.raises(ValueError, match="taus"):
+        critic.quantiles(critic.embed_state(th.zeros(2, 3)), th.zeros(2, 5, 4), None)
+
+
+def test_trunk_runs_once_per_state_in_cem():
+    policy = make("q2f", cem_iterations=3)
+    calls = []
+    policy.critic.features_extractor.register_forward_hook(lambda m, i, o: calls.append(i[0].shape))
+    policy.predict(np.zeros((4, 3), np.float32), deterministic=True)
+    assert calls == [th.Size([4, 3])]
+
+
+@pytest.mark.parametrize("variant", ["qtopt", "q2r", "q2f"])
+def test_deterministic_predict_is_reproducible(variant):
+    policy = make(variant)
+    obs = np.random.default_rng(0).uniform(-1, 1, (5, 3)).astype(np.float32)
+    a1, _ = policy.predict(obs, deterministic=True)
+    a2, _ = policy.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(a1, a2)
+    assert a1.shape == (5, 4)
+    assert set(np.unique(a1[:, 3])) <= {-1.0, 1.0}
+    th.manual_seed(1)
+    b1, _ = policy.predict(obs, deterministic=False)
+    b2, _ = policy.predict(obs, deterministic=False)
+    assert not np.array_equal(b1, b2)
+    single, _ = policy.predict(obs[0], deterministic=True)
+    assert single.shape == (4,)
+
+
+def test_cem_maximises_the_critic_score():
+    policy = make("q2r", cem_iterations=3)
+    obs = th.zeros(3, 3)
+    actions, scores = policy.select_actions(policy.critic, obs)
+    rand = th.rand(3, 256, 4) * 2 - 1
+    rand[..., 3] = th.where(rand[..., 3] > 0, 1.0, -1.0)
+    emb = policy.critic.embed_state(obs)
+    with th.no_grad():
+        random_scores = policy.selector.psi(policy.critic.quantiles(emb, rand))
+    # 3 × 16 CEM samples beat the median of 256 uniform ones in every state
+    assert bool((scores >= random_scores.median(dim=1).values).all())
+    with th.no_grad():
+        again = policy.selector.psi(policy.critic.quantiles(emb, actions.unsqueeze(1)))[:, 0]
+    th.testing.assert_close(again, scores)
+
+
+def test_actions_are_unscaled_to_the_box_bounds():
+    act = spaces.Box(np.array([0, 10, -2, 0], np.float32), np.array([1, 20, 2, 5], np.float32))
+    policy = make("qtopt", act=act)
+    a, _ = policy.predict(np.zeros((6, 3), np.float32), deterministic=True)
+    assert np.all(a >= act.low) and np.all(a <= act.high)
+    assert set(np.unique(a[:, 3])) <= {0.0, 5.0}  # binary dim at its bounds
+
+
+def test_risk_sets_distortion_or_weights():
+    q2f = make("q2f", risk="wang(-0.75)")
+    assert q2f.selector.distortion.spec == "wang(-0.75)"
+    assert make("q2f", risk="neutral").selector.distortion is None
+    q2r = make("q2r", n_quantiles=10, risk="cvar(0.5)")
+    th.testing.assert_close(q2r.selector.weights, th.tensor([2.0] * 5 + [0.0] * 5))
+    explicit = make("q2r", n_quantiles=3, risk=[0.0, 1.0, 2.0])
+    th.testing.assert_close(explicit.selector.weights, th.tensor([0.0, 1.0, 2.0]))
+    with pytest.raises(ValueError, match="risk"):
+        make("qtopt", risk="cvar(0.5)")
+
+
+def test_default_trunks_by_image_size():
+    small = spaces.Box(0, 255, (3, 64, 64), np.uint8)
+    large = spaces.Box(0, 255, (3, 472, 472), np.uint8)
+    assert isinstance(AutoCNN(small).trunk, NatureCNN) and AutoCNN(small).features_dim == 512
+    big = AutoCNN(large)
+    assert isinstance(big.trunk, QTOptCNN) and big.features_dim == 256
+    assert big(th.zeros(1, 3, 472, 472)).shape == (1, 256)
+    with pytest.raises(ValueError, match="too small"):
+        AutoCNN(spaces.Box(0, 255, (3, 20, 20), np.uint8))
+    policy = make("q2f", obs=small, cls=CnnPolicy)
+    assert isinstance(policy.critic.features_extractor, AutoCNN)
+    both = spaces.Dict(image=small, state=spaces.Box(-1, 1, (3,), np.float32))
+    mi = make("q2f", obs=both, cls=MultiInputPolicy)
+    assert mi.critic.features_dim == 512 + 3
+
+
+def test_targets_start_equal_and_frozen():
+    policy = make("q2f")
+    for target in (policy.critic_target1, policy.critic_target2):
+        for p, q in zip(policy.critic.parameters(), target.parameters(), strict=True):
+            th.testing.assert_close(p, q)
+            assert not q.requires_grad
+    ids = {id(p) for g in policy.optimizer.param_groups for p in g["params"]}
+    assert ids == {id(p) for p in policy.critic.parameters()}
+
+
+def test_bad_policy_arguments():
+    with pytest.raises(ValueError, match="variant"):
+        make("iqn")
+    with pytest.raises(ValueError, match="norm"):
+        make("q2f", norm="batch")
+    with pytest.raises(ValueError, match="Box"):
+        MlpPolicy(OBS, spaces.Discrete(3), lr)
+    with pytest.raises(ValueError, match="elites"):
+        make("q2f", cem_elites=100)
