@@ -195,6 +195,11 @@ class Sim:
         for _ in range(int(n)):
             c.stepSimulation()
 
+    def set_time_step(self, time_step: float) -> None:
+        """Change the physics time step (s)."""
+        self.time_step = float(time_step)
+        self._c().setTimeStep(self.time_step)
+
     def save_state(self) -> int:
         """Snapshot the physics state in memory; returns its id for :meth:`restore_state`."""
         return int(self._c().saveState())
@@ -504,10 +509,14 @@ class Sim:
 
     def disable_joint_damping(self, name: str) -> None:
         """Zero linear/angular damping on every link of body ``name``."""
+        self.set_damping(name, 0.0, 0.0)
+
+    def set_damping(self, name: str, linear: float, angular: float) -> None:
+        """Velocity damping of every link of body ``name`` (pybullet's default is 0.04, 0.04)."""
         c = self._c()
         b = self.body(name)
         for j in range(-1, c.getNumJoints(b)):
-            c.changeDynamics(b, j, linearDamping=0.0, angularDamping=0.0)
+            c.changeDynamics(b, j, linearDamping=float(linear), angularDamping=float(angular))
 
     # ------------------------------------------------------------------ contacts
     def contacts(self, name: str, other: str | None = None) -> list[Contact]:

@@ -23,6 +23,10 @@ BIN_FLOOR_Z = 0.015
 SPAWN_HALF_EXTENT = 0.15
 #: The fixed over-the-shoulder camera: from behind and above the gripper, it sees the whole bin.
 CAMERA = Camera(eye=(0.0, -0.47, 0.72), target=(0.0, 0.04, 0.09), fov=58.0)
+#: Linear and angular velocity damping of objects while they settle at reset, and after.
+SETTLE_DAMPING = 2.0
+SETTLE_TIME_STEP_FACTOR = 2.0
+DEFAULT_DAMPING = (0.04, 0.04)
 #: Gripper start: above the bin centre, open, fingers along x.
 HOME_TCP = (0.0, 0.0, 0.25)
 
@@ -108,7 +112,7 @@ class BinGraspEnv(gym.Env, EzPickle):
              object_set="procedural", object_split="train", object_seed=0, max_steps=20,
              max_translation=0.05, max_rotation=0.25, finger_force=20.0,
              high_force_threshold=50.0, time_step=1/240, solver_iterations=20, max_substeps=48,
-             max_settle_steps=480, render_mode=None)
+             max_settle_steps=240, render_mode=None)
     ```
 
     Args:
@@ -129,7 +133,8 @@ class BinGraspEnv(gym.Env, EzPickle):
         time_step: physics time step (s).
         solver_iterations: constraint-solver iterations per physics step.
         max_substeps: physics steps an action may take at most.
-        max_settle_steps: physics steps the objects may take at most to come to rest at reset.
+        max_settle_steps: physics steps (of twice ``time_step``) the objects may take at most to
+            come to rest at reset.
 
     ## Version History
 
@@ -161,7 +166,7 @@ class BinGraspEnv(gym.Env, EzPickle):
         time_step: float = 1.0 / 240.0,
         solver_iterations: int = 20,
         max_substeps: int = 48,
-        max_settle_steps: int = 480,
+        max_settle_steps: int = 240,
     ) -> None:
         EzPickle.__init__(
             self,
@@ -402,13 +407,29 @@ class BinGraspEnv(gym.Env, EzPickle):
             placed.append((box_lo, box_hi))
 
     def _settle(self) -> None:
-        """Step until every object rests (or ``max_settle_steps``), arm holding still."""
+        """Step until every object rests (or ``max_settle_steps``), arm holding still.
+
+        While settling, the objects' velocity damping is raised (``SETTLE_DAMPING``) and the
+        physics runs at ``SETTLE_TIME_STEP_FACTOR`` times the time step, so that they come to rest
+        in a fraction of the time (a rolling cylinder would otherwise roll on for seconds);
+        gravity, contacts and friction are unchanged, so they end in physical resting poses.
+        Normal damping and time step are restored before the first observation.
+        """
         sim = self._require_sim()
-        chunk = 8
-        for _ in range(0, self.max_settle_steps, chunk):
-            sim.step(chunk)
-            if self._objects_at_rest():
-                break
+        for name in self._object_names:
+            sim.set_damping(name, SETTLE_DAMPING, SETTLE_DAMPING)
+        time_step = sim.time_step
+        sim.set_time_step(time_step * SETTLE_TIME_STEP_FACTOR)
+        try:
+            chunk = 6
+            for _ in range(0, self.max_settle_steps, chunk):
+                sim.step(chunk)
+                if self._objects_at_rest():
+                    break
+        finally:
+            sim.set_time_step(time_step)
+            for name in self._object_names:
+                sim.set_damping(name, *DEFAULT_DAMPING)
 
     def _objects_at_rest(self, lin_tol: float = 0.01, ang_tol: float = 0.2) -> bool:
         sim = self._require_sim()

@@ -62,7 +62,7 @@ class RobotConfig:
     yaw_torque: float = 20.0
     finger_open: float = 0.045
     finger_force: float = 20.0
-    finger_speed: float = 0.4
+    finger_speed: float = 0.8
     finger_friction: float = 2.0
     lift_height: float = 0.30
     lift_speed: float = 0.8
