@@ -1,0 +1,70 @@
+"""Each variant learns a small continuous task and clearly beats a random policy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.evaluation import evaluate_policy
+from test_q2opt import ReachEnv
+
+from sb3_q2opt import Q2Opt
+
+
+class RandomPolicy:
+    def __init__(self, space, seed):
+        self.space = space
+        self.space.seed(seed)
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=False):
+        return np.stack([self.space.sample() for _ in range(len(obs))]), state
+
+
+def _success(policy, seed: int, episodes: int = 100) -> float:
+    env = ReachEnv(max_steps=2)
+    env.reset(seed=seed)
+    from stable_baselines3.common.monitor import Monitor
+
+    env = Monitor(env)
+    env.reset(seed=seed)
+    rewards, _ = evaluate_policy(policy, env, n_eval_episodes=episodes, return_episode_rewards=True)
+    return float(np.mean(np.array(rewards) > 0.5))
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # small MLPs: one thread avoids oversubscription on a shared 2-core machine
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("variant", ["qtopt", "q2r", "q2f"])
+def test_variant_beats_random(variant):
+    # Reach the 2-D target shown in the observation within ±0.4 and press terminate, in at most
+    # 2 steps: random acting succeeds ~16% of the time (0.5·0.16 at step 1 + 0.5·0.16 at step 2).
+    env = ReachEnv(max_steps=2)
+    model = Q2Opt(
+        "MlpPolicy",
+        env,
+        variant=variant,
+        learning_rate=3e-3,
+        batch_size=64,
+        buffer_size=5000,
+        learning_starts=100,
+        exploration_steps=100,
+        exploration_policy="random",
+        epsilon=0.1,
+        tau=0.05,
+        target_lag=50,
+        n_policy_quantiles=8,
+        policy_kwargs=dict(net_arch=[64, 64], hidden_dim=64),
+        seed=0,
+    )
+    model.learn(500)
+    learned = _success(model, seed=123)
+    random = _success(RandomPolicy(env.action_space, 0), seed=123)
+    assert random < 0.3
+    assert learned > max(0.6, random + 0.35), (variant, learned, random)
