@@ -350,7 +350,7 @@ class Q2OptPolicy(BasePolicy):
     :param n_quantiles: q2r: N fixed midpoints (default 100); q2f: N sampled τ for the online
         quantiles in training (default 32); qtopt: 1
     :param n_policy_quantiles: q2f: K sampled τ'' scored by CEM when acting and in the target's
-        argmax (default 32)
+        argmax (default 8 for CPU speed; IQN acts with 32)
     :param risk: distortion spec β for q2f (``sb3_q2opt.risk.distortion``); for q2r a spec that
         becomes quantile weights (``sb3_q2opt.risk.quantile_weights``) or a sequence of N weights
     :param binary_action_dims: action dimensions that CEM treats as Bernoulli (±1)
@@ -383,7 +383,7 @@ class Q2OptPolicy(BasePolicy):
         lr_schedule: Schedule,
         variant: str = "q2f",
         n_quantiles: int | None = None,
-        n_policy_quantiles: int = 32,
+        n_policy_quantiles: int = 8,
         risk: Any = None,
         binary_action_dims: Sequence[int] = (),
         cem_iterations: int = 2,

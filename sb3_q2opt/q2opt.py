@@ -94,7 +94,9 @@ class Q2Opt(OffPolicyAlgorithm):
     :param gradient_steps: gradient steps per update (−1: as many as env steps)
     :param n_quantiles: N: q2r outputs (default 100), q2f online τ samples (default 32)
     :param n_target_quantiles: N' of q2f (default 32)
-    :param n_policy_quantiles: K of q2f's τ'' for CEM scoring when acting and in targets (32)
+    :param n_policy_quantiles: K of q2f's τ'' scored by CEM when acting and in the targets'
+        argmax. Default 8, a CPU choice: the cost of CEM grows with B·S·K and the paper does not
+        fix K (IQN acts with 32); use 32 for IQN's setting
     :param kappa: Huber threshold κ (paper: 0.002)
     :param cem_iterations: CEM iterations (paper: 2)
     :param cem_samples: CEM samples per iteration (paper: 64)

@@ -146,7 +146,7 @@ def test_with_real_cem_and_selector():
 
     class Smooth(TableCritic):
         def quantiles(self, state_emb, actions, taus=None):
-            q = state_emb.unsqueeze(1) - (actions[..., :1] - 0.3) ** 2  # argmax a = 0.3, max value s
+            q = state_emb.unsqueeze(1) - (actions[..., :1] - 0.3) ** 2  # argmax 0.3, max s
             return q.expand(*q.shape[:2], taus.shape[-1])
 
     crit = Smooth([0, 0, 0])
