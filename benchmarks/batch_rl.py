@@ -1,0 +1,394 @@
+"""The paper's batch-RL experiment (Q2-Opt, "Batch RL and Exploitation") on BinGrasp-v0.
+
+Builds three Minari datasets on the *train* objects:
+
+1. ``online``: every transition of an online QT-Opt run (``Q2Opt(variant="qtopt")`` trained for
+   ``--online-steps`` env steps, scripted exploration first, then epsilon-greedy CEM), exported
+   with ``sb3_q2opt.data.export_replay_buffer``;
+2. ``scripted``: the scripted exploration policy (``collect(policy="scripted")``; paper: 46%);
+3. ``oracle``: the privileged near-optimal :class:`grasp_gym.policies.OracleGraspPolicy`
+   (paper: 89%). ``collect`` builds its own env and cannot hand it to a policy that needs it, so
+   these episodes are run here and written through ``export_replay_buffer`` (same format).
+
+Then trains QT-Opt, Q2R-Opt and Q2F-Opt offline on each (``model.learn_offline``), evaluates
+them every ``--eval-every`` gradient steps on held-out *test* objects (deterministic CEM, the same
+seeded episodes for every model), and writes ``<out>/results.md`` (the table), ``<out>/curves.csv``
+and ``<out>/batch_rl.png`` (learning curves). The paper's finding: no method reaches the online
+policy, and nothing learns from near-optimal data alone.
+
+    python benchmarks/batch_rl.py --quick                     # smoke test, about a minute
+    python benchmarks/batch_rl.py                             # the run in docs/batch_rl.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+METHODS = ("qtopt", "q2r", "q2f")
+DATASETS = ("online", "scripted", "oracle")
+PAPER = {  # the paper's batch-RL table is qualitative here: the collecting policies' success
+    "scripted": 0.46,
+    "oracle": 0.89,
+}
+
+
+def _env_kwargs(args: argparse.Namespace, split: str) -> dict[str, Any]:
+    return {"image_size": args.image_size, "object_split": split}
+
+
+def _make_vec(args: argparse.Namespace, split: str, seed: int):
+    from stable_baselines3.common.env_util import make_vec_env
+
+    import grasp_gym  # noqa: F401  (registers BinGrasp-v0)
+
+    return make_vec_env("BinGrasp-v0", n_envs=1, seed=seed, env_kwargs=_env_kwargs(args, split))
+
+
+def episode_successes(dataset: Any) -> np.ndarray:
+    """Per-episode success of a BinGrasp dataset (the last reward carries the +1)."""
+    out = []
+    for episode in dataset.iterate_episodes():
+        rewards = np.asarray(episode.rewards)
+        ended = bool(np.asarray(episode.terminations)[-1])
+        out.append(bool(ended and rewards[-1] > 0.5))
+    return np.asarray(out, dtype=bool)
+
+
+def evaluate(model: Any, args: argparse.Namespace, episodes: int, desc: str = "eval") -> float:
+    """Success rate of ``model`` (deterministic CEM) on seeded test-object episodes."""
+    from tqdm.auto import tqdm
+
+    env = _make_vec(args, "test", args.seed + 10_000)
+    successes: list[bool] = []
+    obs = env.reset()
+    with tqdm(total=episodes, desc=desc, unit="ep", leave=False, disable=args.no_progress) as bar:
+        while len(successes) < episodes:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, _, dones, infos = env.step(action)
+            if dones[0]:
+                successes.append(bool(infos[0].get("is_success", False)))
+                bar.update(1)
+    env.close()
+    return float(np.mean(successes))
+
+
+def _new_model(variant: str, env: Any, args: argparse.Namespace, **kwargs: Any):
+    from sb3_q2opt import Q2Opt
+
+    return Q2Opt(
+        "CnnPolicy",
+        env,
+        variant=variant,
+        batch_size=args.batch_size,
+        seed=args.seed,
+        verbose=0,
+        **kwargs,
+    )
+
+
+def build_online(args: argparse.Namespace, data_path: Path) -> tuple[Any, float]:
+    """Train QT-Opt online, export its replay buffer; return it and the online policy's success."""
+    from sb3_q2opt import data
+
+    env = _make_vec(args, "train", args.seed)
+    model = _new_model(
+        "qtopt",
+        env,
+        args,
+        buffer_size=max(args.online_steps, 1),
+        learning_starts=min(args.learning_starts, args.online_steps),
+        exploration_steps=min(args.exploration_steps, args.online_steps),
+        train_freq=args.train_freq,
+    )
+    model.learn(total_timesteps=args.online_steps, progress_bar=not args.no_progress)
+    dataset = data.export_replay_buffer(
+        model,
+        "bingrasp/online-v0",
+        data_path=data_path,
+        description=f"all transitions of an online QT-Opt run ({args.online_steps} env steps)",
+    )
+    success = evaluate(model, args, args.eval_episodes, desc="eval online policy")
+    env.close()
+    return dataset, success
+
+
+def build_scripted(args: argparse.Namespace, data_path: Path) -> Any:
+    """The scripted exploration policy's episodes (``collect``)."""
+    from sb3_q2opt import data
+
+    return data.collect(
+        "BinGrasp-v0",
+        env_kwargs=_env_kwargs(args, "train"),
+        policy="scripted",
+        episodes=args.episodes,
+        dataset_id="bingrasp/scripted-v0",
+        seed=args.seed,
+        progress_bar=not args.no_progress,
+        data_path=data_path,
+    )
+
+
+def build_oracle(args: argparse.Namespace, data_path: Path) -> Any:
+    """The near-optimal oracle's episodes, run here and written with ``export_replay_buffer``."""
+    import gymnasium as gym
+    from stable_baselines3.common.buffers import ReplayBuffer
+    from tqdm.auto import tqdm
+
+    import grasp_gym  # noqa: F401
+    from grasp_gym.policies import OracleGraspPolicy
+    from sb3_q2opt import data
+
+    env = gym.make("BinGrasp-v0", **_env_kwargs(args, "train"))
+    max_steps = int(env.unwrapped.max_steps)
+    buffer = ReplayBuffer(
+        args.episodes * max_steps,
+        env.observation_space,
+        env.action_space,
+        device="cpu",
+        n_envs=1,
+        handle_timeout_termination=True,
+    )
+    for j in tqdm(range(args.episodes), desc="oracle episodes", disable=args.no_progress):
+        reset_seed, policy_seed = (
+            np.random.SeedSequence(args.seed, spawn_key=(j,)).generate_state(2).tolist()
+        )
+        policy = OracleGraspPolicy(env, seed=policy_seed)
+        obs, _ = env.reset(seed=reset_seed)
+        state, start = None, True
+        while True:
+            action, state = policy.predict(obs, state=state, episode_start=np.array([start]))
+            start = False
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            buffer.add(
+                obs[None],
+                next_obs[None],
+                np.asarray(action)[None],
+                np.array([reward]),
+                np.array([terminated or truncated]),
+                [{**info, "TimeLimit.truncated": bool(truncated and not terminated)}],
+            )
+            obs = next_obs
+            if terminated or truncated:
+                break
+    dataset = data.export_replay_buffer(
+        buffer,
+        "bingrasp/oracle-v0",
+        env=env,
+        data_path=data_path,
+        description=f"OracleGraspPolicy (privileged near-optimal), {args.episodes} episodes, "
+        f"seed {args.seed}",
+    )
+    env.close()
+    return dataset
+
+
+def train_offline(
+    variant: str, dataset: Any, name: str, args: argparse.Namespace
+) -> list[tuple[int, float]]:
+    """Offline training with a learning curve: (gradient steps, test success) pairs."""
+    env = _make_vec(args, "train", args.seed)
+    model = _new_model(variant, env, args, learning_starts=0, exploration_steps=0)
+    curve: list[tuple[int, float]] = []
+    done = 0
+    while done < args.gradient_steps:
+        n = min(args.eval_every, args.gradient_steps - done)
+        model.learn_offline(dataset, gradient_steps=n, progress_bar=not args.no_progress)
+        done += n
+        final = done >= args.gradient_steps
+        episodes = args.eval_episodes if final else args.curve_episodes
+        success = evaluate(model, args, episodes, desc=f"eval {variant}/{name}@{done}")
+        curve.append((done, success))
+        print(f"  {variant:5s} on {name:8s}: {done:5d} gradient steps -> {success:.2f}", flush=True)
+    env.close()
+    return curve
+
+
+def results_table(
+    args: argparse.Namespace,
+    collected: dict[str, float],
+    online_success: float,
+    final: dict[tuple[str, str], float],
+) -> str:
+    """The markdown table: rows are datasets (with the collecting policy's success)."""
+    names = {
+        "online": "all transitions of the online QT-Opt run",
+        "scripted": "scripted exploration policy",
+        "oracle": "near-optimal oracle (OracleGraspPolicy)",
+    }
+    lines = [
+        "| dataset (collecting policy's success in it) | QT-Opt | Q2R-Opt | Q2F-Opt |",
+        "|---|---|---|---|",
+    ]
+    for d in DATASETS:
+        if d not in collected:
+            continue
+        paper = f"; paper {PAPER[d]:.0%}" if d in PAPER else ""
+        cells = [f"{final[(m, d)]:.2f}" if (m, d) in final else "—" for m in METHODS]
+        lines.append(f"| {names[d]} ({collected[d]:.0%}{paper}) | " + " | ".join(cells) + " |")
+    lines.append(
+        f"| *online QT-Opt policy itself (reference)* | {online_success:.2f} | | |"
+        if "online" in collected
+        else ""
+    )
+    return "\n".join(line for line in lines if line)
+
+
+def plot(
+    curves: dict[tuple[str, str], list[tuple[int, float]]],
+    online_success: float | None,
+    path: Path,
+) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    datasets = [d for d in DATASETS if any(k[1] == d for k in curves)]
+    fig, axes = plt.subplots(1, len(datasets), figsize=(4 * len(datasets), 3.3), dpi=100)
+    axes = np.atleast_1d(axes)
+    labels = {"qtopt": "QT-Opt", "q2r": "Q2R-Opt", "q2f": "Q2F-Opt"}
+    for ax, d in zip(axes, datasets, strict=True):
+        for m in METHODS:
+            if (m, d) in curves:
+                xs, ys = zip(*curves[(m, d)], strict=True)
+                ax.plot(xs, ys, marker="o", ms=3, label=labels[m])
+        if online_success is not None:
+            ax.axhline(online_success, color="gray", ls="--", label="online QT-Opt")
+        ax.set_title(f"dataset: {d}")
+        ax.set_xlabel("gradient steps")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("success (test objects)")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--episodes", type=int, default=120, help="episodes per collected dataset")
+    p.add_argument("--online-steps", type=int, default=600, help="env steps of the online run")
+    p.add_argument("--exploration-steps", type=int, default=300, help="scripted steps, online")
+    p.add_argument("--learning-starts", type=int, default=150, help="online run")
+    p.add_argument("--train-freq", type=int, default=2, help="online env steps per grad step")
+    p.add_argument("--gradient-steps", type=int, default=240, help="offline, per method")
+    p.add_argument("--eval-every", type=int, default=120, help="gradient steps between evals")
+    p.add_argument("--curve-episodes", type=int, default=8, help="episodes per curve point")
+    p.add_argument("--eval-episodes", type=int, default=20, help="episodes of the final eval")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--datasets", nargs="+", default=list(DATASETS), choices=DATASETS)
+    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="runs/batch_rl")
+    p.add_argument("--quick", action="store_true", help="tiny sizes for a ~1 minute smoke test")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.image_size, args.episodes, args.online_steps = 48, 4, 60
+        args.exploration_steps, args.learning_starts, args.train_freq = 40, 40, 4
+        args.gradient_steps, args.eval_every, args.curve_episodes = 4, 2, 1
+        args.eval_episodes, args.batch_size = 2, 8
+        if args.out == "runs/batch_rl":
+            args.out = "runs/batch_rl_quick"
+    for name in ("episodes", "online_steps", "gradient_steps", "eval_every", "eval_episodes"):
+        if getattr(args, name) < 1:
+            raise SystemExit(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    return args
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    args = parse_args(argv)
+    out = Path(args.out)
+    data_path = out / "datasets"
+    if data_path.exists():
+        shutil.rmtree(data_path)  # a fresh run: the dataset ids must not exist yet
+    data_path.mkdir(parents=True)
+    t0 = time.time()
+    timings: dict[str, float] = {}
+    datasets: dict[str, Any] = {}
+    online_success = float("nan")
+    for d in args.datasets:
+        start = time.time()
+        if d == "online":
+            datasets[d], online_success = build_online(args, data_path)
+        elif d == "scripted":
+            datasets[d] = build_scripted(args, data_path)
+        else:
+            datasets[d] = build_oracle(args, data_path)
+        timings[f"build {d}"] = time.time() - start
+    collected = {d: float(episode_successes(ds).mean()) for d, ds in datasets.items()}
+    sizes = {d: int(ds.total_steps) for d, ds in datasets.items()}
+    print("datasets:", {d: f"{sizes[d]} steps, {collected[d]:.0%} success" for d in datasets})
+    if "online" in datasets:
+        print(f"online QT-Opt policy on test objects: {online_success:.2f}")
+    curves: dict[tuple[str, str], list[tuple[int, float]]] = {}
+    summary: dict[str, Any] = {}
+    for d, ds in datasets.items():
+        for m in args.methods:
+            start = time.time()
+            curves[(m, d)] = train_offline(m, ds, d, args)
+            timings[f"{m} on {d}"] = time.time() - start
+            # Written after every method, so an interrupted run keeps what finished.
+            header, table, summary = write_results(
+                args, out, collected, sizes, online_success, curves, timings, time.time() - t0
+            )
+    print(header + "\n\n" + table)
+    return summary
+
+
+def write_results(
+    args: argparse.Namespace,
+    out: Path,
+    collected: dict[str, float],
+    sizes: dict[str, int],
+    online_success: float,
+    curves: dict[tuple[str, str], list[tuple[int, float]]],
+    timings: dict[str, float],
+    wall: float,
+) -> tuple[str, str, dict[str, Any]]:
+    """Write results.md, curves.csv, summary.json and batch_rl.png under ``out``."""
+    final = {k: c[-1][1] for k, c in curves.items()}
+    table = results_table(args, collected, online_success, final)
+    header = (
+        f"BinGrasp-v0 {args.image_size}x{args.image_size}; datasets on train objects "
+        f"({args.episodes} episodes each; online run {args.online_steps} env steps); "
+        f"{args.gradient_steps} offline gradient steps per method, batch {args.batch_size}; "
+        f"success on test objects over {args.eval_episodes} seeded episodes (deterministic CEM); "
+        f"seed {args.seed}; wall clock {wall / 60:.1f} min"
+    )
+    (out / "results.md").write_text(header + "\n\n" + table + "\n")
+    with open(out / "curves.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["method", "dataset", "gradient_steps", "success_rate"])
+        for (m, d), c in curves.items():
+            for steps, s in c:
+                w.writerow([m, d, steps, s])
+    summary = {
+        "args": vars(args),
+        "collected_success": collected,
+        "dataset_steps": sizes,
+        "online_success": online_success,
+        "final": {f"{m}/{d}": v for (m, d), v in final.items()},
+        "timings_s": timings,
+        "wall_s": wall,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    online = online_success if "online" in collected else None
+    plot(curves, online, out / "batch_rl.png")
+    return header, table, summary
+
+
+if __name__ == "__main__":
+    main()
