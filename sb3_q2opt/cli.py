@@ -257,8 +257,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     env.close()
     eval_env.close()
     print(
-        f"success rate {final:.3f} over {args.final_episodes} episodes after {model.num_timesteps} steps "
-        f"({time.time() - t0:.0f} s)"
+        f"success rate {final:.3f} over {args.final_episodes} episodes after "
+        f"{model.num_timesteps} steps ({time.time() - t0:.0f} s)"
     )
     print(f"model: {model_path}\neval csv: {out / 'eval.csv'}\nplot: {out / 'learning_curve.png'}")
     return 0
@@ -296,8 +296,7 @@ def _train_offline(args: argparse.Namespace, out: Path) -> int:
         raise CliError(str(exc)) from exc
     env_id = args.env
     env_kwargs = _env_kwargs(args)
-    meta_kwargs = data.dataset_env_kwargs(dataset) if hasattr(data, "dataset_env_kwargs") else {}
-    env_kwargs = {**meta_kwargs, **env_kwargs}
+    env_kwargs = {**data.dataset_env_kwargs(dataset), **env_kwargs}
     env = _make_env(env_id, env_kwargs, seed=args.seed)
     try:
         model = Q2Opt(
@@ -319,7 +318,8 @@ def _train_offline(args: argparse.Namespace, out: Path) -> int:
     final = _final_success(model, env_id, env_kwargs, args.final_episodes, args.seed + 20_000)
     env.close()
     print(
-        f"offline {args.variant} on {args.dataset}: success rate {final:.3f} over {args.final_episodes} episodes"
+        f"offline {args.variant} on {args.dataset}: success rate {final:.3f} "
+        f"over {args.final_episodes} episodes"
     )
     print(f"model: {out / 'model.zip'}")
     return 0
@@ -396,7 +396,10 @@ def cmd_collect(args: argparse.Namespace) -> int:
             seed=args.seed,
             progress_bar=not args.no_progress,
         )
-    except data.DatasetError as exc:
+    except data.CollectionInterrupted as exc:
+        print(f"q2opt: {exc}", file=sys.stderr)
+        return 130
+    except (data.DatasetError, OSError) as exc:
         raise CliError(str(exc)) from exc
     print(f"dataset {args.dataset_id}: {ds.total_episodes} episodes, {ds.total_steps} steps")
     return 0
