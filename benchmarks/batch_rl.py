@@ -190,6 +190,30 @@ def build_oracle(args: argparse.Namespace, data_path: Path) -> Any:
     return dataset
 
 
+def oracle_success(args: argparse.Namespace, split: str, episodes: int) -> float:
+    """Success of OracleGraspPolicy (policy seed ``args.seed``) on env seeds 0..episodes-1."""
+    import gymnasium as gym
+
+    import grasp_gym  # noqa: F401
+    from grasp_gym.policies import OracleGraspPolicy
+
+    env = gym.make("BinGrasp-v0", **_env_kwargs(args, split))
+    policy = OracleGraspPolicy(env, seed=args.seed)
+    successes = []
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=ep)
+        state, start = None, True
+        while True:
+            action, state = policy.predict(obs, state=state, episode_start=np.array([start]))
+            start = False
+            obs, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                break
+        successes.append(bool(info["is_success"]))
+    env.close()
+    return float(np.mean(successes))
+
+
 def train_offline(
     variant: str, dataset: Any, name: str, args: argparse.Namespace
 ) -> list[tuple[int, float]]:
@@ -294,6 +318,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--out", default="runs/batch_rl")
     p.add_argument("--quick", action="store_true", help="tiny sizes for a ~1 minute smoke test")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--oracle-only",
+        type=int,
+        default=0,
+        metavar="N",
+        help="only measure OracleGraspPolicy's success on N train and N test episodes",
+    )
     args = p.parse_args(argv)
     if args.quick:
         args.image_size, args.episodes, args.online_steps = 48, 4, 60
@@ -310,6 +341,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
+    if args.oracle_only:
+        rates = {s: oracle_success(args, s, args.oracle_only) for s in ("train", "test")}
+        print(f"OracleGraspPolicy, {args.image_size}x{args.image_size}, env seeds 0..", end="")
+        print(f"{args.oracle_only - 1}: " + ", ".join(f"{k} {v:.2f}" for k, v in rates.items()))
+        return {"oracle_success": rates}
     out = Path(args.out)
     data_path = out / "datasets"
     if data_path.exists():

@@ -1,0 +1,53 @@
+"""Smoke test of benchmarks/batch_rl.py's pieces at tiny sizes (seconds)."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "batch_rl.py"
+_spec = importlib.util.spec_from_file_location("batch_rl", _PATH)
+batch_rl = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(batch_rl)
+
+
+@pytest.fixture()
+def args(tmp_path):
+    return batch_rl.parse_args(["--quick", "--no-progress", "--out", str(tmp_path / "run")])
+
+
+def test_quick_args_and_bad_sizes():
+    a = batch_rl.parse_args(["--quick"])
+    assert a.image_size == 48 and a.gradient_steps == 4 and a.out == "runs/batch_rl_quick"
+    with pytest.raises(SystemExit, match="--gradient-steps must be >= 1"):
+        batch_rl.parse_args(["--gradient-steps", "0"])
+
+
+def test_oracle_dataset_round_trip_and_offline_step(args, tmp_path):
+    from sb3_q2opt import data
+
+    args.episodes = 2
+    ds = batch_rl.build_oracle(args, tmp_path / "datasets")
+    again = data.load("bingrasp/oracle-v0", data_path=tmp_path / "datasets")
+    assert again.total_episodes == ds.total_episodes == 2
+    successes = batch_rl.episode_successes(again)
+    assert successes.shape == (2,) and successes.all()  # the oracle grasps these two
+    for episode in again.iterate_episodes():
+        actions = np.asarray(episode.actions)
+        assert actions[-1, 5] == 1.0 and np.all(actions[:-1, 5] == -1.0)  # it terminated itself
+        assert np.asarray(episode.observations).dtype == np.uint8
+    args.gradient_steps, args.eval_every, args.eval_episodes = 1, 1, 1
+    curve = batch_rl.train_offline("q2f", ds, "oracle", args)
+    assert len(curve) == 1 and curve[0][0] == 1 and curve[0][1] in (0.0, 1.0)
+
+
+def test_results_table_layout(args):
+    final = {(m, d): 0.25 for m in batch_rl.METHODS for d in batch_rl.DATASETS}
+    collected = {"online": 0.1, "scripted": 0.4, "oracle": 1.0}
+    table = batch_rl.results_table(args, collected, 0.5, final).splitlines()
+    assert table[0].endswith("| QT-Opt | Q2R-Opt | Q2F-Opt |")
+    assert table[3] == ("| scripted exploration policy (40%; paper 46%) | 0.25 | 0.25 | 0.25 |")
+    assert table[-1] == "| *online QT-Opt policy itself (reference)* | 0.50 | | |"
