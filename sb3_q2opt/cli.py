@@ -197,11 +197,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         model_kwargs["batch_size"] = args.batch_size
     if args.buffer_size is not None:
         model_kwargs["buffer_size"] = args.buffer_size
+    if args.learning_starts is not None:
+        model_kwargs["learning_starts"] = args.learning_starts
     try:
         model = Q2Opt(_policy_name(env.observation_space), env, **model_kwargs)
     except ValueError as exc:
         raise CliError(str(exc)) from exc
     setattr(model, ENV_INFO_KEY, {"id": args.env, "kwargs": env_kwargs})
+    eval_env = model._wrap_env(eval_env)  # the same wrappers as training (VecTransposeImage)
     model.set_logger(
         configure(
             str(out / "logs"),
@@ -450,6 +453,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--batch-size", type=_positive_int, default=None)
     t.add_argument("--buffer-size", type=_positive_int, default=None)
+    t.add_argument(
+        "--learning-starts",
+        type=int,
+        default=None,
+        help="env steps before the first gradient step (algorithm default: 1000)",
+    )
     t.add_argument("--n-envs", type=_positive_int, default=1)
     t.add_argument("--eval-freq", type=_positive_int, default=MAIN_JOB["eval_freq"])
     t.add_argument("--eval-episodes", type=_positive_int, default=MAIN_JOB["eval_episodes"])
