@@ -55,13 +55,18 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
     name = variant + (f"-{risk}" if risk else "")
     run_dir = out / name.replace("(", "").replace(")", "")
     run_dir.mkdir(parents=True, exist_ok=True)
-    train_kwargs = {"image_size": args.image_size, "object_split": "train"}
-    test_kwargs = {"image_size": args.image_size, "object_split": "test"}
+    train_kwargs = {
+        "image_size": args.image_size,
+        "object_split": "train",
+        "obs_mode": args.obs_mode,
+    }
+    test_kwargs = {**train_kwargs, "object_split": "test"}
     env = make_vec_env("BinGrasp-v0", n_envs=1, seed=args.seed, env_kwargs=train_kwargs)
     eval_env = make_vec_env("BinGrasp-v0", n_envs=1, seed=args.seed + 1, env_kwargs=train_kwargs)
     model = Q2Opt(
-        "CnnPolicy",
+        "MultiInputPolicy" if args.obs_mode == "rgb_proprio" else "CnnPolicy",
         env,
+        gradient_steps=args.gradient_steps,
         variant=variant,
         risk=risk,
         exploration_steps=args.exploration_steps,
@@ -69,6 +74,7 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
         seed=args.seed,
         verbose=0,
     )
+    eval_env = model._wrap_env(eval_env)  # the training env's wrappers (VecTransposeImage)
     model.set_logger(configure(str(run_dir / "logs"), ["csv"]))
     rows = _EvalCsvCallback(run_dir / "eval.csv")
     cb = EvalCallback(
@@ -134,6 +140,13 @@ def main() -> None:
     p.add_argument("--exploration-steps", type=int, default=2000)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--image-size", type=int, default=64)
+    p.add_argument(
+        "--obs-mode",
+        choices=["rgb", "rgb_proprio"],
+        default="rgb",
+        help="rgb_proprio adds QT-Opt's gripper state (closed, height, steps left)",
+    )
+    p.add_argument("--gradient-steps", type=int, default=1, help="gradient steps per env step")
     p.add_argument("--eval-freq", type=int, default=1000)
     p.add_argument("--eval-episodes", type=int, default=20)
     p.add_argument("--test-episodes", type=int, default=100)
@@ -149,12 +162,13 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
-    test_kwargs = {"image_size": args.image_size, "object_split": "test"}
+    test_kwargs = {"image_size": args.image_size, "object_split": "test", "obs_mode": args.obs_mode}
     scripted = scripted_success(test_kwargs, args.test_episodes, args.seed + 2)
     results = [train_variant(v, args.risk, args, out) for v in args.variants]
     lines = [
         f"BinGrasp-v0 {args.image_size}x{args.image_size}, {args.timesteps} env steps "
-        f"({args.exploration_steps} scripted), batch {args.batch_size}, seed {args.seed}; "
+        f"({args.exploration_steps} scripted), obs {args.obs_mode}, batch {args.batch_size}, "
+        f"{args.gradient_steps} gradient step(s) per env step, seed {args.seed}; "
         f"test objects, {args.test_episodes} episodes",
         "",
         "| policy | test success | best eval (train objects) | train time (s) |",
