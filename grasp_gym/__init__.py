@@ -30,10 +30,10 @@ def __getattr__(name: str):
         from grasp_gym.envs.bin_grasp import BinGraspEnv
 
         return BinGraspEnv
-    if name == "ScriptedGraspPolicy":
-        from grasp_gym.policies import ScriptedGraspPolicy
+    if name in ("ScriptedGraspPolicy", "OracleGraspPolicy"):
+        from grasp_gym import policies
 
-        return ScriptedGraspPolicy
+        return getattr(policies, name)
     if name in ("evaluate_without_replacement", "WithoutReplacementResult"):
         from grasp_gym import evaluation
 
@@ -45,6 +45,7 @@ __all__ = [
     "ENV_IDS",
     "BinGraspEnv",
     "ScriptedGraspPolicy",
+    "OracleGraspPolicy",
     "evaluate_without_replacement",
     "WithoutReplacementResult",
 ]
