@@ -9,7 +9,7 @@ Subcommands::
                 --image-size 64 --seed 0 --out DIR
     q2opt train --dataset ID --variant q2f --gradient-steps N --out DIR
     q2opt eval MODEL.zip --episodes N [--protocol without-replacement] [--object-split test]
-    q2opt collect --env BinGrasp-v0 --image-size 64 --policy scripted|random|MODEL.zip \\
+    q2opt collect --env BinGrasp-v0 --image-size 64 --policy scripted|oracle|random|MODEL.zip \\
                   [--epsilon 0.2] --episodes N --dataset-id bingrasp/NAME-v0 [--workers K]
 
 Errors that a user can fix (a bad argument, an unknown or damaged dataset) are printed as one line
@@ -481,7 +481,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("collect", help="record an episode dataset (Minari)")
     env_args(c)
-    c.add_argument("--policy", default="scripted", help="scripted | random | MODEL.zip")
+    c.add_argument("--policy", default="scripted", help="scripted | oracle | random | MODEL.zip")
     c.add_argument("--epsilon", type=float, default=0.0)
     c.add_argument("--episodes", type=_positive_int, required=True)
     c.add_argument("--dataset-id", required=True, help="e.g. bingrasp/scripted-v0")

@@ -365,7 +365,7 @@ def _episode_seeds(seed: int, episodes: int) -> list[tuple[int, int]]:
 
 @dataclass
 class _PolicySpec:
-    kind: str  # "scripted" | "random" | "model" | "object"
+    kind: str  # "scripted" | "oracle" | "random" | "model" | "object"
     path: str | None = None
     obj: Any = None
     deterministic: bool = True
@@ -381,15 +381,15 @@ class _PolicySpec:
 def _parse_policy(policy: Any, dataset_id: str, deterministic: bool) -> _PolicySpec:
     if isinstance(policy, (str, os.PathLike)):
         text = os.fspath(policy)
-        if text in ("scripted", "random"):
+        if text in ("scripted", "oracle", "random"):
             return _PolicySpec(text)
         if text.endswith(".zip"):
             if not os.path.isfile(text):
                 raise DatasetError(f"dataset {dataset_id!r}: policy model {text!r} does not exist")
             return _PolicySpec("model", path=os.path.abspath(text), deterministic=deterministic)
         raise DatasetError(
-            f"dataset {dataset_id!r}: unknown policy {text!r}; expected 'scripted', 'random', "
-            "a path to a model .zip, or an object with SB3's predict()"
+            f"dataset {dataset_id!r}: unknown policy {text!r}; expected 'scripted', 'oracle', "
+            "'random', a path to a model .zip, or an object with SB3's predict()"
         )
     if callable(getattr(policy, "predict", None)):
         return _PolicySpec("object", obj=policy, deterministic=deterministic)
@@ -423,17 +423,23 @@ class _Actor:
         self.env.action_space.seed(int(self.rng.integers(2**31)))
         self._state = None
         self._first = True
-        if self.spec.kind == "scripted":
+        if self.spec.kind in ("scripted", "oracle"):
             import grasp_gym
 
-            # A fresh plan generator per episode, seeded from the episode's own seed.
-            self._scripted = grasp_gym.ScriptedGraspPolicy(self.env, seed=policy_seed)
+            # A fresh plan generator per episode, seeded from the episode's own seed. The oracle
+            # (privileged, near-optimal) reads the true object poses of this very env.
+            cls = (
+                grasp_gym.ScriptedGraspPolicy
+                if self.spec.kind == "scripted"
+                else grasp_gym.OracleGraspPolicy
+            )
+            self._scripted = cls(self.env, seed=policy_seed)
 
     def act(self, obs: Any) -> np.ndarray:
         if self.spec.kind == "random":
             action = self.env.action_space.sample()
         else:
-            model = self._scripted if self.spec.kind == "scripted" else self.model
+            model = self._scripted if self.spec.kind in ("scripted", "oracle") else self.model
             action, self._state = model.predict(
                 obs,
                 state=self._state,

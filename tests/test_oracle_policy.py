@@ -83,3 +83,23 @@ def test_rejects_vec_env_and_other_envs():
     with pytest.raises(ValueError, match="requires a BinGrasp env"):
         OracleGraspPolicy(other)
     other.close()
+
+
+def test_collect_with_the_oracle_records_successful_episodes(tmp_path, monkeypatch):
+    """``collect(policy="oracle")`` binds the privileged policy to collect's own env."""
+    from sb3_q2opt import data
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    ds = data.collect(
+        "BinGrasp-v0",
+        env_kwargs={"image_size": 48},
+        policy="oracle",
+        episodes=3,
+        dataset_id="bingrasp/privileged-v0",
+        seed=5,
+        progress_bar=False,
+    )
+    assert ds.total_episodes == 3
+    rewards = [float(ep.rewards.sum()) for ep in ds.iterate_episodes()]
+    assert sum(r > 0.5 for r in rewards) >= 2, rewards  # the oracle lifts objects
+    assert ds.storage.metadata["q2opt"]["policy"] == "oracle"
