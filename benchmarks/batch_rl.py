@@ -7,8 +7,7 @@ Builds three Minari datasets on the *train* objects:
    with ``sb3_q2opt.data.export_replay_buffer``;
 2. ``scripted``: the scripted exploration policy (``collect(policy="scripted")``; paper: 46%);
 3. ``oracle``: the privileged near-optimal :class:`grasp_gym.policies.OracleGraspPolicy`
-   (paper: 89%). ``collect`` builds its own env and cannot hand it to a policy that needs it, so
-   these episodes are run here and written through ``export_replay_buffer`` (same format).
+   (paper: 89%), ``collect(policy="oracle")``, which binds it to collect's own env.
 
 Then trains QT-Opt, Q2R-Opt and Q2F-Opt offline on each (``model.learn_offline``), evaluates
 them every ``--eval-every`` gradient steps on held-out *test* objects (deterministic CEM, the same
@@ -137,57 +136,21 @@ def build_scripted(args: argparse.Namespace, data_path: Path) -> Any:
 
 
 def build_oracle(args: argparse.Namespace, data_path: Path) -> Any:
-    """The near-optimal oracle's episodes, run here and written with ``export_replay_buffer``."""
-    import gymnasium as gym
-    from stable_baselines3.common.buffers import ReplayBuffer
-    from tqdm.auto import tqdm
-
-    import grasp_gym  # noqa: F401
-    from grasp_gym.policies import OracleGraspPolicy
+    """The near-optimal oracle's episodes (``collect(policy="oracle")``)."""
     from sb3_q2opt import data
 
-    env = gym.make("BinGrasp-v0", **_env_kwargs(args, "train"))
-    max_steps = int(env.unwrapped.max_steps)
-    buffer = ReplayBuffer(
-        args.episodes * max_steps,
-        env.observation_space,
-        env.action_space,
-        device="cpu",
-        n_envs=1,
-        handle_timeout_termination=True,
-    )
-    for j in tqdm(range(args.episodes), desc="oracle episodes", disable=args.no_progress):
-        reset_seed, policy_seed = (
-            np.random.SeedSequence(args.seed, spawn_key=(j,)).generate_state(2).tolist()
-        )
-        policy = OracleGraspPolicy(env, seed=policy_seed)
-        obs, _ = env.reset(seed=reset_seed)
-        state, start = None, True
-        while True:
-            action, state = policy.predict(obs, state=state, episode_start=np.array([start]))
-            start = False
-            next_obs, reward, terminated, truncated, info = env.step(action)
-            buffer.add(
-                obs[None],
-                next_obs[None],
-                np.asarray(action)[None],
-                np.array([reward]),
-                np.array([terminated or truncated]),
-                [{**info, "TimeLimit.truncated": bool(truncated and not terminated)}],
-            )
-            obs = next_obs
-            if terminated or truncated:
-                break
-    dataset = data.export_replay_buffer(
-        buffer,
-        "bingrasp/oracle-v0",
-        env=env,
+    return data.collect(
+        "BinGrasp-v0",
+        env_kwargs=_env_kwargs(args, "train"),
+        policy="oracle",
+        episodes=args.episodes,
+        dataset_id="bingrasp/oracle-v0",
+        seed=args.seed,
+        progress_bar=not args.no_progress,
         data_path=data_path,
         description=f"OracleGraspPolicy (privileged near-optimal), {args.episodes} episodes, "
         f"seed {args.seed}",
     )
-    env.close()
-    return dataset
 
 
 def oracle_success(args: argparse.Namespace, split: str, episodes: int) -> float:
