@@ -26,6 +26,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 # Defaults of the README's main job: small enough for a 2-core CPU in a few minutes.
 MAIN_JOB = {
     "env": "BinGrasp-v0",
@@ -256,13 +258,16 @@ def cmd_train(args: argparse.Namespace) -> int:
         + (f" {args.risk}" if args.risk else "")
         + f" on {args.env} {env_kwargs.get('image_size', '')}px"
     )
-    plot_learning_curve(out / "eval.csv", out / "learning_curve.png", title)
+    scripted = _scripted_success(args.env, env_kwargs, args.final_episodes, args.seed + 20_000)
+    plot_learning_curve(out / "eval.csv", out / "learning_curve.png", title, baseline=scripted)
     env.close()
     eval_env.close()
     print(
         f"success rate {final:.3f} over {args.final_episodes} episodes after "
         f"{model.num_timesteps} steps ({time.time() - t0:.0f} s)"
     )
+    if scripted is not None:
+        print(f"scripted exploration policy on the same episodes: {scripted:.3f}")
     print(f"model: {model_path}\neval csv: {out / 'eval.csv'}\nplot: {out / 'learning_curve.png'}")
     return 0
 
@@ -279,15 +284,37 @@ def _final_success(
 
 
 def _run_episodes(model, vec_env, episodes: int) -> list[bool]:
-    """Deterministic episodes on a 1-env VecEnv; returns the per-episode success flags."""
+    """Deterministic episodes on a 1-env VecEnv; returns the per-episode success flags.
+
+    ``model`` is anything with SB3's ``predict`` (a Q2Opt model, the scripted policy, ...).
+    """
     successes: list[bool] = []
     obs = vec_env.reset()
+    state, starts = None, np.ones(1, dtype=bool)
     while len(successes) < episodes:
-        action, _ = model.predict(obs, deterministic=True)
+        action, state = model.predict(obs, state=state, episode_start=starts, deterministic=True)
         obs, _, dones, infos = vec_env.step(action)
+        starts = dones
         if dones[0]:
             successes.append(bool(infos[0].get("is_success", False)))
     return successes
+
+
+def _scripted_success(env_id: str, env_kwargs: dict[str, Any], episodes: int, seed: int):
+    """Success of the scripted exploration policy on the same episodes (None: not BinGrasp)."""
+    from stable_baselines3.common.env_util import make_vec_env
+
+    import grasp_gym
+
+    env = make_vec_env(env_id, n_envs=1, seed=seed, env_kwargs=env_kwargs)
+    try:
+        policy = grasp_gym.ScriptedGraspPolicy(env, seed=seed)
+    except ValueError:
+        env.close()
+        return None
+    successes = _run_episodes(policy, env, episodes)
+    env.close()
+    return float(sum(successes) / max(1, len(successes)))
 
 
 def _train_offline(args: argparse.Namespace, out: Path) -> int:

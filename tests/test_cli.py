@@ -27,6 +27,7 @@ def test_train_then_eval_end_to_end(tmp_path, capsys):
     assert all(0.0 <= float(r["success_rate"]) <= 1.0 for r in rows)
     printed = capsys.readouterr().out
     assert "success rate" in printed
+    assert "scripted exploration policy on the same episodes" in printed
 
     rc = cli.main(["eval", str(out / "model.zip"), "--episodes", "2", "--no-progress"])
     assert rc == 0
