@@ -119,37 +119,19 @@ def build_online(args: argparse.Namespace, data_path: Path) -> tuple[Any, float]
     return dataset, success
 
 
-def build_scripted(args: argparse.Namespace, data_path: Path) -> Any:
-    """The scripted exploration policy's episodes (``collect``)."""
+def build_collected(args: argparse.Namespace, data_path: Path, policy: str) -> Any:
+    """A dataset of ``policy``'s episodes ("scripted" or "oracle"), recorded with ``collect``."""
     from sb3_q2opt import data
 
     return data.collect(
         "BinGrasp-v0",
         env_kwargs=_env_kwargs(args, "train"),
-        policy="scripted",
+        policy=policy,
         episodes=args.episodes,
-        dataset_id="bingrasp/scripted-v0",
+        dataset_id=f"bingrasp/{policy}-v0",
         seed=args.seed,
         progress_bar=not args.no_progress,
         data_path=data_path,
-    )
-
-
-def build_oracle(args: argparse.Namespace, data_path: Path) -> Any:
-    """The near-optimal oracle's episodes (``collect(policy="oracle")``)."""
-    from sb3_q2opt import data
-
-    return data.collect(
-        "BinGrasp-v0",
-        env_kwargs=_env_kwargs(args, "train"),
-        policy="oracle",
-        episodes=args.episodes,
-        dataset_id="bingrasp/oracle-v0",
-        seed=args.seed,
-        progress_bar=not args.no_progress,
-        data_path=data_path,
-        description=f"OracleGraspPolicy (privileged near-optimal), {args.episodes} episodes, "
-        f"seed {args.seed}",
     )
 
 
@@ -323,9 +305,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if d == "online":
             datasets[d], online_success = build_online(args, data_path)
         elif d == "scripted":
-            datasets[d] = build_scripted(args, data_path)
+            datasets[d] = build_collected(args, data_path, "scripted")
         else:
-            datasets[d] = build_oracle(args, data_path)
+            datasets[d] = build_collected(args, data_path, "oracle")
         timings[f"build {d}"] = time.time() - start
     collected = {d: float(episode_successes(ds).mean()) for d, ds in datasets.items()}
     sizes = {d: int(ds.total_steps) for d, ds in datasets.items()}

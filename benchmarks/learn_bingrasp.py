@@ -22,27 +22,6 @@ from pathlib import Path
 import numpy as np
 
 
-def scripted_success(env_kwargs: dict, episodes: int, seed: int) -> float:
-    import gymnasium as gym
-
-    import grasp_gym
-
-    env = gym.make("BinGrasp-v0", **env_kwargs)
-    policy = grasp_gym.ScriptedGraspPolicy(env, seed=seed)
-    successes = []
-    obs, _ = env.reset(seed=seed)
-    state, start = None, np.array([True])
-    while len(successes) < episodes:
-        action, state = policy.predict(obs, state=state, episode_start=start)
-        obs, _, terminated, truncated, info = env.step(action)
-        start = np.array([terminated or truncated])
-        if terminated or truncated:
-            successes.append(bool(info.get("is_success", False)))
-            obs, _ = env.reset()
-    env.close()
-    return float(np.mean(successes))
-
-
 def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out: Path) -> dict:
     from stable_baselines3.common.callbacks import EvalCallback
     from stable_baselines3.common.env_util import make_vec_env
@@ -163,7 +142,9 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
 
     test_kwargs = {"image_size": args.image_size, "object_split": "test", "obs_mode": args.obs_mode}
-    scripted = scripted_success(test_kwargs, args.test_episodes, args.seed + 2)
+    from sb3_q2opt.cli import _scripted_success
+
+    scripted = _scripted_success("BinGrasp-v0", test_kwargs, args.test_episodes, args.seed + 2)
     results = [train_variant(v, args.risk, args, out) for v in args.variants]
     lines = [
         f"BinGrasp-v0 {args.image_size}x{args.image_size}, {args.timesteps} env steps "

@@ -30,7 +30,7 @@ def test_oracle_dataset_round_trip_and_offline_step(args, tmp_path):
     from sb3_q2opt import data
 
     args.episodes = 2
-    ds = batch_rl.build_oracle(args, tmp_path / "datasets")
+    ds = batch_rl.build_collected(args, tmp_path / "datasets", "oracle")
     again = data.load("bingrasp/oracle-v0", data_path=tmp_path / "datasets")
     assert again.total_episodes == ds.total_episodes == 2
     successes = batch_rl.episode_successes(again)
