@@ -116,7 +116,7 @@ class Sim:
             raise ValueError(f"solver_iterations must be >= 1, got {solver_iterations!r}")
         self.time_step = float(time_step)
         self.bodies: dict[str, int] = {}
-        self._shape_cache: dict[str, list[tuple[int, int, np.ndarray, float, np.ndarray]]] = {}
+        self._shape_cache: dict[str, _ObjectShapes] = {}
         self._mesh_dir: str | None = None
         self._mesh_count = 0
         self._body_vertices: dict[str, np.ndarray] = {}  # hull vertices of procedural bodies
@@ -140,8 +140,12 @@ class Sim:
         c.setAdditionalSearchPath(pybullet_data.getDataPath())
         c.setGravity(0.0, 0.0, float(gravity))
         c.setTimeStep(self.time_step)
+        # enableFileCaching=0: pybullet otherwise keeps every mesh file it parsed for the life of
+        # the process (about 7 kB per object file; measured by benchmarks/env_memory.py).
         c.setPhysicsEngineParameter(
-            numSolverIterations=int(solver_iterations), deterministicOverlappingPairs=1
+            numSolverIterations=int(solver_iterations),
+            deterministicOverlappingPairs=1,
+            enableFileCaching=0,
         )
 
     # ------------------------------------------------------------------ client
@@ -258,16 +262,18 @@ class Sim:
         )
         return self._register(name, body)
 
-    def _object_shapes(self, spec: Any) -> list[tuple[int, int, np.ndarray, float, np.ndarray]]:
-        """Per convex part: collision id, visual id, centroid, volume, hull vertices; cached.
+    def _object_shapes(self, spec: Any) -> _ObjectShapes:
+        """One compound collision shape and one visual shape for a procedural object; cached.
 
-        Built once per ``spec.name`` and reused for the life of the client.
+        All convex parts go into one OBJ file, one ``o`` group per part: pybullet turns such a
+        file into a compound of convex hulls (one per group) for collision and draws all groups
+        as the visual. Built once per ``spec.name`` and reused for the life of the client.
         """
         cached = self._shape_cache.get(spec.name)
         if cached is not None:
             return cached
         c = self._c()
-        shapes = []
+        hulls = []
         for i, raw in enumerate(spec.parts):
             part = np.asarray(raw, dtype=np.float64)
             if part.ndim != 2 or part.shape[1] != 3 or len(part) < 4:
@@ -275,38 +281,57 @@ class Sim:
                     f"object {spec.name!r}: part {i} must be a (V>=4, 3) vertex array, "
                     f"got shape {part.shape}"
                 )
-            # The hull's triangles make the visual mesh (pybullet needs explicit indices).
-            verts, tris, centroid, volume = _hull(part)
-            col = c.createCollisionShape(pybullet.GEOM_MESH, vertices=verts.tolist())
-            # The visual is the hull written as a small OBJ file (flat-shaded faces): the EGL
-            # renderer does not draw meshes passed as vertex lists, TinyRenderer draws both.
-            obj_path = self._write_obj(verts, tris)
-            vis = c.createVisualShape(
-                pybullet.GEOM_MESH,
-                fileName=obj_path,
-                rgbaColor=list(spec.rgba),
-                specularColor=[0.1, 0.1, 0.1],
-            )
-            if col < 0 or vis < 0:
-                raise RuntimeError(f"pybullet could not build part {i} of object {spec.name!r}")
-            shapes.append((col, vis, centroid, volume, verts))
+            hulls.append(_hull(part))
+        com, inertia_per_kg = _compound_inertia(hulls)
+        moments, axes = np.linalg.eigh(inertia_per_kg)
+        if np.linalg.det(axes) < 0:
+            axes[:, 0] = -axes[:, 0]
+        # EGL draws only meshes from files (not vertex lists); TinyRenderer draws both.
+        path = self._write_obj(hulls)
+        col = c.createCollisionShape(pybullet.GEOM_MESH, fileName=path)
+        vis = c.createVisualShape(
+            pybullet.GEOM_MESH,
+            fileName=path,
+            rgbaColor=list(spec.rgba),
+            specularColor=[0.1, 0.1, 0.1],
+        )
+        if col < 0 or vis < 0:
+            raise RuntimeError(f"pybullet could not build the shapes of object {spec.name!r}")
+        verts = np.concatenate([h[0] for h in hulls])
+        shapes = _ObjectShapes(
+            collision=col,
+            visual=vis,
+            com=com,
+            axes=_quaternion(axes),
+            moments_per_kg=np.maximum(moments, 1e-12),
+            # hull vertices in the inertial frame (pybullet reports a base's pose in that frame)
+            vertices=(verts - com) @ axes,
+        )
         self._shape_cache[spec.name] = shapes
         return shapes
 
-    def _write_obj(self, verts: np.ndarray, tris: np.ndarray) -> str:
+    def _write_obj(self, hulls: list[tuple[np.ndarray, np.ndarray, np.ndarray, float]]) -> str:
+        """The parts' hulls as one OBJ file (one ``o`` group per part, flat-shaded faces)."""
         if self._mesh_dir is None:
             self._mesh_dir = tempfile.mkdtemp(prefix="grasp_gym_meshes_")
-        path = os.path.join(self._mesh_dir, f"part{self._mesh_count}.obj")
+        path = os.path.join(self._mesh_dir, f"object{self._mesh_count}.obj")
         self._mesh_count += 1
-        a, b, cc = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
-        normals = np.cross(b - a, cc - a)
-        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-        lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in verts]
-        lines += [f"vn {x:.6f} {y:.6f} {z:.6f}" for x, y, z in normals]
-        lines += [
-            f"f {t[0] + 1}//{k + 1} {t[1] + 1}//{k + 1} {t[2] + 1}//{k + 1}"
-            for k, t in enumerate(tris)
-        ]
+        lines: list[str] = []
+        v_off = n_off = 0
+        for k, (verts, tris, _, _) in enumerate(hulls):
+            a, b, cc = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
+            normals = np.cross(b - a, cc - a)
+            normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+            lines.append(f"o part{k}")
+            lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in verts]
+            lines += [f"vn {x:.6f} {y:.6f} {z:.6f}" for x, y, z in normals]
+            lines += [
+                f"f {t[0] + 1 + v_off}//{j + 1 + n_off} {t[1] + 1 + v_off}//{j + 1 + n_off} "
+                f"{t[2] + 1 + v_off}//{j + 1 + n_off}"
+                for j, t in enumerate(tris)
+            ]
+            v_off += len(verts)
+            n_off += len(tris)
         with open(path, "w") as fh:
             fh.write("\n".join(lines) + "\n")
         return path
@@ -320,39 +345,32 @@ class Sim:
     ) -> int:
         """Add an object (an ``ObjectSpec``) as body ``name``.
 
-        A procedural object (``spec.parts``) becomes one rigid multibody: its first convex part
-        is the base, every further part a link on a fixed joint, all sharing the object frame;
-        the mass is split over the parts by volume, each part's mass at its centroid. Shapes are
-        cached per ``spec.name`` for the life of the client. ``random_urdfs`` objects are loaded
-        from ``spec.urdf`` (relative to ``pybullet_data``).
+        A procedural object (``spec.parts``) becomes one rigid body with no links: a compound
+        collision shape of its convex parts, uniform density over the parts (overlaps counted
+        once per part), the inertial frame at the centre of mass along the principal axes, and
+        the exact inertia of the parts' hulls. ``position`` and ``orientation`` place the object
+        frame (the frame of ``spec.parts``); :meth:`base_pose` reports the inertial frame, as
+        pybullet does. Shapes are cached per ``spec.name`` for the life of the client.
+        ``random_urdfs`` objects are loaded from ``spec.urdf`` (relative to ``pybullet_data``).
         """
         c = self._c()
         if spec.parts:
             shapes = self._object_shapes(spec)
-            total = sum(s[3] for s in shapes)
-            masses = [float(spec.mass) * s[3] / total for s in shapes]
-            extra = shapes[1:]
-            n = len(extra)
             body = c.createMultiBody(
-                baseMass=masses[0],
-                baseCollisionShapeIndex=shapes[0][0],
-                baseVisualShapeIndex=shapes[0][1],
+                baseMass=float(spec.mass),
+                baseCollisionShapeIndex=shapes.collision,
+                baseVisualShapeIndex=shapes.visual,
                 basePosition=list(position),
                 baseOrientation=list(orientation),
-                baseInertialFramePosition=shapes[0][2].tolist(),
-                linkMasses=masses[1:],
-                linkCollisionShapeIndices=[s[0] for s in extra],
-                linkVisualShapeIndices=[s[1] for s in extra],
-                linkPositions=[[0.0, 0.0, 0.0]] * n,
-                linkOrientations=[[0.0, 0.0, 0.0, 1.0]] * n,
-                linkInertialFramePositions=[s[2].tolist() for s in extra],
-                linkInertialFrameOrientations=[[0.0, 0.0, 0.0, 1.0]] * n,
-                linkParentIndices=[0] * n,
-                linkJointTypes=[pybullet.JOINT_FIXED] * n,
-                linkJointAxis=[[0.0, 0.0, 1.0]] * n,
+                baseInertialFramePosition=shapes.com.tolist(),
+                baseInertialFrameOrientation=list(shapes.axes),
             )
-            links = range(-1, n)
-            self._body_vertices[name] = np.concatenate([s[4] for s in shapes])
+            if body >= 0:
+                c.changeDynamics(
+                    body, -1, localInertiaDiagonal=(shapes.moments_per_kg * spec.mass).tolist()
+                )
+            links = range(-1, 0)
+            self._body_vertices[name] = shapes.vertices
         elif spec.urdf:
             body = c.loadURDF(
                 spec.urdf, basePosition=list(position), baseOrientation=list(orientation)
@@ -556,6 +574,53 @@ class Sim:
         )
         img = np.asarray(rgba, dtype=np.uint8).reshape(int(size), int(size), 4)
         return np.ascontiguousarray(img[:, :, :3])
+
+
+@dataclass(frozen=True)
+class _ObjectShapes:
+    """pybullet shapes and mass properties of one procedural object (per unit mass)."""
+
+    collision: int
+    visual: int
+    com: np.ndarray  # centre of mass in the object frame
+    axes: tuple[float, float, float, float]  # principal axes (quaternion x, y, z, w)
+    moments_per_kg: np.ndarray  # principal moments of inertia for a mass of 1 kg
+    vertices: np.ndarray  # hull vertices in the inertial frame
+
+
+def _compound_inertia(
+    hulls: list[tuple[np.ndarray, np.ndarray, np.ndarray, float]],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Centre of mass and inertia tensor (about it, per kg) of convex parts of uniform density.
+
+    Each hull is split into tetrahedra (its centroid and a face); a tetrahedron with corners p_k
+    and volume V has the second moment ∫ x xᵀ dV = V/20 · (Σ_k p_k p_kᵀ + s sᵀ), s = Σ_k p_k
+    (Tonon 2004, "Explicit exact formulas for the 3-D tetrahedron inertia tensor").
+    """
+    volume = 0.0
+    first = np.zeros(3)
+    second = np.zeros((3, 3))
+    for verts, tris, centroid, vol in hulls:
+        a, b, c = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
+        o = np.broadcast_to(centroid, a.shape)
+        vols = np.einsum("ij,ij->i", a - o, np.cross(b - o, c - o)) / 6.0
+        corners = np.stack([o, a, b, c], axis=1)  # (T, 4, 3)
+        s = corners.sum(axis=1)
+        outer = np.einsum("tki,tkj->tij", corners, corners) + np.einsum("ti,tj->tij", s, s)
+        second += np.einsum("t,tij->ij", vols / 20.0, outer)
+        volume += float(vol)
+        first += float(vol) * centroid
+    com = first / volume
+    cov = second / volume - np.outer(com, com)  # per unit mass, about the centre of mass
+    return com, np.trace(cov) * np.eye(3) - cov
+
+
+def _quaternion(rot: np.ndarray) -> tuple[float, float, float, float]:
+    """Quaternion (x, y, z, w) of a rotation matrix."""
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(rot).as_quat()
+    return float(x), float(y), float(z), float(w)
 
 
 def _hull(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:

@@ -104,7 +104,65 @@ def test_procedural_object_falls_onto_the_floor(sim):
     assert hi[2] - lo[2] <= float(np.max(spec.extents)) + 1e-6
     assert abs(sim.base_velocity("obj")[0][2]) < 0.02  # no longer falling (it may roll)
     assert sim.total_mass("obj") == pytest.approx(spec.mass)
-    assert sim.num_links("obj") == len(spec.parts) - 1
+    assert sim.num_links("obj") == 0  # one rigid body, a compound of its convex parts
+
+
+def _multi_part(split_size: int = 40) -> object:
+    objs = ObjectSet("procedural", "train", 0)
+    return next(objs[i] for i in range(split_size) if len(objs[i].parts) >= 3)
+
+
+def test_compound_object_has_every_part_for_collision(sim):
+    spec = _multi_part()
+    sim.load_object("obj", spec, (0.0, 0.0, 0.2))
+    shapes = sim.client.getCollisionShapeData(sim.body("obj"), -1)
+    assert len(shapes) == len(spec.parts)
+
+
+def test_bounds_are_the_hull_vertices_in_the_world(sim):
+    # The base pose pybullet reports is the inertial frame, not the object frame: the stored
+    # vertices must be in the inertial frame for bounds (and the oracle) to be right.
+    spec = _multi_part()
+    orn = (0.3, -0.2, 0.5, 0.787)
+    orn = tuple(np.asarray(orn) / np.linalg.norm(orn))
+    pos = np.array([0.05, -0.02, 0.3])
+    sim.load_object("obj", spec, pos, orn)
+    rot = np.asarray(sim.client.getMatrixFromQuaternion(orn)).reshape(3, 3)
+    world = np.concatenate(spec.parts) @ rot.T + pos
+    lo, hi = sim.bounds("obj")
+    np.testing.assert_allclose(lo, world.min(axis=0), atol=1e-6)
+    np.testing.assert_allclose(hi, world.max(axis=0), atol=1e-6)
+    alo, ahi = sim.aabb("obj")  # pybullet's (padded, loose) AABB contains the tight bounds
+    assert np.all(alo <= lo + 1e-6) and np.all(ahi >= hi - 1e-6)
+
+
+def test_inertia_of_a_box_part_is_exact(sim):
+    from grasp_gym.objects import ObjectSpec
+
+    half = np.array([0.03, 0.02, 0.01])
+    corners = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)]) * half
+    offset = np.array([0.01, 0.0, 0.0])
+    spec = ObjectSpec(
+        name="box",
+        parts=(corners + offset,),
+        urdf=None,
+        mass=0.2,
+        lateral_friction=0.8,
+        rgba=(1.0, 0.0, 0.0, 1.0),
+    )
+    sim.load_object("box", spec, (0.0, 0.0, 0.3))
+    info = sim.client.getDynamicsInfo(sim.body("box"), -1)
+    side = 2 * half
+    expected = (
+        0.2
+        / 12.0
+        * np.array(
+            [side[1] ** 2 + side[2] ** 2, side[0] ** 2 + side[2] ** 2, side[0] ** 2 + side[1] ** 2]
+        )
+    )
+    np.testing.assert_allclose(sorted(info[2]), sorted(expected), rtol=1e-6)
+    np.testing.assert_allclose(info[3], offset, atol=1e-9)  # centre of mass
+    np.testing.assert_allclose(sim.base_pose("box")[0], [0.01, 0.0, 0.3], atol=1e-9)
 
 
 def test_shapes_cached_across_reloads(sim):
