@@ -46,6 +46,8 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
         "MultiInputPolicy" if args.obs_mode == "rgb_proprio" else "CnnPolicy",
         env,
         gradient_steps=args.gradient_steps,
+        train_freq=args.train_freq,
+        learning_rate=args.learning_rate,
         variant=variant,
         risk=risk,
         exploration_steps=args.exploration_steps,
@@ -125,7 +127,11 @@ def main() -> None:
         default="rgb",
         help="rgb_proprio adds QT-Opt's gripper state (closed, height, steps left)",
     )
-    p.add_argument("--gradient-steps", type=int, default=1, help="gradient steps per env step")
+    p.add_argument(
+        "--gradient-steps", type=int, default=1, help="gradient steps per update (see --train-freq)"
+    )
+    p.add_argument("--train-freq", type=int, default=1, help="env steps between updates")
+    p.add_argument("--learning-rate", type=float, default=1e-4, help="Adam (paper: 1e-4)")
     p.add_argument("--eval-freq", type=int, default=1000)
     p.add_argument("--eval-episodes", type=int, default=20)
     p.add_argument("--test-episodes", type=int, default=100)
@@ -149,7 +155,8 @@ def main() -> None:
     lines = [
         f"BinGrasp-v0 {args.image_size}x{args.image_size}, {args.timesteps} env steps "
         f"({args.exploration_steps} scripted), obs {args.obs_mode}, batch {args.batch_size}, "
-        f"{args.gradient_steps} gradient step(s) per env step, seed {args.seed}; "
+        f"{args.gradient_steps} gradient step(s) every {args.train_freq} env step(s), "
+        f"Adam {args.learning_rate:g}, seed {args.seed}; "
         f"test objects, {args.test_episodes} episodes",
         "",
         "| policy | test success | best eval (train objects) | train time (s) |",

@@ -126,6 +126,11 @@ class Q2OptCombinedExtractor(BaseFeaturesExtractor):
     everything concatenated. For ``BinGrasp-v0``'s ``obs_mode="rgb_proprio"`` this merges QT-Opt's
     low-dimensional state (gripper closed, height, steps left) with the image features.
 
+    Unlike SB3's ``CombinedExtractor``, a non-image ``Box`` key with finite bounds is rescaled
+    from [low, high] to [−1, 1] (dimensions with low == high pass through unchanged; unbounded
+    dimensions too). BinGrasp's state mixes a height in [0, 0.3] m with a step count in [0, 20]:
+    unscaled, the few centimetres that decide when to close the gripper would be drowned out.
+
     :param observation_space: a Dict space
     :param cnn_output_dim: features per image key (None: the trunk's default)
     :param normalized_image: SB3's flag for images already in [0, 1]
@@ -144,6 +149,9 @@ class Q2OptCombinedExtractor(BaseFeaturesExtractor):
             if is_image_space(subspace, normalized_image=normalized_image):
                 extractors[key] = AutoCNN(subspace, features_dim=cnn_output_dim)
                 total += extractors[key].features_dim
+            elif isinstance(subspace, spaces.Box):
+                extractors[key] = BoxScaler(subspace)
+                total += get_flattened_obs_dim(subspace)
             else:
                 extractors[key] = nn.Flatten()
                 total += get_flattened_obs_dim(subspace)
@@ -152,6 +160,28 @@ class Q2OptCombinedExtractor(BaseFeaturesExtractor):
 
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
         return th.cat([ext(observations[k]) for k, ext in self.extractors.items()], dim=1)
+
+
+class BoxScaler(nn.Module):
+    """
+    Flattens a ``Box`` observation and maps each bounded dimension from [low, high] to [−1, 1];
+    unbounded or constant (low == high) dimensions pass through unchanged.
+
+    :param space: the Box space
+    """
+
+    def __init__(self, space: spaces.Box) -> None:
+        super().__init__()
+        low = np.asarray(space.low, dtype=np.float64).reshape(-1)
+        high = np.asarray(space.high, dtype=np.float64).reshape(-1)
+        bounded = np.isfinite(low) & np.isfinite(high) & (high > low)
+        scale = np.where(bounded, 2.0 / np.where(bounded, high - low, 1.0), 1.0)
+        shift = np.where(bounded, -1.0 - low * scale, 0.0)
+        self.register_buffer("scale", th.as_tensor(scale, dtype=th.float32))
+        self.register_buffer("shift", th.as_tensor(shift, dtype=th.float32))
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return th.flatten(x, start_dim=1).float() * self.scale + self.shift
 
 
 class CosineEmbedding(nn.Module):

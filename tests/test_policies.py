@@ -158,3 +158,34 @@ def test_bad_policy_arguments():
         MlpPolicy(OBS, spaces.Discrete(3), lr)
     with pytest.raises(ValueError, match="elites"):
         make("q2f", cem_elites=100)
+
+
+def test_box_scaler_maps_bounds_to_unit_interval():
+    from sb3_q2opt.policies import BoxScaler
+
+    space = spaces.Box(
+        low=np.array([0.0, 0.0, 0.0, -np.inf, 2.0], np.float32),
+        high=np.array([1.0, 0.3, 20.0, np.inf, 2.0], np.float32),
+    )
+    scaler = BoxScaler(space)
+    x = th.tensor([[0.0, 0.0, 0.0, 5.0, 2.0], [1.0, 0.3, 20.0, -7.0, 2.0], [0.5, 0.15, 10.0, 0, 2]])
+    y = scaler(x)
+    expected = th.tensor(
+        [[-1.0, -1.0, -1.0, 5.0, 2.0], [1.0, 1.0, 1.0, -7.0, 2.0], [0.0, 0.0, 0.0, 0.0, 2.0]]
+    )
+    assert th.allclose(y, expected, atol=1e-6)
+
+
+def test_multi_input_extractor_scales_the_state_key():
+    from sb3_q2opt.policies import BoxScaler, Q2OptCombinedExtractor
+
+    space = spaces.Dict(
+        image=spaces.Box(0, 255, (3, 64, 64), np.uint8),
+        state=spaces.Box(np.zeros(3, np.float32), np.array([1.0, 0.3, 20.0], np.float32)),
+    )
+    ext = Q2OptCombinedExtractor(space)
+    assert isinstance(ext.extractors["state"], BoxScaler)
+    obs = {"image": th.zeros(2, 3, 64, 64), "state": th.tensor([[0, 0, 0], [1, 0.3, 20.0]])}
+    out = ext(obs)
+    assert out.shape == (2, ext.features_dim)
+    assert th.allclose(out[:, -3:], th.tensor([[-1.0, -1, -1], [1, 1, 1]]), atol=1e-6)
