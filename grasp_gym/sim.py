@@ -282,8 +282,7 @@ class Sim:
                     f"got shape {part.shape}"
                 )
             hulls.append(_hull(part))
-        com, inertia_per_kg = _compound_inertia(hulls)
-        moments, axes = np.linalg.eigh(inertia_per_kg)
+        moments, axes = np.linalg.eigh(_compound_inertia(hulls))
         if np.linalg.det(axes) < 0:
             axes[:, 0] = -axes[:, 0]
         # EGL draws only meshes from files (not vertex lists); TinyRenderer draws both.
@@ -301,11 +300,10 @@ class Sim:
         shapes = _ObjectShapes(
             collision=col,
             visual=vis,
-            com=com,
             axes=_quaternion(axes),
             moments_per_kg=np.maximum(moments, 1e-12),
             # hull vertices in the inertial frame (pybullet reports a base's pose in that frame)
-            vertices=(verts - com) @ axes,
+            vertices=verts @ axes,
         )
         self._shape_cache[spec.name] = shapes
         return shapes
@@ -346,11 +344,11 @@ class Sim:
         """Add an object (an ``ObjectSpec``) as body ``name``.
 
         A procedural object (``spec.parts``) becomes one rigid body with no links: a compound
-        collision shape of its convex parts, uniform density over the parts (overlaps counted
-        once per part), the inertial frame at the centre of mass along the principal axes, and
-        the exact inertia of the parts' hulls. ``position`` and ``orientation`` place the object
-        frame (the frame of ``spec.parts``); :meth:`base_pose` reports the inertial frame, as
-        pybullet does. Shapes are cached per ``spec.name`` for the life of the client.
+        collision shape of its convex parts, the inertial frame at the object-frame origin (the
+        centre of mass, by the ``ObjectSpec`` contract) along the principal axes of the parts'
+        hulls at uniform density. ``position`` and ``orientation`` place the object frame;
+        :meth:`base_pose` reports the inertial frame (same origin, rotated to the principal
+        axes), as pybullet does. Shapes are cached per ``spec.name`` for the life of the client.
         ``random_urdfs`` objects are loaded from ``spec.urdf`` (relative to ``pybullet_data``).
         """
         c = self._c()
@@ -362,7 +360,7 @@ class Sim:
                 baseVisualShapeIndex=shapes.visual,
                 basePosition=list(position),
                 baseOrientation=list(orientation),
-                baseInertialFramePosition=shapes.com.tolist(),
+                baseInertialFramePosition=[0.0, 0.0, 0.0],  # the COM (ObjectSpec contract)
                 baseInertialFrameOrientation=list(shapes.axes),
             )
             if body >= 0:
@@ -582,23 +580,22 @@ class _ObjectShapes:
 
     collision: int
     visual: int
-    com: np.ndarray  # centre of mass in the object frame
     axes: tuple[float, float, float, float]  # principal axes (quaternion x, y, z, w)
     moments_per_kg: np.ndarray  # principal moments of inertia for a mass of 1 kg
     vertices: np.ndarray  # hull vertices in the inertial frame
 
 
-def _compound_inertia(
-    hulls: list[tuple[np.ndarray, np.ndarray, np.ndarray, float]],
-) -> tuple[np.ndarray, np.ndarray]:
-    """Centre of mass and inertia tensor (about it, per kg) of convex parts of uniform density.
+def _compound_inertia(hulls: list[tuple[np.ndarray, np.ndarray, np.ndarray, float]]) -> np.ndarray:
+    """Inertia tensor about the object-frame origin, per kg, of convex parts of uniform density.
 
-    Each hull is split into tetrahedra (its centroid and a face); a tetrahedron with corners p_k
-    and volume V has the second moment ∫ x xᵀ dV = V/20 · (Σ_k p_k p_kᵀ + s sᵀ), s = Σ_k p_k
-    (Tonon 2004, "Explicit exact formulas for the 3-D tetrahedron inertia tensor").
+    The origin is the centre of mass by the ``ObjectSpec`` contract (:mod:`grasp_gym.objects`
+    computes it with overlaps counted once); here overlapping volume counts once per part, a
+    small error in the moments only. Each hull is split into tetrahedra (its centroid and a
+    face); a tetrahedron with corners p_k and volume V has the second moment
+    ∫ x xᵀ dV = V/20 · (Σ_k p_k p_kᵀ + s sᵀ), s = Σ_k p_k (Tonon 2004, "Explicit exact formulas
+    for the 3-D tetrahedron inertia tensor in terms of its vertex coordinates").
     """
     volume = 0.0
-    first = np.zeros(3)
     second = np.zeros((3, 3))
     for verts, tris, centroid, vol in hulls:
         a, b, c = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
@@ -609,10 +606,8 @@ def _compound_inertia(
         outer = np.einsum("tki,tkj->tij", corners, corners) + np.einsum("ti,tj->tij", s, s)
         second += np.einsum("t,tij->ij", vols / 20.0, outer)
         volume += float(vol)
-        first += float(vol) * centroid
-    com = first / volume
-    cov = second / volume - np.outer(com, com)  # per unit mass, about the centre of mass
-    return com, np.trace(cov) * np.eye(3) - cov
+    cov = second / volume  # ∫ x xᵀ dm per kg
+    return np.trace(cov) * np.eye(3) - cov
 
 
 def _quaternion(rot: np.ndarray) -> tuple[float, float, float, float]:

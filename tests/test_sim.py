@@ -141,10 +141,9 @@ def test_inertia_of_a_box_part_is_exact(sim):
 
     half = np.array([0.03, 0.02, 0.01])
     corners = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)]) * half
-    offset = np.array([0.01, 0.0, 0.0])
     spec = ObjectSpec(
         name="box",
-        parts=(corners + offset,),
+        parts=(corners,),
         urdf=None,
         mass=0.2,
         lateral_friction=0.8,
@@ -161,8 +160,8 @@ def test_inertia_of_a_box_part_is_exact(sim):
         )
     )
     np.testing.assert_allclose(sorted(info[2]), sorted(expected), rtol=1e-6)
-    np.testing.assert_allclose(info[3], offset, atol=1e-9)  # centre of mass
-    np.testing.assert_allclose(sim.base_pose("box")[0], [0.01, 0.0, 0.3], atol=1e-9)
+    np.testing.assert_allclose(info[3], 0.0, atol=1e-9)  # the COM is the object-frame origin
+    np.testing.assert_allclose(sim.base_pose("box")[0], [0.0, 0.0, 0.3], atol=1e-9)
 
 
 def test_shapes_cached_across_reloads(sim):
