@@ -9,7 +9,12 @@ deterministic CEM. The scripted exploration policy, scored on the same test epis
     python benchmarks/learn_bingrasp.py --timesteps 20000 --variants q2f --risk "wang(-0.75)"
 
 Writes ``<out>/results.md`` (the table), ``<out>/<variant>/eval.csv`` and a plot of all learning
-curves, ``<out>/learning_curves.png``.
+curves, ``<out>/learning_curves.png``. Variants run as separate processes (one per core) are put
+into one table and one plot afterwards with ``--combine``:
+
+    python benchmarks/learn_bingrasp.py --variants qtopt --out runs/a &
+    python benchmarks/learn_bingrasp.py --variants q2f --out runs/b &
+    wait; python benchmarks/learn_bingrasp.py --combine runs/a runs/b --out runs/all
 """
 
 from __future__ import annotations
@@ -83,6 +88,68 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
     }
 
 
+def read_results(run_out: Path) -> tuple[str, float, list[dict]]:
+    """(header line, scripted success, rows) of the ``results.md`` a run wrote into ``run_out``."""
+    path = run_out / "results.md"
+    if not path.is_file():
+        raise SystemExit(f"--combine: {path} does not exist (is {run_out} a finished run's --out?)")
+    lines = path.read_text().splitlines()
+    scripted, rows = float("nan"), []
+    for line in lines:
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if not line.startswith("| ") or len(cells) != 4 or cells[0] == "policy":
+            continue
+        if cells[0] == "scripted exploration":
+            scripted = float(cells[1])
+            continue
+        rows.append(
+            {
+                "name": cells[0],
+                "test_success": float(cells[1]),
+                "best_eval": float(cells[2]),
+                "train_s": float(cells[3]),
+                "csv": run_out / cells[0].replace("(", "").replace(")", "") / "eval.csv",
+            }
+        )
+    return lines[0], scripted, rows
+
+
+def write_table(header: str, scripted: float, results: list[dict], out: Path) -> str:
+    """Write ``out/results.md`` (header line, then the table) and return its text."""
+    lines = [
+        header,
+        "",
+        "| policy | test success | best eval (train objects) | train time (s) |",
+        "|---|---|---|---|",
+        f"| scripted exploration | {scripted:.2f} | | |",
+    ]
+    for r in results:
+        lines.append(
+            f"| {r['name']} | {r['test_success']:.2f} | {r['best_eval']:.2f} | {r['train_s']:.0f} |"
+        )
+    table = "\n".join(lines)
+    (out / "results.md").write_text(table + "\n")
+    return table
+
+
+def combine(dirs: list[str], out: Path) -> None:
+    """One table and one plot from runs made with the same settings in separate processes."""
+    header, scripted, results = None, None, []
+    for d in dirs:
+        h, sc, rows = read_results(Path(d))
+        if header is not None and (h != header or sc != scripted):
+            raise SystemExit(
+                f"--combine: {d} was run with other settings or test episodes:\n  {h} "
+                f"(scripted {sc})\nvs\n  {header} (scripted {scripted})"
+            )
+        header, scripted = h, sc
+        results += rows
+    out.mkdir(parents=True, exist_ok=True)
+    table = write_table(header, scripted, results, out)
+    plot(results, scripted, out / "learning_curves.png")
+    print(table)
+
+
 def plot(results: list[dict], scripted: float, path: Path) -> None:
     import matplotlib
 
@@ -139,7 +206,16 @@ def main() -> None:
     p.add_argument("--out", default="runs/learn_bingrasp")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--combine",
+        nargs="+",
+        metavar="DIR",
+        help="no training: merge the results.md and curves of finished runs (their --out dirs)",
+    )
     args = p.parse_args()
+    if args.combine:
+        combine(args.combine, Path(args.out))
+        return
     if args.threads:
         import torch
 
@@ -152,23 +228,14 @@ def main() -> None:
 
     scripted = _scripted_success("BinGrasp-v0", test_kwargs, args.test_episodes, args.seed + 2)
     results = [train_variant(v, args.risk, args, out) for v in args.variants]
-    lines = [
+    header = (
         f"BinGrasp-v0 {args.image_size}x{args.image_size}, {args.timesteps} env steps "
         f"({args.exploration_steps} scripted), obs {args.obs_mode}, batch {args.batch_size}, "
         f"{args.gradient_steps} gradient step(s) every {args.train_freq} env step(s), "
         f"Adam {args.learning_rate:g}, seed {args.seed}; "
-        f"test objects, {args.test_episodes} episodes",
-        "",
-        "| policy | test success | best eval (train objects) | train time (s) |",
-        "|---|---|---|---|",
-        f"| scripted exploration | {scripted:.2f} | | |",
-    ]
-    for r in results:
-        lines.append(
-            f"| {r['name']} | {r['test_success']:.2f} | {r['best_eval']:.2f} | {r['train_s']:.0f} |"
-        )
-    table = "\n".join(lines)
-    (out / "results.md").write_text(table + "\n")
+        f"test objects, {args.test_episodes} episodes"
+    )
+    table = write_table(header, scripted, results, out)
     plot(results, scripted, out / "learning_curves.png")
     print(table)
 
