@@ -150,28 +150,48 @@ def combine(dirs: list[str], out: Path) -> None:
     print(table)
 
 
+def _rollout_curve(run_dir: Path) -> tuple[list[int], list[float]]:
+    """Success of the training episodes (SB3's ``rollout/success_rate``: the last 100 episodes)."""
+    path = run_dir / "logs" / "progress.csv"
+    if not path.is_file():
+        return [], []
+    xs, ys = [], []
+    with open(path) as fh:
+        for row in csv.DictReader(fh):
+            if row.get("rollout/success_rate") and row.get("time/total_timesteps"):
+                xs.append(int(float(row["time/total_timesteps"])))
+                ys.append(float(row["rollout/success_rate"]))
+    return xs, ys
+
+
 def plot(results: list[dict], scripted: float, path: Path) -> None:
+    """Left: deterministic evaluations; right: the training episodes themselves."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=100)
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 3.8), dpi=100, sharey=True)
     for r in results:
         with open(r["csv"]) as fh:
             rows = list(csv.DictReader(fh))
-        ax.plot(
+        (line,) = ax.plot(
             [int(x["timesteps"]) for x in rows],
             [float(x["success_rate"]) for x in rows],
             marker="o",
             ms=3,
             label=r["name"],
         )
-    ax.axhline(scripted, color="gray", ls="--", label=f"scripted ({scripted:.0%}, test objects)")
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("success rate (train objects, deterministic)")
-    ax.set_ylim(-0.02, 1.02)
-    ax.grid(alpha=0.3)
+        xs, ys = _rollout_curve(Path(r["csv"]).parent)
+        ax2.plot(xs, ys, color=line.get_color(), lw=1.2, label=r["name"])
+    for a in (ax, ax2):
+        a.axhline(scripted, color="gray", ls="--", label=f"scripted ({scripted:.0%}, test objects)")
+        a.set_xlabel("environment steps")
+        a.set_ylim(-0.02, 1.02)
+        a.grid(alpha=0.3)
+    ax.set_ylabel("success rate")
+    ax.set_title("evaluations: deterministic CEM, train objects", fontsize=9)
+    ax2.set_title("training episodes (scripted, then ε-greedy): last 100", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
