@@ -23,7 +23,10 @@ from typing import Any
 import numpy as np
 import pybullet
 import pybullet_data
+import trimesh
 from pybullet_utils import bullet_client
+
+from grasp_gym.objects import _hull as _convex_hull
 
 RENDERERS = ("auto", "egl", "tiny")
 
@@ -281,7 +284,10 @@ class Sim:
                     f"object {spec.name!r}: part {i} must be a (V>=4, 3) vertex array, "
                     f"got shape {part.shape}"
                 )
-            hulls.append(_hull(part))
+            faces = spec.faces[i] if len(spec.faces) == len(spec.parts) else None
+            if faces is None:  # not a hull given with its faces: take the points' convex hull
+                part, faces = _convex_hull(part)[:2]
+            hulls.append((part, np.asarray(faces, dtype=np.int64)))
         moments, axes = np.linalg.eigh(_compound_inertia(hulls))
         if np.linalg.det(axes) < 0:
             axes[:, 0] = -axes[:, 0]
@@ -308,7 +314,7 @@ class Sim:
         self._shape_cache[spec.name] = shapes
         return shapes
 
-    def _write_obj(self, hulls: list[tuple[np.ndarray, np.ndarray, np.ndarray, float]]) -> str:
+    def _write_obj(self, hulls: list[tuple[np.ndarray, np.ndarray]]) -> str:
         """The parts' hulls as one OBJ file (one ``o`` group per part, flat-shaded faces)."""
         if self._mesh_dir is None:
             self._mesh_dir = tempfile.mkdtemp(prefix="grasp_gym_meshes_")
@@ -316,7 +322,7 @@ class Sim:
         self._mesh_count += 1
         lines: list[str] = []
         v_off = n_off = 0
-        for k, (verts, tris, _, _) in enumerate(hulls):
+        for k, (verts, tris) in enumerate(hulls):
             a, b, cc = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
             normals = np.cross(b - a, cc - a)
             normals /= np.linalg.norm(normals, axis=1, keepdims=True)
@@ -585,29 +591,20 @@ class _ObjectShapes:
     vertices: np.ndarray  # hull vertices in the inertial frame
 
 
-def _compound_inertia(hulls: list[tuple[np.ndarray, np.ndarray, np.ndarray, float]]) -> np.ndarray:
+def _compound_inertia(hulls: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
     """Inertia tensor about the object-frame origin, per kg, of convex parts of uniform density.
 
     The origin is the centre of mass by the ``ObjectSpec`` contract (:mod:`grasp_gym.objects`
     computes it with overlaps counted once); here overlapping volume counts once per part, a
-    small error in the moments only. Each hull is split into tetrahedra (its centroid and a
-    face); a tetrahedron with corners p_k and volume V has the second moment
-    ∫ x xᵀ dV = V/20 · (Σ_k p_k p_kᵀ + s sᵀ), s = Σ_k p_k (Tonon 2004, "Explicit exact formulas
-    for the 3-D tetrahedron inertia tensor in terms of its vertex coordinates").
+    small error in the moments only. Each part's tensor is trimesh's exact closed-surface
+    integral about that point.
     """
-    volume = 0.0
-    second = np.zeros((3, 3))
-    for verts, tris, centroid, vol in hulls:
-        a, b, c = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
-        o = np.broadcast_to(centroid, a.shape)
-        vols = np.einsum("ij,ij->i", a - o, np.cross(b - o, c - o)) / 6.0
-        corners = np.stack([o, a, b, c], axis=1)  # (T, 4, 3)
-        s = corners.sum(axis=1)
-        outer = np.einsum("tki,tkj->tij", corners, corners) + np.einsum("ti,tj->tij", s, s)
-        second += np.einsum("t,tij->ij", vols / 20.0, outer)
-        volume += float(vol)
-    cov = second / volume  # ∫ x xᵀ dm per kg
-    return np.trace(cov) * np.eye(3) - cov
+    inertia, volume = np.zeros((3, 3)), 0.0
+    for verts, tris in hulls:
+        props = trimesh.triangles.mass_properties(verts[tris], density=1.0, center_mass=np.zeros(3))
+        inertia += props.inertia
+        volume += float(props.volume)
+    return inertia / volume
 
 
 def _quaternion(rot: np.ndarray) -> tuple[float, float, float, float]:
@@ -616,26 +613,6 @@ def _quaternion(rot: np.ndarray) -> tuple[float, float, float, float]:
 
     x, y, z, w = Rotation.from_matrix(rot).as_quat()
     return float(x), float(y), float(z), float(w)
-
-
-def _hull(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """Convex hull of ``points``: vertices, outward-wound triangles, centroid and volume."""
-    from scipy.spatial import ConvexHull
-
-    hull = ConvexHull(points)
-    verts = points[hull.vertices]
-    remap = {int(v): i for i, v in enumerate(hull.vertices)}
-    tris = np.array([[remap[int(i)] for i in s] for s in hull.simplices], dtype=np.int64)
-    inside = verts.mean(axis=0)
-    a, b, cc = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
-    flip = np.einsum("ij,ij->i", np.cross(b - a, cc - a), a - inside) < 0
-    tris[flip] = tris[flip][:, ::-1]
-    a, b, cc = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
-    # Signed tetrahedra (inside point, triangle) give the volume and the centroid.
-    vols = np.einsum("ij,ij->i", a - inside, np.cross(b - inside, cc - inside)) / 6.0
-    volume = float(vols.sum())
-    centroid = inside + ((a + b + cc - 3 * inside) / 4.0 * vols[:, None]).sum(axis=0) / volume
-    return verts, tris, centroid, volume
 
 
 __all__ = ["AUTO_EGL_MIN_SIZE", "Camera", "Contact", "RENDERERS", "Sim"]
