@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
+import os
 import time
 from pathlib import Path
 
@@ -89,33 +91,18 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
 
 
 def read_results(run_out: Path) -> tuple[str, float, list[dict]]:
-    """(header line, scripted success, rows) of the ``results.md`` a run wrote into ``run_out``."""
-    path = run_out / "results.md"
+    """(header line, scripted success, rows) from the ``results.json`` of a finished run."""
+    path = run_out / "results.json"
     if not path.is_file():
         raise SystemExit(f"--combine: {path} does not exist (is {run_out} a finished run's --out?)")
-    lines = path.read_text().splitlines()
-    scripted, rows = float("nan"), []
-    for line in lines:
-        cells = [c.strip() for c in line.strip().strip("|").split("|")]
-        if not line.startswith("| ") or len(cells) != 4 or cells[0] == "policy":
-            continue
-        if cells[0] == "scripted exploration":
-            scripted = float(cells[1])
-            continue
-        rows.append(
-            {
-                "name": cells[0],
-                "test_success": float(cells[1]),
-                "best_eval": float(cells[2]),
-                "train_s": float(cells[3]),
-                "csv": run_out / cells[0].replace("(", "").replace(")", "") / "eval.csv",
-            }
-        )
-    return lines[0], scripted, rows
+    saved = json.loads(path.read_text())
+    rows = [{**r, "csv": run_out / r["csv"]} for r in saved["results"]]
+    return saved["header"], float(saved["scripted"]), rows
 
 
 def write_table(header: str, scripted: float, results: list[dict], out: Path) -> str:
-    """Write ``out/results.md`` (header line, then the table) and return its text."""
+    """Write ``out/results.md`` (header line, then the table) and ``out/results.json`` (the same,
+    for ``--combine``, eval.csv paths relative to ``out``); return the table's text."""
     lines = [
         header,
         "",
@@ -129,6 +116,9 @@ def write_table(header: str, scripted: float, results: list[dict], out: Path) ->
         )
     table = "\n".join(lines)
     (out / "results.md").write_text(table + "\n")
+    rows = [{**r, "csv": os.path.relpath(r["csv"], out)} for r in results]
+    saved = {"header": header, "scripted": scripted, "results": rows}
+    (out / "results.json").write_text(json.dumps(saved, indent=1) + "\n")
     return table
 
 
