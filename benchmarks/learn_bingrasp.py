@@ -8,9 +8,10 @@ deterministic CEM. The scripted exploration policy, scored on the same test epis
     python benchmarks/learn_bingrasp.py                       # the table in docs/results.md
     python benchmarks/learn_bingrasp.py --timesteps 20000 --variants q2f --risk "wang(-0.75)"
 
-Writes ``<out>/results.md`` (the table), ``<out>/<variant>/eval.csv`` and a plot of all learning
-curves, ``<out>/learning_curves.png``. Variants run as separate processes (one per core) are put
-into one table and one plot afterwards with ``--combine``:
+Writes ``<out>/results.md`` (the table), ``<out>/results.json`` (the same, for ``--combine``),
+``<out>/<variant>/eval.csv`` and a plot of all learning curves, ``<out>/learning_curves.png``.
+Variants run as separate processes (one per core) are put into one table and one plot afterwards
+with ``--combine``:
 
     python benchmarks/learn_bingrasp.py --variants qtopt --out runs/a &
     python benchmarks/learn_bingrasp.py --variants q2f --out runs/b &
@@ -220,7 +221,7 @@ def main() -> None:
         "--combine",
         nargs="+",
         metavar="DIR",
-        help="no training: merge the results.md and curves of finished runs (their --out dirs)",
+        help="no training: merge the results.json and curves of finished runs (their --out dirs)",
     )
     args = p.parse_args()
     if args.combine:
