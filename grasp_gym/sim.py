@@ -291,9 +291,13 @@ class Sim:
         moments, axes = np.linalg.eigh(_compound_inertia(hulls))
         if np.linalg.det(axes) < 0:
             axes[:, 0] = -axes[:, 0]
-        # EGL draws only meshes from files (not vertex lists); TinyRenderer draws both.
+        # EGL draws only meshes from files (not vertex lists); TinyRenderer draws both. The
+        # collision file lists each hull vertex once (see _write_obj): pybullet adds a hull point
+        # per triangle corner and never gives the unused capacity back.
+        col_path = self._write_obj(hulls, points_only=True)
+        col = c.createCollisionShape(pybullet.GEOM_MESH, fileName=col_path)
+        os.remove(col_path)  # parsed; only the visual's file is read again (EGL)
         path = self._write_obj(hulls)
-        col = c.createCollisionShape(pybullet.GEOM_MESH, fileName=path)
         vis = c.createVisualShape(
             pybullet.GEOM_MESH,
             fileName=path,
@@ -314,20 +318,38 @@ class Sim:
         self._shape_cache[spec.name] = shapes
         return shapes
 
-    def _write_obj(self, hulls: list[tuple[np.ndarray, np.ndarray]]) -> str:
-        """The parts' hulls as one OBJ file (one ``o`` group per part, flat-shaded faces)."""
+    def _write_obj(
+        self, hulls: list[tuple[np.ndarray, np.ndarray]], points_only: bool = False
+    ) -> str:
+        """The parts' hulls as one OBJ file, one ``o`` group per part.
+
+        For the visual (default): the hulls' triangles, flat-shaded. For collision
+        (``points_only``): each hull's vertices referenced once, three to a (possibly degenerate)
+        triangle. pybullet's OBJ loader turns each group into the convex hull of the points its
+        faces reference, so both files give the same hulls; but it adds one point per triangle
+        corner (about 6 per vertex for a closed hull) and keeps that capacity for the life of the
+        process: 9.5 kB per hull with the triangles against 3.5 kB with the points only (measured
+        with the train objects; see docs/env.md, "Memory").
+        """
         if self._mesh_dir is None:
             self._mesh_dir = tempfile.mkdtemp(prefix="grasp_gym_meshes_")
-        path = os.path.join(self._mesh_dir, f"object{self._mesh_count}.obj")
+        kind = "collision" if points_only else "visual"
+        path = os.path.join(self._mesh_dir, f"object{self._mesh_count}_{kind}.obj")
         self._mesh_count += 1
         lines: list[str] = []
         v_off = n_off = 0
         for k, (verts, tris) in enumerate(hulls):
+            lines.append(f"o part{k}")
+            lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in verts]
+            if points_only:
+                idx = np.arange(len(verts))
+                idx = np.concatenate([idx, np.full(-len(idx) % 3, idx[-1])]).reshape(-1, 3)
+                lines += [f"f {a + 1 + v_off} {b + 1 + v_off} {d + 1 + v_off}" for a, b, d in idx]
+                v_off += len(verts)
+                continue
             a, b, cc = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
             normals = np.cross(b - a, cc - a)
             normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-            lines.append(f"o part{k}")
-            lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in verts]
             lines += [f"vn {x:.6f} {y:.6f} {z:.6f}" for x, y, z in normals]
             lines += [
                 f"f {t[0] + 1 + v_off}//{j + 1 + n_off} {t[1] + 1 + v_off}//{j + 1 + n_off} "

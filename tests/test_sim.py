@@ -136,6 +136,28 @@ def test_bounds_are_the_hull_vertices_in_the_world(sim):
     assert np.all(alo <= lo + 1e-6) and np.all(ahi >= hi - 1e-6)
 
 
+def test_collision_hulls_are_the_spec_parts(sim):
+    # Each child of the compound collision shape has exactly its part's hull vertices (pybullet
+    # builds the collision hulls from a points-only file, the visual from the triangles).
+    objs = ObjectSet("procedural", "train", 0)
+    for index in range(12):
+        spec = objs[index]
+        sim.load_object("obj", spec, (0.0, 0.0, 0.5))
+        body = sim.body("obj")
+        # the mesh data is in the inertial frame, the parts in the object frame: rotate them
+        rot = np.asarray(sim.client.getMatrixFromQuaternion(sim.base_pose("obj")[1])).reshape(3, 3)
+        for k, part in enumerate(spec.parts):
+            count, verts = sim.client.getMeshData(body, -1, collisionShapeIndex=k)
+            got = np.asarray(verts) @ rot.T  # back to the object frame
+            want = np.asarray(part)
+            assert count == len(want), f"object {index}, part {k}: {count} vs {len(want)} vertices"
+            dist = np.linalg.norm(got[:, None, :] - want[None, :, :], axis=2)
+            # same point sets: every vertex has a partner within 20 µm, both ways (the file has
+            # 6 digits, pybullet's transforms are float32; parts are centimetres across)
+            assert dist.min(axis=0).max() < 2e-5 and dist.min(axis=1).max() < 2e-5
+        sim.remove_body("obj")
+
+
 def test_inertia_of_a_box_part_is_exact(sim):
     from grasp_gym.objects import ObjectSpec
 
