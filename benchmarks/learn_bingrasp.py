@@ -9,7 +9,9 @@ deterministic CEM. The scripted exploration policy, scored on the same test epis
     python benchmarks/learn_bingrasp.py --timesteps 20000 --variants q2f --risk "wang(-0.75)"
 
 Writes ``<out>/results.md`` (the table), ``<out>/results.json`` (the same, for ``--combine``),
-``<out>/<variant>/eval.csv`` and a plot of all learning curves, ``<out>/learning_curves.png``.
+``<out>/<variant>/eval.csv``, ``<out>/<variant>/model.zip`` (the final model) and
+``best_model.zip`` (the checkpoint with the best evaluation on train objects; the table scores
+both on the test objects), and a plot of all learning curves, ``<out>/learning_curves.png``.
 Variants run as separate processes (one per core) are put into one table and one plot afterwards
 with ``--combine``:
 
@@ -72,6 +74,7 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
         eval_freq=args.eval_freq,
         deterministic=True,
         callback_after_eval=rows.make(),
+        best_model_save_path=str(run_dir),  # best_model.zip: the best evaluation so far
         verbose=0,
     )
     t0 = time.time()
@@ -80,11 +83,17 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
     model.save(run_dir / "model.zip")
     test_env = make_vec_env("BinGrasp-v0", n_envs=1, seed=args.seed + 2, env_kwargs=test_kwargs)
     test = _run_episodes(model, test_env, args.test_episodes)
+    test_best = float("nan")
+    if (run_dir / "best_model.zip").is_file():  # model selection on train objects, test held out
+        best = Q2Opt.load(run_dir / "best_model.zip", device=model.device)
+        test_env.seed(args.seed + 2)  # the same test episodes as the final model's
+        test_best = float(np.mean(_run_episodes(best, test_env, args.test_episodes)))
     for e in (env, eval_env, test_env):
         e.close()
     return {
         "name": name,
         "test_success": float(np.mean(test)),
+        "test_success_best": test_best,
         "best_eval": max((r["success_rate"] for r in rows.rows), default=float("nan")),
         "train_s": train_s,
         "csv": run_dir / "eval.csv",
@@ -107,13 +116,17 @@ def write_table(header: str, scripted: float, results: list[dict], out: Path) ->
     lines = [
         header,
         "",
-        "| policy | test success | best eval (train objects) | train time (s) |",
-        "|---|---|---|---|",
-        f"| scripted exploration | {scripted:.2f} | | |",
+        "| policy | test success, final model | best eval (train objects) | test success, "
+        "best-eval checkpoint | train time (s) |",
+        "|---|---|---|---|---|",
+        f"| scripted exploration | {scripted:.2f} | | | |",
     ]
     for r in results:
+        best = r.get("test_success_best", float("nan"))  # absent in older results.json
+        best_s = "" if best != best else f"{best:.2f}"
         lines.append(
-            f"| {r['name']} | {r['test_success']:.2f} | {r['best_eval']:.2f} | {r['train_s']:.0f} |"
+            f"| {r['name']} | {r['test_success']:.2f} | {r['best_eval']:.2f} | {best_s} | "
+            f"{r['train_s']:.0f} |"
         )
     table = "\n".join(lines)
     (out / "results.md").write_text(table + "\n")
