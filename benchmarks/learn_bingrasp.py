@@ -10,8 +10,9 @@ deterministic CEM. The scripted exploration policy, scored on the same test epis
 
 Writes ``<out>/results.md`` (the table), ``<out>/results.json`` (the same, for ``--combine``),
 ``<out>/<variant>/eval.csv``, ``<out>/<variant>/model.zip`` (the final model) and
-``best_model.zip`` (the checkpoint with the best evaluation on train objects; the table scores
-both on the test objects), and a plot of all learning curves, ``<out>/learning_curves.png``.
+``best_model.zip`` (the checkpoint with the highest evaluation success rate on train objects;
+the table scores both on the test objects), and a plot of all learning curves,
+``<out>/learning_curves.png``.
 Variants run as separate processes (one per core) are put into one table and one plot afterwards
 with ``--combine``:
 
@@ -25,6 +26,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import os
 import time
 from pathlib import Path
@@ -33,7 +35,7 @@ import numpy as np
 
 
 def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out: Path) -> dict:
-    from stable_baselines3.common.callbacks import EvalCallback
+    from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.logger import configure
 
@@ -68,13 +70,30 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
     eval_env = model._wrap_env(eval_env)  # the training env's wrappers (VecTransposeImage)
     model.set_logger(configure(str(run_dir / "logs"), ["csv"]))
     rows = _EvalCsvCallback(run_dir / "eval.csv")
+
+    class _KeepBestSuccess(BaseCallback):
+        """Save ``best_model.zip`` when an evaluation's success rate beats every earlier one.
+
+        (EvalCallback's own ``best_model_save_path`` ranks by mean reward, and on BinGrasp a
+        policy that stops at once, -0.01, outranks one that grasps 15% of the time over 20
+        penalised steps.)
+        """
+
+        best = -1.0
+
+        def _on_step(self) -> bool:
+            rate = rows.rows[-1]["success_rate"]
+            if rate > self.best:
+                self.best = rate
+                self.model.save(run_dir / "best_model.zip")
+            return True
+
     cb = EvalCallback(
         eval_env,
         n_eval_episodes=args.eval_episodes,
         eval_freq=args.eval_freq,
         deterministic=True,
-        callback_after_eval=rows.make(),
-        best_model_save_path=str(run_dir),  # best_model.zip: the best evaluation so far
+        callback_after_eval=CallbackList([rows.make(), _KeepBestSuccess()]),
         verbose=0,
     )
     t0 = time.time()
@@ -123,7 +142,7 @@ def write_table(header: str, scripted: float, results: list[dict], out: Path) ->
     ]
     for r in results:
         best = r.get("test_success_best", float("nan"))  # absent in older results.json
-        best_s = "" if best != best else f"{best:.2f}"
+        best_s = "" if math.isnan(best) else f"{best:.2f}"
         lines.append(
             f"| {r['name']} | {r['test_success']:.2f} | {r['best_eval']:.2f} | {best_s} | "
             f"{r['train_s']:.0f} |"
