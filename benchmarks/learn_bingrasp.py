@@ -62,6 +62,7 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
         learning_rate=args.learning_rate,
         variant=variant,
         risk=risk,
+        policy_tau_sampling=args.policy_tau_sampling,
         exploration_steps=args.exploration_steps,
         batch_size=args.batch_size,
         seed=args.seed,
@@ -227,6 +228,12 @@ def main() -> None:
     )
     p.add_argument("--variants", nargs="+", default=["qtopt", "q2r", "q2f"])
     p.add_argument("--risk", default=None, help="risk spec for q2f/q2r runs")
+    p.add_argument(
+        "--policy-tau-sampling",
+        choices=("stratified", "uniform"),
+        default="stratified",
+        help="q2f: how the K levels tau'' scored by CEM are drawn (Q2Opt's policy_tau_sampling)",
+    )
     p.add_argument("--timesteps", type=int, default=6000)
     p.add_argument("--exploration-steps", type=int, default=2000)
     p.add_argument("--batch-size", type=int, default=64)

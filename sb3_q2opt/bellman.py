@@ -58,6 +58,16 @@ def _check_variant(variant: str) -> str:
     return variant
 
 
+TAU_SAMPLINGS = ("stratified", "uniform")
+
+
+def check_tau_sampling(tau_sampling: Any) -> str:
+    """Validate a ``tau_sampling`` setting ("stratified" or "uniform")."""
+    if tau_sampling not in TAU_SAMPLINGS:
+        raise ValueError(f"unknown tau_sampling {tau_sampling!r}; expected one of {TAU_SAMPLINGS}")
+    return str(tau_sampling)
+
+
 def _resolve_risk(variant: str, risk: Any, n_quantiles: int) -> tuple[Any, th.Tensor | None]:
     """(distortion for q2f or None, ψ weights for q2r or None)."""
     if risk is None:
@@ -97,13 +107,18 @@ class CEMActionSelector:
     - qtopt: ψ(q) = sigmoid(logit) (QT-Opt's Q in [0, 1]).
     - q2r: ψ(q) = (1/N) Σ_i w_i q_i over the fixed midpoints, w = 1 (neutral) or risk weights.
     - q2f: K levels τ'' ~ U[0, 1] per state (shared by all CEM samples of that state), distorted
-      by β, ψ = mean over them.
+      by β, ψ = mean over them. ``tau_sampling="stratified"`` (default) draws one level in each of
+      the K strata [k/K, (k+1)/K): each level is still U[0, 1]-distributed and ψ stays an unbiased
+      estimate of the (distorted) mean, but its variance is far lower than with K independent
+      levels (``"uniform"``, the paper's literal τ'' ~ U[0, 1]; see docs/algorithm.md for why that
+      matters for the argmax).
 
     :param variant: "qtopt", "q2r" or "q2f"
     :param cem: a :class:`sb3_q2opt.cem.CEM`
     :param n_policy_quantiles: K for q2f
     :param distortion: β for q2f (None: neutral)
     :param weights: (N,) ψ weights for q2r (None: the mean)
+    :param tau_sampling: q2f: "stratified" (one τ'' per stratum) or "uniform" (K independent)
     """
 
     def __init__(
@@ -113,12 +128,14 @@ class CEMActionSelector:
         n_policy_quantiles: int = 32,
         distortion: Any = None,
         weights: th.Tensor | None = None,
+        tau_sampling: str = "stratified",
     ) -> None:
         self.variant = _check_variant(variant)
         self.cem = cem
         self.n_policy_quantiles = int(n_policy_quantiles)
         self.distortion = distortion
         self.weights = weights
+        self.tau_sampling = check_tau_sampling(tau_sampling)
 
     @classmethod
     def from_settings(
@@ -132,6 +149,7 @@ class CEMActionSelector:
         n_quantiles: int = 100,
         n_policy_quantiles: int = 32,
         risk: Any = None,
+        tau_sampling: str = "stratified",
     ) -> CEMActionSelector:
         """
         Build the CEM and resolve ``risk`` (see :class:`sb3_q2opt.Q2Opt`).
@@ -145,21 +163,35 @@ class CEMActionSelector:
         :param n_quantiles: N of q2r (length of the weights)
         :param n_policy_quantiles: K of q2f
         :param risk: spec, callable, or (q2r) weights
+        :param tau_sampling: q2f: "stratified" or "uniform" τ''
         """
         from sb3_q2opt.cem import CEM
 
         _check_variant(variant)
         beta, weights = _resolve_risk(variant, risk, n_quantiles)
         cem = CEM(action_dim, binary_dims, iterations=iterations, samples=samples, elites=elites)
-        return cls(variant, cem, n_policy_quantiles, distortion=beta, weights=weights)
+        return cls(
+            variant,
+            cem,
+            n_policy_quantiles,
+            distortion=beta,
+            weights=weights,
+            tau_sampling=tau_sampling,
+        )
 
     def policy_taus(
         self, batch_size: int, device: th.device | str, generator: th.Generator | None = None
     ) -> th.Tensor | None:
-        """β(τ'') with τ'' ~ U[0, 1], shape (B, K), for q2f; None for the other variants."""
+        """β(τ'') with τ'' ~ U[0, 1], shape (B, K), for q2f; None for the other variants.
+
+        Stratified: τ''_k = (k + u_k) / K with u_k ~ U[0, 1], k = 0 … K − 1, per state.
+        """
         if self.variant != "q2f":
             return None
-        taus = th.rand(batch_size, self.n_policy_quantiles, device=device, generator=generator)
+        k = self.n_policy_quantiles
+        taus = th.rand(batch_size, k, device=device, generator=generator)
+        if self.tau_sampling == "stratified":
+            taus = (th.arange(k, device=device, dtype=taus.dtype) + taus) / k
         if self.distortion is not None:
             taus = self.distortion(taus, generator=generator)
         return taus
@@ -210,7 +242,9 @@ class BellmanUpdater:
     :param n_policy_quantiles: K of q2f's τ'' (paper: 32)
     :param risk: as for :class:`sb3_q2opt.Q2Opt` (q2f distortion / q2r weights)
     :param n_quantiles: N of q2r (paper: 100)
-    :param selector: a ready :class:`CEMActionSelector` (overrides cem, risk, n_policy_quantiles)
+    :param selector: a ready :class:`CEMActionSelector` (overrides cem, risk, n_policy_quantiles,
+        tau_sampling)
+    :param tau_sampling: q2f: "stratified" (default) or "uniform" τ'' (:class:`CEMActionSelector`)
     """
 
     def __init__(
@@ -223,6 +257,7 @@ class BellmanUpdater:
         risk: Any = None,
         n_quantiles: int = 100,
         selector: CEMActionSelector | None = None,
+        tau_sampling: str = "stratified",
     ) -> None:
         self.variant = _check_variant(variant)
         if not 0.0 <= float(gamma) <= 1.0:
@@ -236,7 +271,9 @@ class BellmanUpdater:
             if cem is None:
                 raise ValueError("BellmanUpdater needs a CEM (cem=...) or a selector")
             beta, weights = _resolve_risk(variant, risk, n_quantiles)
-            selector = CEMActionSelector(variant, cem, n_policy_quantiles, beta, weights)
+            selector = CEMActionSelector(
+                variant, cem, n_policy_quantiles, beta, weights, tau_sampling=tau_sampling
+            )
         elif selector.variant != variant:
             raise ValueError(f"selector variant {selector.variant!r} != {variant!r}")
         self.selector = selector

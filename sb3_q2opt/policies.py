@@ -381,6 +381,8 @@ class Q2OptPolicy(BasePolicy):
         quantiles in training (default 32); qtopt: 1
     :param n_policy_quantiles: q2f: K sampled τ'' scored by CEM when acting and in the target's
         argmax (default 8 for CPU speed; IQN acts with 32)
+    :param policy_tau_sampling: q2f: how the K levels τ'' are drawn: "stratified" (default, one
+        per stratum [k/K, (k+1)/K)) or "uniform" (K independent U[0, 1] draws)
     :param risk: distortion spec β for q2f (``sb3_q2opt.risk.distortion``); for q2r a spec that
         becomes quantile weights (``sb3_q2opt.risk.quantile_weights``) or a sequence of N weights
     :param binary_action_dims: action dimensions that CEM treats as Bernoulli (±1)
@@ -414,6 +416,7 @@ class Q2OptPolicy(BasePolicy):
         variant: str = "q2f",
         n_quantiles: int | None = None,
         n_policy_quantiles: int = 8,
+        policy_tau_sampling: str = "stratified",
         risk: Any = None,
         binary_action_dims: Sequence[int] = (),
         cem_iterations: int = 2,
@@ -457,6 +460,7 @@ class Q2OptPolicy(BasePolicy):
                 f"and {n_policy_quantiles}"
             )
         self.n_policy_quantiles = int(n_policy_quantiles)
+        self.policy_tau_sampling = policy_tau_sampling
         self.risk = risk
         self.binary_action_dims = tuple(int(d) for d in binary_action_dims)
         self.cem_iterations = cem_iterations
@@ -478,6 +482,7 @@ class Q2OptPolicy(BasePolicy):
             n_quantiles=self.n_quantiles,
             n_policy_quantiles=self.n_policy_quantiles,
             risk=risk,
+            tau_sampling=policy_tau_sampling,
         )
         self._build(lr_schedule)
 
@@ -549,6 +554,7 @@ class Q2OptPolicy(BasePolicy):
                 variant=self.variant,
                 n_quantiles=self.n_quantiles,
                 n_policy_quantiles=self.n_policy_quantiles,
+                policy_tau_sampling=self.policy_tau_sampling,
                 risk=self.risk,
                 binary_action_dims=self.binary_action_dims,
                 cem_iterations=self.cem_iterations,

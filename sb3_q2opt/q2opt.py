@@ -16,7 +16,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_q2opt.bellman import VARIANTS, BellmanUpdater, quantile_midpoints
+from sb3_q2opt.bellman import VARIANTS, BellmanUpdater, check_tau_sampling, quantile_midpoints
 from sb3_q2opt.losses import qtopt_cross_entropy, quantile_huber_loss
 from sb3_q2opt.policies import (
     DEFAULT_N_QUANTILES,
@@ -97,6 +97,10 @@ class Q2Opt(OffPolicyAlgorithm):
     :param n_policy_quantiles: K of q2f's τ'' scored by CEM when acting and in the targets'
         argmax. Default 8, a CPU choice: the cost of CEM grows with B·S·K and the paper does not
         fix K (IQN acts with 32); use 32 for IQN's setting
+    :param policy_tau_sampling: q2f: how those K levels are drawn. "stratified" (default): one
+        level uniformly in each stratum [k/K, (k+1)/K), still U[0, 1] each and an unbiased ψ, with
+        far less variance; "uniform": K independent U[0, 1] draws (the paper's literal τ''). With
+        few independent levels the argmax is biased towards low-variance actions (docs/algorithm.md)
     :param kappa: Huber threshold κ (paper: 0.002)
     :param cem_iterations: CEM iterations (paper: 2)
     :param cem_samples: CEM samples per iteration (paper: 64)
@@ -142,6 +146,7 @@ class Q2Opt(OffPolicyAlgorithm):
         n_quantiles: int | None = None,
         n_target_quantiles: int = 32,
         n_policy_quantiles: int = 8,
+        policy_tau_sampling: str = "stratified",
         kappa: float = 0.002,
         cem_iterations: int = 2,
         cem_samples: int = 64,
@@ -242,6 +247,7 @@ class Q2Opt(OffPolicyAlgorithm):
         self.n_quantiles = DEFAULT_N_QUANTILES[variant] if n_quantiles is None else n_quantiles
         self.n_target_quantiles = n_target_quantiles
         self.n_policy_quantiles = n_policy_quantiles
+        self.policy_tau_sampling = check_tau_sampling(policy_tau_sampling)
         self.kappa = kappa
         self.cem_iterations = cem_iterations
         self.cem_samples = cem_samples
@@ -269,6 +275,7 @@ class Q2Opt(OffPolicyAlgorithm):
                 variant=self.variant,
                 n_quantiles=self.n_quantiles,
                 n_policy_quantiles=self.n_policy_quantiles,
+                policy_tau_sampling=self.policy_tau_sampling,
                 risk=self.risk,
                 binary_action_dims=self.binary_action_dims,
                 cem_iterations=self.cem_iterations,

@@ -167,3 +167,56 @@ def test_bad_arguments():
         BellmanUpdater(0.9, ExactArgmax(), "q2f", risk="bogus(1)")
     with pytest.raises(ValueError, match="CEM"):
         BellmanUpdater(0.9, None, "q2f")
+
+
+class StepCritic(TableCritic):
+    """Action −1: a sure −0.01 (stop now). Action +1: −0.05 below τ = 0.85, 0.5 above (a 15%
+    chance of a grasp worth 0.5): mean 0.0325, the better action, but a rare upper tail."""
+
+    def quantiles(self, state_emb, actions, taus=None):
+        risky = (actions[..., :1] > 0).float()  # (B, S, 1)
+        tail = th.where(taus.unsqueeze(1) >= 0.85, 0.5, -0.05)  # (B, 1, K)
+        return (1 - risky) * -0.01 + risky * tail + 0 * state_emb.unsqueeze(-1)
+
+
+def test_stratified_policy_taus_one_per_stratum_and_seeded():
+    sel = CEMActionSelector("q2f", ExactArgmax(), n_policy_quantiles=8)
+    assert sel.tau_sampling == "stratified"
+    taus = sel.policy_taus(500, "cpu", th.Generator().manual_seed(3))
+    assert taus.shape == (500, 8)
+    strata = th.floor(taus * 8).long()
+    assert th.equal(strata, th.arange(8).expand(500, -1))  # exactly one level per [k/8, (k+1)/8)
+    again = sel.policy_taus(500, "cpu", th.Generator().manual_seed(3))
+    assert th.equal(taus, again)
+    # each level is U[0, 1] in distribution: pooled over a column's position, the mean is 1/2
+    assert abs(float(taus.mean()) - 0.5) < 0.01
+    # the distortion applies to the stratified levels: CVaR(0.5) halves them
+    averse = CEMActionSelector.from_settings("q2f", 1, n_policy_quantiles=8, risk="cvar(0.5)")
+    th.testing.assert_close(
+        averse.policy_taus(500, "cpu", th.Generator().manual_seed(3)), 0.5 * taus
+    )
+    uniform = CEMActionSelector("q2f", ExactArgmax(), n_policy_quantiles=8, tau_sampling="uniform")
+    u = uniform.policy_taus(500, "cpu", th.Generator().manual_seed(3))
+    assert not th.equal(th.floor(u * 8).long(), th.arange(8).expand(500, -1))
+
+
+def test_stratified_taus_do_not_bias_the_argmax_towards_the_sure_action():
+    # With K = 8 independent levels, no level lands in the 15% tail with probability
+    # 0.85^8 = 0.27, and then the sure −0.01 wins although its mean is lower. One level per
+    # stratum always puts one in [7/8, 1), inside the tail: ψ(+1) >= (0.5 − 7·0.05)/8 > −0.01.
+    critic = StepCritic([0.0, 0.0, 0.0])
+    states = th.zeros(2000, 1)
+    picks = {}
+    for sampling in ("stratified", "uniform"):
+        sel = CEMActionSelector("q2f", ExactArgmax(), n_policy_quantiles=8, tau_sampling=sampling)
+        actions, _ = sel.select(critic, states, th.Generator().manual_seed(0))
+        picks[sampling] = float((actions[:, 0] > 0).float().mean())
+    assert picks["stratified"] == 1.0
+    assert 0.65 < picks["uniform"] < 0.8  # 1 − 0.85^8 = 0.728
+
+
+def test_bad_tau_sampling():
+    with pytest.raises(ValueError, match="tau_sampling 'sobol'"):
+        CEMActionSelector("q2f", ExactArgmax(), tau_sampling="sobol")
+    with pytest.raises(ValueError, match="tau_sampling"):
+        BellmanUpdater(0.9, ExactArgmax(), "q2f", tau_sampling="midpoints")

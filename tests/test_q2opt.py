@@ -103,6 +103,8 @@ def test_bad_arguments():
         Q2Opt("MlpPolicy", ReachEnv(), epsilon=1.5)
     with pytest.raises(ValueError, match="weights"):
         Q2Opt("MlpPolicy", ReachEnv(), variant="q2r", n_quantiles=4, risk=[1.0, 1.0])
+    with pytest.raises(ValueError, match="tau_sampling 'iid'"):
+        Q2Opt("MlpPolicy", ReachEnv(), policy_tau_sampling="iid")
 
     class Unbounded(ReachEnv):
         def __init__(self):

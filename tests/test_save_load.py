@@ -67,6 +67,20 @@ def test_save_load_gives_identical_deterministic_actions(variant, risk, tmp_path
     np.testing.assert_array_equal(alone.predict(obs, deterministic=True)[0], before)
 
 
+def test_policy_tau_sampling_survives_save_load(tmp_path):
+    model = Q2Opt("MlpPolicy", ReachEnv(), policy_tau_sampling="uniform", **FAST)
+    assert model.policy.selector.tau_sampling == "uniform"
+    obs = np.zeros((2, 3), np.float32)
+    before, _ = model.predict(obs, deterministic=True)
+    model.save(tmp_path / "u.zip")
+    loaded = Q2Opt.load(tmp_path / "u.zip")
+    assert loaded.policy_tau_sampling == "uniform"
+    assert loaded.policy.selector.tau_sampling == "uniform"
+    assert loaded.bellman.selector is loaded.policy.selector  # the targets' argmax too
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], before)
+    assert Q2Opt("MlpPolicy", ReachEnv(), **FAST).policy.selector.tau_sampling == "stratified"
+
+
 def test_callable_risk_survives_save_load(tmp_path):
     model = Q2Opt("MlpPolicy", ReachEnv(), risk=lambda t: t**2, **FAST)
     obs = np.zeros((2, 3), np.float32)
