@@ -530,14 +530,66 @@ class Q2OptPolicy(BasePolicy):
         """
         return self.selector.select(critic, critic.embed_state(obs), generator)
 
+    def _deterministic_generator(self) -> th.Generator:
+        generator = th.Generator(device=self.device)
+        generator.manual_seed(self.cem_seed)
+        return generator
+
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
-        generator = None
-        if deterministic:
-            generator = th.Generator(device=self.device)
-            generator.manual_seed(self.cem_seed)
+        generator = self._deterministic_generator() if deterministic else None
         with th.no_grad():
             actions, _ = self.select_actions(self.critic, observation, generator)
         return actions
+
+    def score_actions(self, observation: Any, actions: Any) -> np.ndarray:
+        """
+        The online critic's score ψ(q(s, a, β(τ''))) of given actions: the quantity CEM
+        maximises, for looking into a policy's choices ("how much better than terminating now
+        does it think this move is?"). q2f scores with the levels τ'' of
+        ``predict(deterministic=True)``, so the action that call returns gets the score CEM found
+        for it. Binary dimensions count as on when above the middle of their bounds (the env's
+        ``> 0`` for [−1, 1]).
+
+        :param observation: one observation or a batch of B, as for ``predict``
+        :param actions: actions in the env's action space: (A,) one for every state, (S, A)
+            the same S for every state, or (B, S, A) per state
+        :return: scores, (S,) for one observation, else (B, S) (a single (A,) action gives
+            (B, 1) / (1,))
+        :raises ValueError: actions whose last axis is not the action size, or whose batch
+            axis does not match the observations', or non-finite actions
+        """
+        self.set_training_mode(False)
+        obs_tensor, vectorized = self.obs_to_tensor(observation)
+        batch = (
+            len(next(iter(obs_tensor.values())))
+            if isinstance(obs_tensor, dict)
+            else len(obs_tensor)
+        )
+        arr = np.asarray(actions, dtype=np.float32)
+        action_dim = int(np.prod(self.action_space.shape))
+        if arr.ndim == 0 or arr.shape[-1] != action_dim or arr.ndim > 3:
+            raise ValueError(
+                f"score_actions: actions must have shape (A,), (S, A) or (B, S, A) with "
+                f"A = {action_dim}, got {arr.shape}"
+            )
+        if not np.all(np.isfinite(arr)):
+            raise ValueError("score_actions: actions must be finite")
+        if arr.ndim < 3:
+            arr = np.broadcast_to(
+                arr.reshape(1, -1, action_dim),
+                (batch, arr.reshape(-1, action_dim).shape[0], action_dim),
+            )
+        elif arr.shape[0] != batch:
+            raise ValueError(f"score_actions: {arr.shape[0]} action sets for {batch} observations")
+        scaled = np.clip(self.scale_action(arr), -1.0, 1.0)
+        for d in self.binary_action_dims:
+            scaled[..., d] = np.where(scaled[..., d] > 0, 1.0, -1.0)
+        with th.no_grad():
+            emb = self.critic.embed_state(obs_tensor)
+            taus = self.selector.policy_taus(batch, emb.device, self._deterministic_generator())
+            acts = th.as_tensor(scaled, dtype=th.float32, device=emb.device)
+            scores = self.selector.psi(self.critic.quantiles(emb, acts, taus)).cpu().numpy()
+        return scores if vectorized else scores[0]
 
     def forward(self, obs: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         return self._predict(obs, deterministic=deterministic)

@@ -189,3 +189,38 @@ def test_multi_input_extractor_scales_the_state_key():
     out = ext(obs)
     assert out.shape == (2, ext.features_dim)
     assert th.allclose(out[:, -3:], th.tensor([[-1.0, -1, -1], [1, 1, 1]]), atol=1e-6)
+
+
+@pytest.mark.parametrize("variant", ["qtopt", "q2r", "q2f"])
+def test_score_actions_gives_the_score_cem_found(variant):
+    policy = make(variant, risk=None if variant == "qtopt" else "cvar(0.5)")
+    obs = np.random.default_rng(1).uniform(-1, 1, (5, 3)).astype(np.float32)
+    best, _ = policy.predict(obs, deterministic=True)
+    _, cem_scores = policy.select_actions(
+        policy.critic, th.as_tensor(obs), policy._deterministic_generator()
+    )
+    scores = policy.score_actions(obs, best[:, None, :])
+    assert scores.shape == (5, 1)
+    np.testing.assert_allclose(scores[:, 0], cem_scores.numpy(), rtol=0, atol=1e-6)
+    # the same S actions for every state, one state, one action
+    some = np.random.default_rng(2).uniform(-1, 1, (7, 4)).astype(np.float32)
+    assert policy.score_actions(obs, some).shape == (5, 7)
+    one = policy.score_actions(obs[0], some)
+    assert one.shape == (7,)
+    np.testing.assert_allclose(one, policy.score_actions(obs[:1], some)[0], atol=1e-6)
+    assert policy.score_actions(obs, some[0]).shape == (5, 1)
+    # a binary dimension counts as on above the middle of its bounds, as in the env
+    on, half = some.copy(), some.copy()
+    on[:, 3], half[:, 3] = 1.0, 0.3
+    np.testing.assert_array_equal(policy.score_actions(obs, on), policy.score_actions(obs, half))
+
+
+def test_score_actions_bad_input():
+    policy = make("q2f")
+    obs = np.zeros((2, 3), np.float32)
+    with pytest.raises(ValueError, match="A = 4"):
+        policy.score_actions(obs, np.zeros((3, 5)))
+    with pytest.raises(ValueError, match="3 action sets for 2 observations"):
+        policy.score_actions(obs, np.zeros((3, 1, 4)))
+    with pytest.raises(ValueError, match="finite"):
+        policy.score_actions(obs, np.full(4, np.nan))
