@@ -23,7 +23,7 @@ e.g. :class:`sb3_q2opt.policies.QuantileCritic`.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
 import numpy as np
@@ -204,6 +204,24 @@ class CEMActionSelector:
             return (raw * self.weights.to(raw.device)).mean(dim=-1)
         return raw.mean(dim=-1)
 
+    def scorer(
+        self, critic: Critic, state_emb: th.Tensor, generator: th.Generator | None = None
+    ) -> Callable[[th.Tensor], th.Tensor]:
+        """
+        The score CEM maximises, with this batch's levels β(τ'') drawn once from ``generator``:
+        scaled actions (B, S, A) -> ψ(q(s, a, β(τ''))) (B, S).
+
+        :param critic: critic to score with
+        :param state_emb: its ``embed_state`` of the batch, (B, ...)
+        :param generator: random source for τ'' (None: torch's global RNG)
+        """
+        taus = self.policy_taus(state_emb.shape[0], state_emb.device, generator)
+
+        def score(actions: th.Tensor) -> th.Tensor:
+            return self.psi(critic.quantiles(state_emb, actions, taus))
+
+        return score
+
     @th.no_grad()
     def select(
         self, critic: Critic, state_emb: th.Tensor, generator: th.Generator | None = None
@@ -214,13 +232,8 @@ class CEMActionSelector:
         :param generator: random source for τ'' and CEM (None: torch's global RNG)
         :return: best scaled actions (B, A) and their scores ψ (B,)
         """
-        batch = state_emb.shape[0]
-        taus = self.policy_taus(batch, state_emb.device, generator)
-
-        def score(actions: th.Tensor) -> th.Tensor:
-            return self.psi(critic.quantiles(state_emb, actions, taus))
-
-        return self.cem.optimize(score, batch, state_emb.device, generator=generator)
+        score = self.scorer(critic, state_emb, generator)
+        return self.cem.optimize(score, state_emb.shape[0], state_emb.device, generator=generator)
 
 
 class BellmanUpdater:

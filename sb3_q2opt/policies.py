@@ -541,6 +541,14 @@ class Q2OptPolicy(BasePolicy):
             actions, _ = self.select_actions(self.critic, observation, generator)
         return actions
 
+    def canonical(self, scaled: np.ndarray) -> np.ndarray:
+        """Scaled actions as CEM encodes them: clipped to [−1, 1], binary dimensions exactly ±1
+        (on when above 0, the middle of their bounds)."""
+        scaled = np.clip(np.asarray(scaled, dtype=np.float32), -1.0, 1.0)
+        for d in self.binary_action_dims:
+            scaled[..., d] = np.where(scaled[..., d] > 0, 1.0, -1.0)
+        return scaled
+
     def score_actions(self, observation: Any, actions: Any) -> np.ndarray:
         """
         The online critic's score ψ(q(s, a, β(τ''))) of given actions: the quantity CEM
@@ -560,11 +568,6 @@ class Q2OptPolicy(BasePolicy):
         """
         self.set_training_mode(False)
         obs_tensor, vectorized = self.obs_to_tensor(observation)
-        batch = (
-            len(next(iter(obs_tensor.values())))
-            if isinstance(obs_tensor, dict)
-            else len(obs_tensor)
-        )
         arr = np.asarray(actions, dtype=np.float32)
         action_dim = int(np.prod(self.action_space.shape))
         if arr.ndim == 0 or arr.shape[-1] != action_dim or arr.ndim > 3:
@@ -574,21 +577,18 @@ class Q2OptPolicy(BasePolicy):
             )
         if not np.all(np.isfinite(arr)):
             raise ValueError("score_actions: actions must be finite")
-        if arr.ndim < 3:
-            arr = np.broadcast_to(
-                arr.reshape(1, -1, action_dim),
-                (batch, arr.reshape(-1, action_dim).shape[0], action_dim),
-            )
-        elif arr.shape[0] != batch:
-            raise ValueError(f"score_actions: {arr.shape[0]} action sets for {batch} observations")
-        scaled = np.clip(self.scale_action(arr), -1.0, 1.0)
-        for d in self.binary_action_dims:
-            scaled[..., d] = np.where(scaled[..., d] > 0, 1.0, -1.0)
         with th.no_grad():
             emb = self.critic.embed_state(obs_tensor)
-            taus = self.selector.policy_taus(batch, emb.device, self._deterministic_generator())
-            acts = th.as_tensor(scaled, dtype=th.float32, device=emb.device)
-            scores = self.selector.psi(self.critic.quantiles(emb, acts, taus)).cpu().numpy()
+            batch = emb.shape[0]
+            if arr.ndim < 3:
+                arr = arr.reshape(1, -1, action_dim).repeat(batch, axis=0)
+            elif arr.shape[0] != batch:
+                raise ValueError(
+                    f"score_actions: {arr.shape[0]} action sets for {batch} observations"
+                )
+            scaled = th.as_tensor(self.canonical(self.scale_action(arr)), device=emb.device)
+            score = self.selector.scorer(self.critic, emb, self._deterministic_generator())
+            scores = score(scaled).cpu().numpy()
         return scores if vectorized else scores[0]
 
     def forward(self, obs: PyTorchObs, deterministic: bool = False) -> th.Tensor:

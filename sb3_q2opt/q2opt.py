@@ -341,10 +341,7 @@ class Q2Opt(OffPolicyAlgorithm):
 
     def _canonical(self, scaled: np.ndarray) -> np.ndarray:
         """Binary dimensions as exactly −1 / +1 (CEM's encoding), continuous ones clipped."""
-        scaled = np.clip(np.asarray(scaled, dtype=np.float32), -1.0, 1.0)
-        for d in self.binary_action_dims:
-            scaled[..., d] = np.where(scaled[..., d] > 0, 1.0, -1.0)
-        return scaled
+        return self.policy.canonical(scaled)
 
     def _random_scaled(self, n: int) -> np.ndarray:
         action_dim = int(np.prod(self.action_space.shape))
