@@ -18,20 +18,7 @@ import numpy as np
 
 import grasp_gym  # noqa: F401 - registers BinGrasp-v0
 from grasp_gym import ScriptedGraspPolicy
-
-
-def rollout(env: gym.Env, policy: ScriptedGraspPolicy, seed: int) -> tuple[bool, list[np.ndarray]]:
-    """One episode; returns its success and its observations."""
-    obs, _ = env.reset(seed=seed)
-    frames = [obs]
-    state, start = None, np.array([True])
-    while True:
-        action, state = policy.predict(obs, state, start)
-        start = np.array([False])
-        obs, _, terminated, truncated, info = env.step(action)
-        frames.append(obs)
-        if terminated or truncated:
-            return bool(info["is_success"]), frames
+from sb3_q2opt.rollout import run_episodes
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -47,21 +34,22 @@ def main(argv: list[str] | None = None) -> None:
 
     env = gym.make("BinGrasp-v0", image_size=args.image_size, object_split=args.object_split)
     policy = ScriptedGraspPolicy(env, seed=args.seed)
-    successes, strip = [], None
     start = time.perf_counter()
-    for episode in range(args.episodes):
-        success, frames = rollout(env, policy, seed=args.seed + episode)
-        successes.append(success)
-        if strip is None:
-            strip = np.concatenate(frames, axis=1)
+    # Episode 0 with its observations (for the strip), then the rest (seeds seed+1, ...) without.
+    first = run_episodes(env, policy, 1, seeds=[args.seed], record_observations=True)
+    rest = run_episodes(
+        env, policy, args.episodes - 1, seeds=range(args.seed + 1, args.seed + args.episodes)
+    )
     elapsed = time.perf_counter() - start
     env.close()
+    successes = [bool(ep.success) for ep in first + rest]
+    strip = np.concatenate(first[0].observations, axis=1)
     rate = float(np.mean(successes))
     print(
         f"scripted policy: {sum(successes)}/{len(successes)} successful grasps "
         f"(success rate {rate:.2f}) in {elapsed:.1f} s"
     )
-    import matplotlib.image
+    import matplotlib.image  # lazily: only this step draws, and matplotlib is slow to import
 
     matplotlib.image.imsave(args.out, strip)
     print(f"wrote {args.out} ({strip.shape[1]}x{strip.shape[0]} px)")

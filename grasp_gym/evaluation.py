@@ -13,15 +13,16 @@ from typing import Any
 
 import numpy as np
 
+from grasp_gym.envs.bin_grasp import BinGraspEnv
+
 
 @dataclass(frozen=True)
 class WithoutReplacementResult:
     """Outcome of :func:`evaluate_without_replacement`.
 
-    Args:
-        successes: (rounds, attempts) bool array, True where the attempt lifted an object.
-        objects_left: (rounds, attempts) int array, objects in the bin at the start of each
-            attempt.
+    :param successes: (rounds, attempts) bool array, True where the attempt lifted an object.
+    :param objects_left: (rounds, attempts) int array, objects in the bin at the start of each
+        attempt.
     """
 
     successes: np.ndarray
@@ -49,22 +50,17 @@ def evaluate_without_replacement(
 ) -> WithoutReplacementResult:
     """Attempt ``attempts`` grasps per round from a bin of ``objects``, without replacement.
 
-    Args:
-        policy: anything with SB3's ``predict(obs, state, episode_start, deterministic)``
-            (a trained model, :class:`~grasp_gym.policies.ScriptedGraspPolicy`).
-        env: a BinGrasp Gymnasium env (or a wrapper of one); not a VecEnv, whose automatic
-            resets would refill the bin.
-        objects: objects in the bin at the start of each round.
-        attempts: grasp attempts (episodes) per round.
-        rounds: rounds, each with a fresh bin.
-        seed: seed of the first round's reset (each round r uses ``seed + r``); None: unseeded.
-        deterministic: passed to ``policy.predict``.
-
-    Returns:
-        The per-attempt successes and object counts.
-
-    Raises:
-        ValueError: a count below 1, or ``env`` is a VecEnv or not a BinGrasp env.
+    :param policy: anything with SB3's ``predict(obs, state, episode_start, deterministic)`` (a
+        trained model, :class:`~grasp_gym.policies.ScriptedGraspPolicy`).
+    :param env: a BinGrasp Gymnasium env (or a wrapper of one); not a VecEnv, whose automatic resets
+        would refill the bin.
+    :param objects: objects in the bin at the start of each round.
+    :param attempts: grasp attempts (episodes) per round.
+    :param rounds: rounds, each with a fresh bin.
+    :param seed: seed of the first round's reset (each round r uses ``seed + r``); None: unseeded.
+    :param deterministic: passed to ``policy.predict``.
+    :return: The per-attempt successes and object counts.
+    :raises ValueError: a count below 1, or ``env`` is a VecEnv or not a BinGrasp env.
     """
     for name, value in (("objects", objects), ("attempts", attempts), ("rounds", rounds)):
         if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
@@ -74,8 +70,6 @@ def evaluate_without_replacement(
             "evaluate_without_replacement needs a single env, not a VecEnv (its automatic resets "
             "would refill the bin)"
         )
-    from grasp_gym.envs.bin_grasp import BinGraspEnv
-
     if not isinstance(getattr(env, "unwrapped", None), BinGraspEnv):
         raise ValueError(
             f"evaluate_without_replacement requires a BinGrasp env, got {type(env).__name__}"

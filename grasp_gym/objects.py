@@ -65,6 +65,7 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 
 import numpy as np
+import pybullet_data  # data files only: it does not import pybullet
 import trimesh
 from scipy.spatial import ConvexHull, QhullError
 
@@ -73,6 +74,7 @@ __all__ = [
     "OBJECT_SPLITS",
     "ObjectSpec",
     "ObjectSet",
+    "convex_hull",
     "procedural_object",
     "random_urdf_paths",
     "GRASP_WIDTH_RANGE",
@@ -131,21 +133,20 @@ _URDF_NAME = re.compile(r"^\d{3}$")
 class ObjectSpec:
     """One object, as data: the env builds a pybullet body from it.
 
-    Args:
-        name: ``"procedural/<seed>/<split>/<index>"`` or ``"random_urdfs/<NNN>"``.
-        parts: Convex parts, each a read-only ``(V, 3)`` float64 array of vertices in metres, in
-            the object frame with the centre of mass at the origin; ``()`` for URDF objects.
-        urdf: For ``random_urdfs``: the URDF path relative to ``pybullet_data.getDataPath()``.
-        mass: Mass in kg.
-        lateral_friction: Coulomb friction coefficient.
-        rgba: Colour, components in [0, 1].
-        faces: Triangles of each part's hull, ``(F, 3)`` int32 indices into the part's vertices,
-            counter-clockwise seen from outside (for visual meshes); ``()`` for URDF objects.
-        spinning_friction: Torsional friction coefficient.
-        rolling_friction: Rolling friction coefficient.
-        extents: Axis-aligned extents ``(3,)`` in metres of the object frame (for URDF objects:
-            of the collision mesh, scaled; its origin is the URDF's, not necessarily the COM).
-        volume: Volume in m^3 (procedural objects; ``0.0`` for URDF objects).
+    :param name: ``"procedural/<seed>/<split>/<index>"`` or ``"random_urdfs/<NNN>"``.
+    :param parts: Convex parts, each a read-only ``(V, 3)`` float64 array of vertices in metres, in
+        the object frame with the centre of mass at the origin; ``()`` for URDF objects.
+    :param urdf: For ``random_urdfs``: the URDF path relative to ``pybullet_data.getDataPath()``.
+    :param mass: Mass in kg.
+    :param lateral_friction: Coulomb friction coefficient.
+    :param rgba: Colour, components in [0, 1].
+    :param faces: Triangles of each part's hull, ``(F, 3)`` int32 indices into the part's vertices,
+        counter-clockwise seen from outside (for visual meshes); ``()`` for URDF objects.
+    :param spinning_friction: Torsional friction coefficient.
+    :param rolling_friction: Rolling friction coefficient.
+    :param extents: Axis-aligned extents ``(3,)`` in metres of the object frame (for URDF objects:
+        of the collision mesh, scaled; its origin is the URDF's, not necessarily the COM).
+    :param volume: Volume in m^3 (procedural objects; ``0.0`` for URDF objects).
     """
 
     name: str
@@ -216,8 +217,14 @@ def _part_points(kind: str, rng: np.random.Generator) -> np.ndarray:
     raise ValueError(f"unknown part kind {kind!r}; expected one of {PART_KINDS}")
 
 
-def _hull(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Convex hull: (vertices sorted lexicographically, outward-wound faces, facet planes)."""
+def convex_hull(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Convex hull of points, in a canonical order.
+
+    :param points: ``(N, 3)`` points, at least 4 not coplanar
+    :return: the hull's vertices ``(V, 3)`` sorted lexicographically, its triangles ``(F, 3)``
+        int32 wound counter-clockwise seen from outside, and its facet planes ``(P, 4)``
+        (Qhull's ``n·x + d <= 0`` inside, one per facet)
+    """
     hull = ConvexHull(points)
     idx = hull.vertices
     # A canonical vertex order so the arrays do not depend on Qhull's output order.
@@ -320,7 +327,7 @@ def _procedural(seed: int, global_index: int) -> tuple:
         width = rng.uniform(*GRASP_WIDTH_RANGE)
         scale = min(width / ext.min(), MAX_EXTENT / ext.max())
         try:
-            hulls = [_hull(p * scale) for p in parts]
+            hulls = [convex_hull(p * scale) for p in parts]
         except QhullError:
             continue
         break
@@ -347,13 +354,10 @@ def _procedural(seed: int, global_index: int) -> tuple:
 def procedural_object(seed: int, index: int, split: str = "train") -> ObjectSpec:
     """Procedural object ``index`` of ``split`` in the set with ``seed`` (cached).
 
-    Args:
-        seed: The set's seed, an int >= 0.
-        index: Index within the split: 0-899 for ``"train"``, 0-99 for ``"test"``.
-        split: ``"train"`` or ``"test"``.
-
-    Returns:
-        The object's :class:`ObjectSpec`.
+    :param seed: The set's seed, an int >= 0.
+    :param index: Index within the split: 0-899 for ``"train"``, 0-99 for ``"test"``.
+    :param split: ``"train"`` or ``"test"``.
+    :return: The object's :class:`ObjectSpec`.
     """
     size = _split_size("procedural", split)
     seed = _check_seed(seed)
@@ -378,12 +382,6 @@ def procedural_object(seed: int, index: int, split: str = "train") -> ObjectSpec
 # --------------------------------------------------------------------------------------------
 
 
-def _data_path() -> str:
-    import pybullet_data  # data-only package: no pybullet import
-
-    return pybullet_data.getDataPath()
-
-
 @functools.lru_cache(maxsize=2)
 def random_urdf_paths(split: str) -> tuple[str, ...]:
     """Sorted URDF paths (relative to ``pybullet_data.getDataPath()``) of a random_urdfs split.
@@ -391,7 +389,7 @@ def random_urdf_paths(split: str) -> tuple[str, ...]:
     Follows ``KukaDiverseObjectEnv._get_random_object``: test = directories ending in ``0``.
     """
     _split_size("random_urdfs", split)
-    root = os.path.join(_data_path(), _URDF_DIR)
+    root = os.path.join(pybullet_data.getDataPath(), _URDF_DIR)
     if not os.path.isdir(root):
         raise FileNotFoundError(f"pybullet_data has no {_URDF_DIR!r} directory at {root!r}")
     names = sorted(n for n in os.listdir(root) if _URDF_NAME.match(n))
@@ -423,7 +421,7 @@ def _obj_extents(path: str, scale: np.ndarray) -> np.ndarray:
 
 @functools.lru_cache(maxsize=1024)
 def _urdf_spec(rel_path: str) -> ObjectSpec:
-    full = os.path.join(_data_path(), rel_path)
+    full = os.path.join(pybullet_data.getDataPath(), rel_path)
     link = ET.parse(full).getroot().find("link")
     if link is None:
         raise ValueError(f"URDF {rel_path!r} has no <link>")
@@ -493,14 +491,11 @@ def _check_index(index: int, size: int) -> int:
 class ObjectSet:
     """A train or test split of an object set, indexable and deterministic.
 
-    Args:
-        object_set: ``"procedural"`` (trimesh convex compounds, 900 train / 100 test) or
-            ``"random_urdfs"`` (pybullet_data's 1000 URDF objects, KukaDiverseObjectEnv's split).
-        split: ``"train"`` or ``"test"``; the two are disjoint.
-        seed: Seed of the procedural set (an int >= 0); the random_urdfs set ignores it.
-
-    Raises:
-        ValueError: Unknown ``object_set`` or ``split``, or a negative seed.
+    :param object_set: ``"procedural"`` (trimesh convex compounds, 900 train / 100 test) or
+        ``"random_urdfs"`` (pybullet_data's 1000 URDF objects, KukaDiverseObjectEnv's split).
+    :param split: ``"train"`` or ``"test"``; the two are disjoint.
+    :param seed: Seed of the procedural set (an int >= 0); the random_urdfs set ignores it.
+    :raises ValueError: Unknown ``object_set`` or ``split``, or a negative seed.
     """
 
     def __init__(self, object_set: str = "procedural", split: str = "train", seed: int = 0):
@@ -525,9 +520,8 @@ class ObjectSet:
     def sample(self, rng: np.random.Generator, k: int) -> list[ObjectSpec]:
         """``k`` objects drawn uniformly, using only ``rng`` (without replacement when possible).
 
-        Args:
-            rng: The caller's generator (the env passes its ``np_random``).
-            k: Number of objects, >= 0.
+        :param rng: The caller's generator (the env passes its ``np_random``).
+        :param k: Number of objects, >= 0.
         """
         if not isinstance(rng, np.random.Generator):
             raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")

@@ -1,14 +1,19 @@
-"""The paper's scripted exploration policy for BinGrasp.
+"""BinGrasp's own controllers: the paper's scripted exploration policy and a privileged oracle.
 
 Q2-Opt (Experimental Setup): "The scripted policy is lowering the end effector at a random
-position at the level of the bin and attempts to grasp."
+position at the level of the bin and attempts to grasp." :data:`NAMED_POLICIES` is the env's
+``named_policies`` table (see :mod:`sb3_q2opt.protocol`).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 import numpy as np
+
+from grasp_gym.envs.robot import GantryGripper, RobotConfig
+from grasp_gym.envs.scene import BIN_FLOOR_Z, HOME_TCP
 
 #: Columns of the per-env plan kept in ``state``: target x, y, z, yaw; the expected TCP x, y, z,
 #: yaw (open loop: where the commanded motions should have taken it); closed (0/1); steps taken.
@@ -28,23 +33,18 @@ class ScriptedGraspPolicy:
     envs is read from the observation); the plan is (re)drawn for an env where ``episode_start``
     is True or when ``state`` is None.
 
-    Args:
-        env: a :class:`~grasp_gym.envs.bin_grasp.BinGraspEnv`, any wrapper of one, or a VecEnv
-            of them (its settings — step sizes, workspace, start pose — shape the plan).
-        seed: seed of the policy's own random generator.
-        margin: distance kept from the workspace's x/y border (m).
-        grasp_height: TCP height above the bin floor at which it closes (m).
-
-    Raises:
-        ValueError: ``env`` is not (a wrapper or VecEnv of) a BinGrasp env.
+    :param env: a :class:`~grasp_gym.envs.bin_grasp.BinGraspEnv`, any wrapper of one, or a
+        VecEnv of them (its settings — step sizes, workspace, start pose — shape the plan).
+    :param seed: seed of the policy's own random generator.
+    :param margin: distance kept from the workspace's x/y border (m).
+    :param grasp_height: TCP height above the bin floor at which it closes (m).
+    :raises ValueError: ``env`` is not (a wrapper or VecEnv of) a BinGrasp env.
     """
 
     def __init__(
         self, env: Any, seed: int | None = None, margin: float = 0.02, grasp_height: float = 0.005
     ) -> None:
-        base = _bin_grasp_env(env)
-        from grasp_gym.envs.bin_grasp import BIN_FLOOR_Z, HOME_TCP
-
+        base = _bin_grasp_settings(env)
         cfg = base["robot_config"]
         self.max_translation = float(cfg.max_translation)
         self.max_rotation = float(cfg.max_rotation)
@@ -123,27 +123,31 @@ class ScriptedGraspPolicy:
         return action
 
 
-def _bin_grasp_env(env: Any) -> dict[str, Any]:
-    """Settings of the BinGrasp env behind ``env`` (env, wrapper or VecEnv), else ValueError."""
-    from grasp_gym.envs.bin_grasp import BinGraspEnv
+def _is_vec_env(env: Any) -> bool:
+    return hasattr(env, "get_attr") and hasattr(env, "num_envs")
 
+
+def _bin_grasp_settings(env: Any) -> dict[str, Any]:
+    """Settings of the BinGrasp env behind ``env`` (env, wrapper or VecEnv).
+
+    A BinGrasp env is one whose ``robot_config`` is a :class:`~grasp_gym.envs.robot.RobotConfig`.
+
+    :raises ValueError: ``env`` is none of these
+    """
     names = ("robot_config", "max_steps", "obs_mode")
-    unwrapped = getattr(env, "unwrapped", None)
-    if isinstance(unwrapped, BinGraspEnv):
-        return {k: getattr(unwrapped, k) for k in names}
-    if hasattr(env, "get_attr") and hasattr(env, "num_envs"):  # an SB3 VecEnv
-        from grasp_gym.envs.robot import RobotConfig
-
-        try:
+    try:
+        if _is_vec_env(env):
             values = {k: env.get_attr(k, indices=[0])[0] for k in names}
-        except Exception:  # noqa: BLE001 - a missing attribute means "not a BinGrasp VecEnv"
-            values = None
-        if values is not None and isinstance(values["robot_config"], RobotConfig):
-            return values
-    raise ValueError(
-        f"ScriptedGraspPolicy requires a BinGrasp env (BinGraspEnv, a wrapper of one, or a "
-        f"VecEnv of them), got {type(env).__name__}"
-    )
+        else:
+            values = {k: getattr(env.unwrapped, k) for k in names}
+    except Exception:  # noqa: BLE001 - a missing attribute (in a worker, too): not BinGrasp
+        values = {}
+    if not isinstance(values.get("robot_config"), RobotConfig):
+        raise ValueError(
+            f"ScriptedGraspPolicy requires a BinGrasp env (BinGraspEnv, a wrapper of one, or a "
+            f"VecEnv of them), got {type(env).__name__}"
+        )
+    return values
 
 
 # ---------------------------------------------------------------------------------------------- #
@@ -186,26 +190,26 @@ class OracleGraspPolicy:
     the plan lives in ``state`` and is redrawn where ``episode_start`` is True or ``state`` is
     None.
 
-    Args:
-        env: a :class:`~grasp_gym.envs.bin_grasp.BinGraspEnv` or any wrapper of one (the policy
-            reads its simulator, so it needs the env object itself, not a VecEnv).
-        seed: seed of the tie-breaking jitter.
-        grasp_height: lowest TCP height above the bin floor at which it closes (m).
-
-    Raises:
-        ValueError: ``env`` is a VecEnv, or not (a wrapper of) a BinGrasp env.
+    :param env: a :class:`~grasp_gym.envs.bin_grasp.BinGraspEnv`, any wrapper of one, or a VecEnv
+        of one such env in this process (e.g. a 1-env ``DummyVecEnv``): the policy reads the
+        env's simulator, so it cannot drive several envs or envs in other processes.
+    :param seed: seed of the tie-breaking jitter.
+    :param grasp_height: lowest TCP height above the bin floor at which it closes (m).
+    :raises ValueError: ``env`` is another VecEnv, or not (a wrapper of) a BinGrasp env.
     """
 
     def __init__(self, env: Any, seed: int | None = None, grasp_height: float = 0.005) -> None:
-        from grasp_gym.envs.bin_grasp import BIN_FLOOR_Z, BinGraspEnv
-
-        if hasattr(env, "num_envs") and hasattr(env, "get_attr"):
-            raise ValueError(
-                "OracleGraspPolicy reads one simulator and cannot drive a VecEnv; give it a "
-                f"BinGraspEnv or a wrapper of one, got {type(env).__name__}"
-            )
+        if _is_vec_env(env):
+            inner = getattr(env, "envs", None)  # DummyVecEnv (also through VecEnvWrappers)
+            if not isinstance(inner, list) or len(inner) != 1:
+                raise ValueError(
+                    "OracleGraspPolicy reads one simulator: it drives a VecEnv only when that "
+                    "holds one env in this process (a 1-env DummyVecEnv); give it a BinGraspEnv "
+                    f"or a wrapper of one, got {type(env).__name__} of {env.num_envs} env(s)"
+                )
+            env = inner[0]
         base = getattr(env, "unwrapped", None)
-        if not isinstance(base, BinGraspEnv):
+        if not isinstance(getattr(base, "robot", None), GantryGripper):
             raise ValueError(
                 "OracleGraspPolicy requires a BinGrasp env (BinGraspEnv or a wrapper of one), "
                 f"got {type(env).__name__}"
@@ -216,8 +220,7 @@ class OracleGraspPolicy:
         self.max_rotation = float(cfg.max_rotation)
         self.low = np.asarray(cfg.workspace_low, dtype=np.float64)
         self.high = np.asarray(cfg.workspace_high, dtype=np.float64)
-        self.floor_z = float(BIN_FLOOR_Z)
-        self.grasp_z = max(self.floor_z + float(grasp_height), float(self.low[2]))
+        self.grasp_z = max(BIN_FLOOR_Z + float(grasp_height), float(self.low[2]))
         self.max_steps = int(base.max_steps)
         self.rng = np.random.default_rng(seed)
 
@@ -261,20 +264,9 @@ class OracleGraspPolicy:
         return (action[None] if batched else action), plan
 
     # ------------------------------------------------------------------ scene
-    def _object_vertices(self, name: str) -> np.ndarray:
-        """World-frame points of an object: hull vertices, or its bounding-box corners."""
-        sim = self.env._sim
-        verts = sim._body_vertices.get(name)
-        if verts is not None:
-            pos, orn = sim.base_pose(name)
-            rot = np.asarray(sim.client.getMatrixFromQuaternion(orn)).reshape(3, 3)
-            return verts @ rot.T + pos
-        lo, hi = sim.bounds(name)
-        corners = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)])
-        return lo + corners * (hi - lo)
-
     def _scene(self) -> dict[str, np.ndarray]:
-        return {name: self._object_vertices(name) for name in self.env._object_names}
+        sim = self.env.sim
+        return {name: sim.body_vertices(name) for name in self.env.object_names}
 
     @staticmethod
     def _grasp_frame(points: np.ndarray, yaw: float) -> np.ndarray:
@@ -338,9 +330,9 @@ class OracleGraspPolicy:
     def _target(self, plan: np.ndarray) -> np.ndarray | None:
         """Current grasp point (x, y) of the chosen object, or None if it is gone."""
         name = f"object_{int(plan[1])}"
-        if name not in self.env._object_names:
+        if name not in self.env.object_names:
             return None
-        local = self._grasp_frame(self._object_vertices(name), plan[2])
+        local = self._grasp_frame(self.env.sim.body_vertices(name), plan[2])
         u, v = (local[:, :2].min(axis=0) + local[:, :2].max(axis=0)) / 2.0
         c, s = np.cos(plan[2]), np.sin(plan[2])
         return np.array([u * c - v * s, u * s + v * c])
@@ -384,4 +376,34 @@ class OracleGraspPolicy:
         return action
 
 
-__all__ = ["OracleGraspPolicy", "ScriptedGraspPolicy"]
+# ---------------------------------------------------------------------------------------------- #
+# The env's named_policies table
+# ---------------------------------------------------------------------------------------------- #
+
+
+class _ReadOnlyMapping(Mapping[str, Any]):
+    """A read-only mapping that pickles (``types.MappingProxyType`` does not)."""
+
+    def __init__(self, items: Mapping[str, Any]) -> None:
+        self._items = dict(items)
+
+    def __getitem__(self, key: str) -> Any:
+        return self._items[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._items)
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self._items!r})"
+
+
+#: ``BinGraspEnv.named_policies``: the controllers by name, each called as ``factory(env, seed)``
+#: (module-level classes, so the table pickles by reference).
+NAMED_POLICIES: Mapping[str, Callable[..., Any]] = _ReadOnlyMapping(
+    {"scripted": ScriptedGraspPolicy, "oracle": OracleGraspPolicy}
+)
+
+__all__ = ["NAMED_POLICIES", "OracleGraspPolicy", "ScriptedGraspPolicy"]

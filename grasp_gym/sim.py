@@ -11,6 +11,7 @@ that persist across episodes are loaded once and only objects are removed and re
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import pkgutil
 import shutil
@@ -25,8 +26,9 @@ import pybullet
 import pybullet_data
 import trimesh
 from pybullet_utils import bullet_client
+from scipy.spatial.transform import Rotation
 
-from grasp_gym.objects import _hull as _convex_hull
+from grasp_gym.objects import convex_hull
 
 RENDERERS = ("auto", "egl", "tiny")
 
@@ -35,36 +37,58 @@ RENDERERS = ("auto", "egl", "tiny")
 AUTO_EGL_MIN_SIZE = 160
 
 
+def _c_library() -> ctypes.CDLL | None:
+    """The C library of this process (for ``fflush``), or None where it cannot be opened."""
+    try:
+        return ctypes.CDLL(None)
+    except (OSError, TypeError):  # TypeError: Windows has no "this process" handle
+        return None
+
+
+_LIBC = _c_library()
+
+
 @contextlib.contextmanager
-def _silenced_stdout() -> Iterator[None]:
-    """Silence C-level stdout (the EGL plugin prints its GL strings on load)."""
+def _silenced_c_output() -> Iterator[None]:
+    """Send the process's C-level stdout and stderr (fds 1 and 2) to /dev/null for the block.
+
+    pybullet prints a bare ``argv[0]=`` line from C when a client connects; its EGL plugin
+    prints its device choice when it loads, the GL vendor at its first images and a goodbye when
+    it unloads. Python's ``sys.stdout`` redirection cannot catch those. C's stdio buffers are
+    flushed before the descriptors are restored, so nothing buffered leaks out afterwards.
+    """
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):  # a closed or replaced stream: nothing to flush
+            stream.flush()
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    saved: list[tuple[int, int]] = []
     try:
-        fd = sys.stdout.fileno()
-    except (AttributeError, OSError, ValueError):
-        yield
-        return
-    sys.stdout.flush()
-    saved = os.dup(fd)
-    try:
-        with open(os.devnull, "w") as devnull:
-            os.dup2(devnull.fileno(), fd)
+        for fd in (1, 2):
+            try:
+                saved.append((fd, os.dup(fd)))
+            except OSError:  # not open in this process
+                continue
+            os.dup2(devnull, fd)
         yield
     finally:
-        os.dup2(saved, fd)
-        os.close(saved)
+        if _LIBC is not None:
+            _LIBC.fflush(None)
+        for fd, copy in saved:
+            os.dup2(copy, fd)
+            os.close(copy)
+        os.close(devnull)
 
 
 @dataclass(frozen=True)
 class Camera:
     """A fixed pinhole camera.
 
-    Args:
-        eye: camera position (m).
-        target: point the camera looks at (m).
-        up: up vector.
-        fov: vertical field of view (degrees).
-        near: near clipping plane (m).
-        far: far clipping plane (m).
+    :param eye: camera position (m).
+    :param target: point the camera looks at (m).
+    :param up: up vector.
+    :param fov: vertical field of view (degrees).
+    :param near: near clipping plane (m).
+    :param far: far clipping plane (m).
     """
 
     eye: tuple[float, float, float]
@@ -89,18 +113,15 @@ class Contact:
 class Sim:
     """One pybullet client with a fixed time step, named bodies and a renderer.
 
-    Args:
-        renderer: ``"auto"`` (EGL for images of at least :data:`AUTO_EGL_MIN_SIZE` pixels when
-            the plugin loads, else TinyRenderer), ``"egl"`` (error if the plugin cannot load) or
-            ``"tiny"``.
-        image_size: the side of the square images :meth:`render` will mostly produce; only used
-            by ``renderer="auto"`` to pick the faster renderer.
-        time_step: physics time step (s).
-        solver_iterations: constraint-solver iterations per time step.
-        gravity: gravitational acceleration along z (m/s^2).
-
-    Raises:
-        ValueError: unknown renderer, or ``"egl"`` requested where the plugin does not load.
+    :param renderer: ``"auto"`` (EGL for images of at least :data:`AUTO_EGL_MIN_SIZE` pixels when
+        the plugin loads, else TinyRenderer), ``"egl"`` (error if the plugin cannot load) or
+        ``"tiny"``.
+    :param image_size: the side of the square images :meth:`render` will mostly produce; only used
+        by ``renderer="auto"`` to pick the faster renderer.
+    :param time_step: physics time step (s).
+    :param solver_iterations: constraint-solver iterations per time step.
+    :param gravity: gravitational acceleration along z (m/s^2).
+    :raises ValueError: unknown renderer, or ``"egl"`` requested where the plugin does not load.
     """
 
     def __init__(
@@ -124,9 +145,10 @@ class Sim:
         self._mesh_count = 0
         self._body_vertices: dict[str, np.ndarray] = {}  # hull vertices of procedural bodies
         self._camera_cache: dict[tuple[Camera, int], tuple[list[float], list[float]]] = {}
-        self.client: bullet_client.BulletClient | None = bullet_client.BulletClient(
-            connection_mode=pybullet.DIRECT
-        )
+        with _silenced_c_output():  # connect prints "argv[0]=" (the options it parses)
+            self.client: bullet_client.BulletClient | None = bullet_client.BulletClient(
+                connection_mode=pybullet.DIRECT
+            )
         self._egl_plugin = -1
         want_egl = renderer == "egl" or (renderer == "auto" and image_size >= AUTO_EGL_MIN_SIZE)
         if want_egl:
@@ -139,6 +161,9 @@ class Sim:
                     "or 'auto'"
                 )
         self.renderer = "egl" if self._egl_plugin >= 0 else "tiny"
+        # The EGL plugin sets up a render target at each of its first two images (pybullet
+        # 3.2.x), and each prints "ven = <GL vendor>".
+        self._quiet_renders = 2 if self.renderer == "egl" else 0
         c = self.client
         c.setAdditionalSearchPath(pybullet_data.getDataPath())
         c.setGravity(0.0, 0.0, float(gravity))
@@ -157,7 +182,7 @@ class Sim:
         if loader is None:
             return -1
         try:
-            with _silenced_stdout():
+            with _silenced_c_output():
                 plugin = self.client.loadPlugin(loader.get_filename(), "_eglRendererPlugin")
         except Exception:  # noqa: BLE001 - any failure means "not available"
             return -1
@@ -180,7 +205,8 @@ class Sim:
         client, self.client = self.client, None
         try:
             if self._egl_plugin >= 0:
-                client.unloadPlugin(self._egl_plugin)
+                with _silenced_c_output():
+                    client.unloadPlugin(self._egl_plugin)
             client.disconnect()
         except pybullet.error:
             pass
@@ -286,7 +312,7 @@ class Sim:
                 )
             faces = spec.faces[i] if len(spec.faces) == len(spec.parts) else None
             if faces is None:  # not a hull given with its faces: take the points' convex hull
-                part, faces = _convex_hull(part)[:2]
+                part, faces = convex_hull(part)[:2]
             hulls.append((part, np.asarray(faces, dtype=np.int64)))
         moments, axes = np.linalg.eigh(_compound_inertia(hulls))
         if np.linalg.det(axes) < 0:
@@ -468,17 +494,36 @@ class Sim:
         Exact from the hull vertices for procedural objects; for other bodies the union of the
         links' AABBs (pybullet pads mesh AABBs by their collision margin, a few mm).
         """
-        verts = self._body_vertices.get(name)
-        if verts is not None:
-            pos, orn = self._c().getBasePositionAndOrientation(self.body(name))
-            rot = np.asarray(self._c().getMatrixFromQuaternion(orn)).reshape(3, 3)
-            world = verts @ rot.T + np.asarray(pos)
-            return world.min(axis=0), world.max(axis=0)
+        hull = self._world_hull(name)
+        if hull is not None:
+            return hull.min(axis=0), hull.max(axis=0)
         lo, hi = self.aabb(name)
         for link in range(self.num_links(name)):
             llo, lhi = self.aabb(name, link)
             lo, hi = np.minimum(lo, llo), np.maximum(hi, lhi)
         return lo, hi
+
+    def body_vertices(self, name: str) -> np.ndarray:
+        """World-frame points that span body ``name``: an ``(N, 3)`` float64 array.
+
+        For procedural objects the vertices of their convex parts' hulls (exact), for other
+        bodies (URDFs, boxes) the 8 corners of :meth:`bounds`.
+        """
+        hull = self._world_hull(name)
+        if hull is not None:
+            return hull
+        lo, hi = self.bounds(name)
+        upper = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=bool)
+        return np.where(upper, hi, lo)
+
+    def _world_hull(self, name: str) -> np.ndarray | None:
+        """Hull vertices of a procedural body in the world frame; None for other bodies."""
+        verts = self._body_vertices.get(name)
+        if verts is None:
+            return None
+        pos, orn = self._c().getBasePositionAndOrientation(self.body(name))
+        rot = np.asarray(self._c().getMatrixFromQuaternion(orn)).reshape(3, 3)
+        return verts @ rot.T + np.asarray(pos)
 
     def aabb(self, name: str, link: int = -1) -> tuple[np.ndarray, np.ndarray]:
         """Axis-aligned bounding box (min, max) of a link of body ``name``."""
@@ -583,21 +628,20 @@ class Sim:
             proj = c.computeProjectionMatrixFOV(camera.fov, 1.0, camera.near, camera.far)
             mats = (view, proj)
             self._camera_cache[key] = mats
-        renderer = (
-            pybullet.ER_BULLET_HARDWARE_OPENGL
-            if self.renderer == "egl"
-            else pybullet.ER_TINY_RENDERER
-        )
-        _, _, rgba, _, _ = c.getCameraImage(
-            int(size),
-            int(size),
-            viewMatrix=mats[0],
-            projectionMatrix=mats[1],
-            shadow=0,
-            lightDirection=[0.4, -0.6, 1.0],
-            renderer=renderer,
-            flags=pybullet.ER_NO_SEGMENTATION_MASK,
-        )
+        egl = self.renderer == "egl"
+        quiet = self._quiet_renders > 0
+        self._quiet_renders -= int(quiet)
+        with _silenced_c_output() if quiet else contextlib.nullcontext():
+            _, _, rgba, _, _ = c.getCameraImage(
+                int(size),
+                int(size),
+                viewMatrix=mats[0],
+                projectionMatrix=mats[1],
+                shadow=0,
+                lightDirection=[0.4, -0.6, 1.0],
+                renderer=pybullet.ER_BULLET_HARDWARE_OPENGL if egl else pybullet.ER_TINY_RENDERER,
+                flags=pybullet.ER_NO_SEGMENTATION_MASK,
+            )
         img = np.asarray(rgba, dtype=np.uint8).reshape(int(size), int(size), 4)
         return np.ascontiguousarray(img[:, :, :3])
 
@@ -631,8 +675,6 @@ def _compound_inertia(hulls: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
 
 def _quaternion(rot: np.ndarray) -> tuple[float, float, float, float]:
     """Quaternion (x, y, z, w) of a rotation matrix."""
-    from scipy.spatial.transform import Rotation
-
     x, y, z, w = Rotation.from_matrix(rot).as_quat()
     return float(x), float(y), float(z), float(w)
 

@@ -2,15 +2,21 @@
 
 from __future__ import annotations
 
+import ctypes
 import pickle
 import warnings
 
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 import grasp_gym  # noqa: F401 - registers BinGrasp-v0
 from grasp_gym.envs.bin_grasp import BinGraspEnv
+from grasp_gym.policies import OracleGraspPolicy, ScriptedGraspPolicy
 from grasp_gym.sim import Sim
 
 SIZE = 64
@@ -54,12 +60,10 @@ def _rollout(env: gym.Env, seed: int, steps: int) -> list[np.ndarray]:
 
 
 def test_gymnasium_check_env():
-    from gymnasium.utils.env_checker import check_env
-
     env = gym.make("BinGrasp-v0", image_size=SIZE, num_objects=3, render_mode="rgb_array")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        check_env(env.unwrapped, skip_render_check=False)
+        gym_check_env(env.unwrapped, skip_render_check=False)
     # Allow-list: none needed today; anything new fails the test so it gets a look.
     messages = [
         str(w.message)
@@ -76,11 +80,9 @@ def test_gymnasium_check_env():
 
 
 def test_sb3_check_env(env):
-    from stable_baselines3.common.env_checker import check_env
-
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        check_env(env, warn=True, skip_render_check=True)
+        sb3_check_env(env, warn=True, skip_render_check=True)
     # Allow-listed: SB3 suggests a symmetric, normalised Box for actions (ours is) and warns
     # about image sizes below 36x36 for its NatureCNN (ours are 64x64): nothing expected here.
     unexpected = [str(w.message) for w in caught if "stable_baselines3" in str(w.filename)]
@@ -152,9 +154,6 @@ def test_pickle_round_trip(env):
 
 
 def test_subproc_vec_env_smoke():
-    from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.vec_env import SubprocVecEnv
-
     venv = make_vec_env(
         "grasp_gym:BinGrasp-v0",  # the worker processes import grasp_gym themselves
         n_envs=2,
@@ -170,8 +169,62 @@ def test_subproc_vec_env_smoke():
         assert dones.all()  # the 3-step limit ends both episodes
         assert all("is_success" in info for info in infos)
         assert venv.get_attr("binary_action_dims") == [(4, 5), (4, 5)]
+        # named_policies crosses the process boundary (pickled by reference)
+        tables = venv.get_attr("named_policies")
+        assert [dict(t) for t in tables] == [dict(BinGraspEnv.named_policies)] * 2
     finally:
         venv.close()
+
+
+def test_named_policies_table():
+    table = BinGraspEnv.named_policies
+    assert dict(table) == {"scripted": ScriptedGraspPolicy, "oracle": OracleGraspPolicy}
+    with pytest.raises(TypeError):
+        table["mine"] = ScriptedGraspPolicy  # read-only
+    clone = pickle.loads(pickle.dumps(table))
+    assert dict(clone) == dict(table)
+    assert clone["oracle"] is OracleGraspPolicy  # by reference, not a copy
+
+
+@pytest.mark.parametrize("name", ["scripted", "oracle"])
+def test_named_policies_drive_a_wrapper_and_a_dummy_vec_env(name):
+    env = gym.make("BinGrasp-v0", image_size=32, num_objects=2)
+    vec = DummyVecEnv([lambda: gym.make("BinGrasp-v0", image_size=32, num_objects=2)])
+    try:
+        factory = env.get_wrapper_attr("named_policies")[name]
+        policy = factory(env, 0)
+        obs, _ = env.reset(seed=0)
+        state, terminated, steps = None, False, 0
+        while not terminated:
+            action, state = policy.predict(obs, state=state, episode_start=np.array([steps == 0]))
+            assert action.shape == (6,) and env.action_space.contains(action)
+            obs, _, terminated, _, _ = env.step(action)
+            steps += 1
+        assert steps < env.unwrapped.max_steps  # the controller terminated by itself
+
+        factory = vec.get_attr("named_policies", indices=[0])[0][name]
+        policy = factory(vec, 1)
+        obs = vec.reset()
+        action, state = policy.predict(obs, episode_start=np.array([True]))
+        assert action.shape == (1, 6)
+        vec.step(action)
+    finally:
+        env.close()
+        vec.close()
+
+
+def test_object_names_and_sim_are_read_only_views(env):
+    _, info = env.reset(seed=0)
+    names = env.object_names
+    assert isinstance(names, tuple) and len(names) == info["num_objects"]
+    assert set(names) <= set(env.sim.bodies)
+    with pytest.raises(AttributeError):
+        env.object_names = ()
+    with pytest.raises(AttributeError):
+        env.sim = None
+    env.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        _ = env.sim
 
 
 def test_terminate_at_once_is_no_success(env):
@@ -232,10 +285,10 @@ def test_pressing_into_the_bin_counts_high_force():
 
 def test_reset_options(env):
     _, info = env.reset(seed=0, options={"num_objects": 2})
-    assert info["num_objects"] == 2 and len(env._object_names) == 2
-    names = list(env._object_names)
+    assert info["num_objects"] == 2 and len(env.object_names) == 2
+    names = env.object_names
     _, info = env.reset(options={"keep_objects": True})
-    assert env._object_names == names
+    assert env.object_names == names
     _, info = env.reset(seed=0)
     assert info["num_objects"] == 4
     with pytest.raises(ValueError, match="unknown reset options"):
@@ -315,3 +368,30 @@ def test_renderers_show_the_scene(renderer):
         assert obs.std() > 20  # a scene, not a blank image
     finally:
         env.close()
+
+
+@pytest.mark.skipif(not EGL, reason="no EGL")
+def test_egl_env_prints_nothing(capfd):
+    """pybullet's C-level noise (``argv[0]=``, the EGL plugin's GL strings) stays off fds 1, 2."""
+    capfd.readouterr()
+    env = make(renderer="egl")
+    try:
+        env.reset(seed=0)
+        env.step(np.zeros(6, np.float32))
+        env.step(np.zeros(6, np.float32))
+    finally:
+        env.close()
+    ctypes.CDLL(None).fflush(None)  # C's stdout is block-buffered here: show what it holds
+    out, err = capfd.readouterr()
+    assert "argv[0]" not in out + err
+    assert out == "" and err == "", (out, err)
+
+
+def test_tiny_env_prints_nothing(capfd):
+    capfd.readouterr()
+    env = make(renderer="tiny")
+    env.reset(seed=0)
+    env.close()
+    ctypes.CDLL(None).fflush(None)
+    out, err = capfd.readouterr()
+    assert out == "" and err == "", (out, err)

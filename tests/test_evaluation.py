@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 import pytest
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 from grasp_gym import ScriptedGraspPolicy, WithoutReplacementResult, evaluate_without_replacement
 from grasp_gym.envs.bin_grasp import BinGraspEnv
@@ -46,12 +48,8 @@ def test_bad_counts(env, kwargs):
 
 
 def test_rejects_vec_env_and_other_envs(env):
-    from stable_baselines3.common.vec_env import DummyVecEnv
-
     venv = DummyVecEnv([lambda: env])
     with pytest.raises(ValueError, match="VecEnv"):
         evaluate_without_replacement(ScriptedGraspPolicy(env), venv)
-    import gymnasium as gym
-
     with pytest.raises(ValueError, match="BinGrasp"):
         evaluate_without_replacement(ScriptedGraspPolicy(env), gym.make("CartPole-v1"))

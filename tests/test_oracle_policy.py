@@ -9,6 +9,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 import grasp_gym  # noqa: F401  (registers BinGrasp-v0)
 from grasp_gym.policies import OracleGraspPolicy, ScriptedGraspPolicy
+from sb3_q2opt import data
 
 EPISODES = 12
 
@@ -72,13 +73,22 @@ def test_batched_observation_and_state_reset(env):
         policy.predict(np.stack([obs, obs]))
 
 
-def test_rejects_vec_env_and_other_envs():
-    vec = DummyVecEnv([lambda: gym.make("BinGrasp-v0", image_size=32, num_objects=1)])
+def test_drives_a_one_env_dummy_vec_env_only():
+    def make():
+        return gym.make("BinGrasp-v0", image_size=32, num_objects=1)
+
+    one, two = DummyVecEnv([make]), DummyVecEnv([make, make])
     try:
+        policy = OracleGraspPolicy(one, seed=0)
+        assert policy.env is one.envs[0].unwrapped
         with pytest.raises(ValueError, match="VecEnv"):
-            OracleGraspPolicy(vec)
+            OracleGraspPolicy(two)
     finally:
-        vec.close()
+        one.close()
+        two.close()
+
+
+def test_rejects_other_envs():
     other = gym.make("CartPole-v1")
     with pytest.raises(ValueError, match="requires a BinGrasp env"):
         OracleGraspPolicy(other)
@@ -87,8 +97,6 @@ def test_rejects_vec_env_and_other_envs():
 
 def test_collect_with_the_oracle_records_successful_episodes(tmp_path, monkeypatch):
     """``collect(policy="oracle")`` binds the privileged policy to collect's own env."""
-    from sb3_q2opt import data
-
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
     ds = data.collect(
         "BinGrasp-v0",

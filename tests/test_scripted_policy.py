@@ -5,6 +5,8 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 import grasp_gym  # noqa: F401 - registers BinGrasp-v0
 from grasp_gym import ScriptedGraspPolicy
@@ -33,9 +35,8 @@ def test_success_rate_on_seeded_episodes(env):
                 break
         successes.append(info["is_success"])
         assert reward == pytest.approx(0.99 if info["is_success"] else -0.01)
-        if info["is_success"]:
-            lo, _ = env._sim.bounds(env._grasped)
-            lifted_heights.append(lo[2])
+        if info["is_success"]:  # the lifted object is the highest one
+            lifted_heights.append(max(env.sim.bounds(n)[0][2] for n in env.object_names))
     assert sum(successes) >= 4, successes
     assert min(lifted_heights) > env.rim_height  # held clear of the bin
 
@@ -76,9 +77,6 @@ def test_reseeded_policy_is_reproducible(env):
 
 
 def test_batched_vec_env_and_episode_start():
-    from stable_baselines3.common.evaluation import evaluate_policy
-    from stable_baselines3.common.vec_env import DummyVecEnv
-
     venv = DummyVecEnv(
         [lambda: gym.make("BinGrasp-v0", image_size=32, num_objects=3) for _ in range(2)]
     )

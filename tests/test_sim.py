@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from grasp_gym.objects import ObjectSet
+from grasp_gym.objects import ObjectSet, ObjectSpec
 from grasp_gym.sim import Camera, Sim
 
 CAM = Camera(eye=(0.0, -0.5, 0.6), target=(0.0, 0.0, 0.0))
@@ -134,6 +134,21 @@ def test_bounds_are_the_hull_vertices_in_the_world(sim):
     np.testing.assert_allclose(hi, world.max(axis=0), atol=1e-6)
     alo, ahi = sim.aabb("obj")  # pybullet's (padded, loose) AABB contains the tight bounds
     assert np.all(alo <= lo + 1e-6) and np.all(ahi >= hi - 1e-6)
+    # body_vertices: the same hull vertices (the parts' hulls, each vertex of a part once)
+    verts = sim.body_vertices("obj")
+    assert verts.shape == (sum(len(part) for part in spec.parts), 3)
+    np.testing.assert_allclose(np.sort(verts, axis=0), np.sort(world, axis=0), atol=1e-6)
+
+
+def test_body_vertices_of_other_bodies_are_their_bounds_corners(sim):
+    lo, hi = sim.bounds("floor")
+    corners = sim.body_vertices("floor")
+    assert corners.shape == (8, 3)
+    np.testing.assert_allclose(corners.min(axis=0), lo)
+    np.testing.assert_allclose(corners.max(axis=0), hi)
+    assert len({tuple(c) for c in corners}) == 8
+    with pytest.raises(KeyError, match="no body named"):
+        sim.body_vertices("nothing")
 
 
 def test_collision_hulls_are_the_spec_parts(sim):
@@ -159,8 +174,6 @@ def test_collision_hulls_are_the_spec_parts(sim):
 
 
 def test_inertia_of_a_box_part_is_exact(sim):
-    from grasp_gym.objects import ObjectSpec
-
     half = np.array([0.03, 0.02, 0.01])
     corners = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)]) * half
     spec = ObjectSpec(

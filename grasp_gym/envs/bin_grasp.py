@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -10,25 +11,24 @@ from gymnasium import spaces
 from gymnasium.utils import EzPickle
 
 from grasp_gym.envs.robot import ROBOT_NAME, GantryGripper, RobotConfig
-from grasp_gym.sim import RENDERERS, Camera, Sim
+from grasp_gym.envs.scene import (
+    BIN_FLOOR_Z,
+    CAMERA,
+    HOME_TCP,
+    SPAWN_HALF_EXTENT,
+    TABLE_NAME,
+    TRAY_NAME,
+)
+from grasp_gym.objects import ObjectSet
+from grasp_gym.policies import NAMED_POLICIES
+from grasp_gym.sim import RENDERERS, Sim
 
 OBS_MODES = ("rgb", "rgb_proprio")
 MIN_IMAGE_SIZE = 32
-TRAY_NAME = "tray"
-TABLE_NAME = "table"
-
-#: Top of the tray's floor (m): the bin frame's z of the surface objects rest on.
-BIN_FLOOR_Z = 0.015
-#: Half side of the square area of the floor that spawned objects' footprints stay inside (m).
-SPAWN_HALF_EXTENT = 0.15
-#: The fixed over-the-shoulder camera: from behind and above the gripper, it sees the whole bin.
-CAMERA = Camera(eye=(0.0, -0.47, 0.72), target=(0.0, 0.04, 0.09), fov=58.0)
 #: Linear and angular velocity damping of objects while they settle at reset, and after.
 SETTLE_DAMPING = 2.0
 SETTLE_TIME_STEP_FACTOR = 2.0
 DEFAULT_DAMPING = (0.04, 0.04)
-#: Gripper start: above the bin centre, open, fingers along x.
-HOME_TCP = (0.0, 0.0, 0.25)
 
 
 class BinGraspEnv(gym.Env, EzPickle):
@@ -105,6 +105,18 @@ class BinGraspEnv(gym.Env, EzPickle):
     ``finger_force`` per finger) stays below the default threshold; pushing into the bin floor or
     an object with the arm (up to 300 N) exceeds it.
 
+    ## Named Policies
+
+    ``env.unwrapped.named_policies`` (a class attribute, a read-only mapping) holds the
+    controllers that come with the env, for algorithms that look them up by name
+    (:mod:`sb3_q2opt.protocol`): ``"scripted"`` is
+    :class:`~grasp_gym.policies.ScriptedGraspPolicy` (the paper's exploration policy) and
+    ``"oracle"`` is :class:`~grasp_gym.policies.OracleGraspPolicy` (privileged, near-optimal).
+    Each value is called as ``factory(env, seed)`` with the env, a wrapper of it or an SB3
+    VecEnv of them (the oracle: a VecEnv of one in-process env) and returns an object with SB3's
+    ``predict``. The factories are module-level classes, so the table pickles by reference
+    (``SubprocVecEnv.get_attr`` sends it between processes).
+
     ## Arguments
 
     ```python
@@ -115,26 +127,27 @@ class BinGraspEnv(gym.Env, EzPickle):
              max_settle_steps=240, render_mode=None)
     ```
 
-    Args:
-        render_mode: ``None`` or ``"rgb_array"`` (``render()`` returns the last camera image).
-        image_size: side of the square camera image in pixels (>= 32).
-        num_objects: objects per episode: an int >= 1 or an inclusive ``(low, high)`` range.
-        obs_mode: ``"rgb"`` or ``"rgb_proprio"``.
-        renderer: ``"auto"`` (EGL plugin for images >= 160 px where it loads, else
-            TinyRenderer), ``"egl"`` or ``"tiny"``.
-        object_set: ``"procedural"`` or ``"random_urdfs"``.
-        object_split: ``"train"`` or ``"test"`` (disjoint objects).
-        object_seed: seed of the procedural object set.
-        max_steps: step limit of an episode.
-        max_translation: tool displacement per step at action magnitude 1, per axis (m).
-        max_rotation: yaw rotation per step at action magnitude 1 (rad).
-        finger_force: closing force of each finger (N).
-        high_force_threshold: contact force above which a step counts as a high-force contact (N).
-        time_step: physics time step (s).
-        solver_iterations: constraint-solver iterations per physics step.
-        max_substeps: physics steps an action may take at most.
-        max_settle_steps: physics steps (of twice ``time_step``) the objects may take at most to
-            come to rest at reset.
+    :param render_mode: ``None`` or ``"rgb_array"`` (``render()`` returns the last camera image).
+    :param image_size: side of the square camera image in pixels (>= 32).
+    :param num_objects: objects per episode: an int >= 1 or an inclusive ``(low, high)`` range.
+    :param obs_mode: ``"rgb"`` or ``"rgb_proprio"``.
+    :param renderer: ``"auto"`` (EGL plugin for images >= 160 px where it loads, else
+        TinyRenderer), ``"egl"`` or ``"tiny"``.
+    :param object_set: ``"procedural"`` or ``"random_urdfs"``.
+    :param object_split: ``"train"`` or ``"test"`` (disjoint objects).
+    :param object_seed: seed of the procedural object set.
+    :param max_steps: step limit of an episode.
+    :param max_translation: tool displacement per step at action magnitude 1, per axis (m).
+    :param max_rotation: yaw rotation per step at action magnitude 1 (rad).
+    :param finger_force: closing force of each finger (N).
+    :param high_force_threshold: contact force above which a step counts as a high-force contact
+        (N).
+    :param time_step: physics time step (s).
+    :param solver_iterations: constraint-solver iterations per physics step.
+    :param max_substeps: physics steps an action may take at most.
+    :param max_settle_steps: physics steps (of twice ``time_step``) the objects may take at most
+        to come to rest at reset.
+    :raises ValueError: an argument out of its range (the message names it).
 
     ## Version History
 
@@ -147,6 +160,8 @@ class BinGraspEnv(gym.Env, EzPickle):
     binary_action_dims = (4, 5)
     #: The paper's discount factor, for algorithms.
     gamma = 0.9
+    #: The env's own controllers by name, each called as ``factory(env, seed)`` (see above).
+    named_policies: Mapping[str, Any] = NAMED_POLICIES
 
     def __init__(
         self,
@@ -224,9 +239,7 @@ class BinGraspEnv(gym.Env, EzPickle):
             finger_force=float(finger_force),
         )
         self.robot_config.validate()
-        from grasp_gym.objects import ObjectSet  # raises ValueError on a bad set or split
-
-        self.objects = ObjectSet(object_set, object_split, object_seed)
+        self.objects = ObjectSet(object_set, object_split, object_seed)  # ValueError: bad set/split
 
         self.render_mode = render_mode
         self.image_size = int(image_size)
@@ -271,11 +284,31 @@ class BinGraspEnv(gym.Env, EzPickle):
         self._done = True
         self._frame: np.ndarray | None = None
 
+    # ------------------------------------------------------------------ scene (read-only)
+    @property
+    def sim(self) -> Sim:
+        """The env's simulator (privileged: for controllers and tests that read the true scene).
+
+        :raises RuntimeError: the env has been closed
+        """
+        return self._require_sim()
+
+    @property
+    def object_names(self) -> tuple[str, ...]:
+        """Body names (in :attr:`sim`) of the objects now in the scene, in spawn order."""
+        return tuple(self._object_names)
+
     # ------------------------------------------------------------------ gym API
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[Any, dict[str, Any]]:
-        """Start an episode (see the class docstring's Starting State)."""
+        """Start an episode (see the class docstring's Starting State).
+
+        :param seed: seed of the env's ``np_random`` (None: continue its stream)
+        :param options: ``{"num_objects": K}`` or ``{"keep_objects": True}``
+        :return: the first observation and ``{"num_objects": n}``
+        :raises ValueError: an unknown option, or both options at once
+        """
         super().reset(seed=seed)
         sim = self._require_sim()
         options = dict(options or {})
@@ -312,7 +345,13 @@ class BinGraspEnv(gym.Env, EzPickle):
         return self._observe(), {"num_objects": len(self._object_names)}
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
-        """Apply one action (see the class docstring's Action Space and Episode End)."""
+        """Apply one action (see the class docstring's Action Space and Episode End).
+
+        :param action: ``(6,)`` numbers, clipped to [-1, 1]
+        :return: observation, reward, terminated, truncated (always False), info
+        :raises ValueError: a wrong shape, NaN or inf (the env stays usable)
+        :raises RuntimeError: the episode has ended (call ``reset()``)
+        """
         a = self._check_action(action)
         if self._done:
             raise RuntimeError("step() called on a finished episode; call reset() first")

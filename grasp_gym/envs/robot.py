@@ -33,23 +33,22 @@ FINGER_LINK_NAMES = ("left_finger", "right_finger")
 class RobotConfig:
     """Control scales and limits of the gripper.
 
-    Args:
-        max_translation: tool displacement per step for an action of magnitude 1, per axis (m).
-        max_rotation: yaw rotation per step for an action of magnitude 1 (rad).
-        workspace_low: lowest (x, y, z) of the TCP in the bin frame (m); z is above the table.
-        workspace_high: highest (x, y, z) of the TCP (m).
-        arm_speed: speed cap of the x, y, z joints (m/s).
-        yaw_speed: speed cap of the yaw joint (rad/s).
-        arm_force: force limit of the x, y, z motors (N).
-        yaw_torque: torque limit of the yaw motor (N m).
-        finger_open: half-opening of the open gripper (m); the open gap is twice this.
-        finger_force: closing force of each finger (N).
-        finger_speed: finger speed cap (m/s).
-        finger_friction: lateral friction of the finger pads.
-        lift_height: TCP height after the end-of-episode lift (m).
-        lift_speed: top TCP speed during the lift (m/s).
-        lift_acceleration: the lift ramps its speed up at this rate (m/s^2), so that a held
-            object is not jerked out of the fingers.
+    :param max_translation: tool displacement per step for an action of magnitude 1, per axis (m).
+    :param max_rotation: yaw rotation per step for an action of magnitude 1 (rad).
+    :param workspace_low: lowest (x, y, z) of the TCP in the bin frame (m); z is above the table.
+    :param workspace_high: highest (x, y, z) of the TCP (m).
+    :param arm_speed: speed cap of the x, y, z joints (m/s).
+    :param yaw_speed: speed cap of the yaw joint (rad/s).
+    :param arm_force: force limit of the x, y, z motors (N).
+    :param yaw_torque: torque limit of the yaw motor (N m).
+    :param finger_open: half-opening of the open gripper (m); the open gap is twice this.
+    :param finger_force: closing force of each finger (N).
+    :param finger_speed: finger speed cap (m/s).
+    :param finger_friction: lateral friction of the finger pads.
+    :param lift_height: TCP height after the end-of-episode lift (m).
+    :param lift_speed: top TCP speed during the lift (m/s).
+    :param lift_acceleration: the lift ramps its speed up at this rate (m/s^2), so that a held
+        object is not jerked out of the fingers.
     """
 
     max_translation: float = 0.05
@@ -101,9 +100,8 @@ class RobotConfig:
 class GantryGripper:
     """The arm in one :class:`~grasp_gym.sim.Sim`; loaded once and reset per episode.
 
-    Args:
-        sim: the simulation that owns the robot body.
-        config: control scales and limits.
+    :param sim: the simulation that owns the robot body.
+    :param config: control scales and limits.
     """
 
     def __init__(self, sim: Sim, config: RobotConfig) -> None:
@@ -150,17 +148,12 @@ class GantryGripper:
         """Current (x, y, z, yaw) of the tool-centre point."""
         return self.sim.joint_positions(ROBOT_NAME, self.arm_joints)
 
-    def finger_opening(self) -> np.ndarray:
-        """Current half-openings of the two fingers (m)."""
-        return self.sim.joint_positions(ROBOT_NAME, self.finger_joints)
-
     def apply_action(self, motion: np.ndarray, close: bool) -> None:
         """Set new motor targets from a normalised action.
 
-        Args:
-            motion: (4,) in [-1, 1]: dx, dy, dz (scaled by ``max_translation``) and dphi (scaled
-                by ``max_rotation``); the target is clipped to the workspace.
-            close: close the gripper (else open it).
+        :param motion: (4,) in [-1, 1]: dx, dy, dz (scaled by ``max_translation``) and dphi (scaled
+            by ``max_rotation``); the target is clipped to the workspace.
+        :param close: close the gripper (else open it).
         """
         cfg = self.config
         # Displace from the current TCP, not the previous target: a blocked motion does not wind
