@@ -13,13 +13,14 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-__all__ = ["DEFAULT_KAPPA", "huber", "quantile_huber_loss", "qtopt_cross_entropy"]
+__all__ = ["DEFAULT_KAPPA", "check_kappa", "huber", "quantile_huber_loss", "qtopt_cross_entropy"]
 
 #: The paper's threshold between the quadratic and linear regimes of the Huber loss.
 DEFAULT_KAPPA = 0.002
 
 
-def _check_kappa(kappa: float) -> float:
+def check_kappa(kappa: float) -> float:
+    """``kappa`` as a float, or ValueError unless it is a finite number > 0."""
     if isinstance(kappa, bool) or not isinstance(kappa, (int, float)) or not kappa > 0:
         raise ValueError(f"kappa must be a positive number, got {kappa!r}")
     if kappa == float("inf"):
@@ -37,7 +38,7 @@ def huber(x: torch.Tensor, kappa: float = DEFAULT_KAPPA) -> torch.Tensor:
     :param kappa: threshold :math:`\kappa > 0`
     :return: tensor of the same shape
     """
-    kappa = _check_kappa(kappa)
+    kappa = check_kappa(kappa)
     abs_x = x.abs()
     return torch.where(abs_x <= kappa, 0.5 * x.pow(2), kappa * (abs_x - 0.5 * kappa))
 
@@ -73,7 +74,7 @@ def quantile_huber_loss(
     :return: scalar loss
     :raises ValueError: on wrong dimensions, mismatched shapes or a bad ``kappa``, naming the shapes
     """
-    kappa = _check_kappa(kappa)
+    kappa = check_kappa(kappa)
     if current.dim() != 2 or target.dim() != 2:
         raise ValueError(
             "quantile_huber_loss expects current (B, N) and target (B, N'), got current "

@@ -1,8 +1,9 @@
-"""Critics and CEM policies of QT-Opt, Q2R-Opt and Q2F-Opt (Bodnar et al., "Model Architecture").
+"""Critics and the CEM policy of QT-Opt, Q2R-Opt and Q2F-Opt (Bodnar et al., "Model Architecture").
 
 The layout follows SB3's DQN / contrib TQC: a critic network (:class:`QuantileCritic`) sits on a
-features extractor; the policy (:class:`Q2OptPolicy`) builds the online critic, the two delayed
-target critics θ̄1, θ̄2 and the optimizer in ``_build`` and acts by CEM in ``_predict``.
+features extractor (:mod:`sb3_q2opt.torch_layers`); the policy (:class:`Q2OptPolicy`) builds the
+online critic, the two delayed target critics θ̄1, θ̄2 and the optimizer in ``_build`` and acts by
+CEM (:class:`~sb3_q2opt.selector.CEMActionSelector`) in ``_predict``.
 
 The image trunk runs once per state (:meth:`QuantileCritic.embed_state`); only the
 action-dependent part (:meth:`QuantileCritic.quantiles`) runs for each CEM sample, as in QT-Opt,
@@ -11,7 +12,6 @@ where the action is merged into the convolutional features.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -19,206 +19,24 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BaseModel, BasePolicy
-from stable_baselines3.common.preprocessing import get_flattened_obs_dim, is_image_space
-from stable_baselines3.common.torch_layers import (
-    BaseFeaturesExtractor,
-    FlattenExtractor,
-    NatureCNN,
-)
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
-from sb3_q2opt.bellman import VARIANTS, CEMActionSelector
+from sb3_q2opt.selector import CEMActionSelector, CEMConfig
+from sb3_q2opt.torch_layers import (  # noqa: F401  (old import paths: sb3_q2opt.policies.X)
+    LARGE_IMAGE_SIZE,
+    AutoCNN,
+    BoxScaler,
+    CosineEmbedding,
+    Q2OptCombinedExtractor,
+    QTOptCNN,
+    image_trunk_class,
+    mlp,
+)
+from sb3_q2opt.variants import get_variant
 
-#: Images whose smaller side is at least this many pixels get :class:`QTOptCNN`, smaller ones
-#: SB3's :class:`NatureCNN`.
-LARGE_IMAGE_SIZE = 256
-
-#: Default number of fixed quantile midpoints (Q2R-Opt) and of sampled τ (Q2F-Opt), as in the paper.
-DEFAULT_N_QUANTILES = {"qtopt": 1, "q2r": 100, "q2f": 32}
-
-
-class QTOptCNN(BaseFeaturesExtractor):
-    """
-    Image trunk for large (e.g. 472×472) observations, in the spirit of QT-Opt's network
-    (Kalashnikov et al. 2018, Fig. 3: a strided 6×6 convolution, max-pooling, stacks of 5×5 and
-    3×3 convolutions with pooling, then fully connected layers; 64 channels throughout).
-
-    Lighter than the original (which has 16 convolutions and ~1.2M parameters) so that it runs on
-    a CPU: conv 6×6/2 (32) → maxpool 3/3 → 2× conv 5×5 (64) → maxpool 3/3 → 2× conv 3×3 (64) →
-    maxpool 2/2 → flatten → linear ``features_dim`` + ReLU. At 472×472 the map before the flatten
-    is 64×13×13. The action is merged after this trunk (see :class:`QuantileCritic`) rather than
-    between the convolutions, so that CEM evaluates only the small action-dependent part per sample.
-
-    :param observation_space: a channels-first image space (SB3 transposes HWC images itself)
-    :param features_dim: size of the output features
-    """
-
-    def __init__(self, observation_space: spaces.Box, features_dim: int = 256) -> None:
-        super().__init__(observation_space, features_dim)
-        n_input_channels = observation_space.shape[0]
-        self.cnn = nn.Sequential(
-            nn.Conv2d(n_input_channels, 32, kernel_size=6, stride=2),
-            nn.ReLU(),
-            nn.MaxPool2d(3, 3),
-            nn.Conv2d(32, 64, kernel_size=5, padding=2),
-            nn.ReLU(),
-            nn.Conv2d(64, 64, kernel_size=5, padding=2),
-            nn.ReLU(),
-            nn.MaxPool2d(3, 3),
-            nn.Conv2d(64, 64, kernel_size=3, padding=1),
-            nn.ReLU(),
-            nn.Conv2d(64, 64, kernel_size=3, padding=1),
-            nn.ReLU(),
-            nn.MaxPool2d(2, 2),
-            nn.Flatten(),
-        )
-        with th.no_grad():
-            n_flatten = self.cnn(th.zeros(1, *observation_space.shape)).shape[1]
-        self.linear = nn.Sequential(nn.Linear(n_flatten, features_dim), nn.ReLU())
-
-    def forward(self, observations: th.Tensor) -> th.Tensor:
-        return self.linear(self.cnn(observations))
-
-
-def image_trunk_class(observation_space: spaces.Box) -> type[BaseFeaturesExtractor]:
-    """
-    The default image trunk for a channels-first image space: :class:`QTOptCNN` when the smaller
-    side is at least :data:`LARGE_IMAGE_SIZE` pixels, SB3's :class:`NatureCNN` otherwise
-    (NatureCNN needs at least 36×36).
-
-    :param observation_space: channels-first image space
-    :return: the features extractor class
-    """
-    side = min(observation_space.shape[1:])
-    if side < 36:
-        raise ValueError(
-            f"image observations of {tuple(observation_space.shape)} are too small for the "
-            "default CNN trunks (at least 36×36); pass policy_kwargs=dict("
-            "features_extractor_class=...) or use a larger image_size"
-        )
-    return QTOptCNN if side >= LARGE_IMAGE_SIZE else NatureCNN
-
-
-class AutoCNN(BaseFeaturesExtractor):
-    """
-    CnnPolicy's default features extractor: :func:`image_trunk_class` picks the trunk by size.
-
-    :param observation_space: channels-first image space
-    :param features_dim: output size (default 512 for NatureCNN, 256 for QTOptCNN)
-    """
-
-    def __init__(self, observation_space: spaces.Box, features_dim: int | None = None) -> None:
-        cls = image_trunk_class(observation_space)
-        if features_dim is None:
-            features_dim = 256 if cls is QTOptCNN else 512
-        super().__init__(observation_space, features_dim)
-        self.trunk = cls(observation_space, features_dim=features_dim)
-
-    def forward(self, observations: th.Tensor) -> th.Tensor:
-        return self.trunk(observations)
-
-
-class Q2OptCombinedExtractor(BaseFeaturesExtractor):
-    """
-    MultiInputPolicy's default features extractor (like SB3's ``CombinedExtractor``): image keys
-    through :class:`AutoCNN` (so 472×472 images get :class:`QTOptCNN`), other keys flattened;
-    everything concatenated. For ``BinGrasp-v0``'s ``obs_mode="rgb_proprio"`` this merges QT-Opt's
-    low-dimensional state (gripper closed, height, steps left) with the image features.
-
-    Unlike SB3's ``CombinedExtractor``, a non-image ``Box`` key with finite bounds is rescaled
-    from [low, high] to [−1, 1] (dimensions with low == high pass through unchanged; unbounded
-    dimensions too). BinGrasp's state mixes a height in [0, 0.3] m with a step count in [0, 20]:
-    unscaled, the few centimetres that decide when to close the gripper would be drowned out.
-
-    :param observation_space: a Dict space
-    :param cnn_output_dim: features per image key (None: the trunk's default)
-    :param normalized_image: SB3's flag for images already in [0, 1]
-    """
-
-    def __init__(
-        self,
-        observation_space: spaces.Dict,
-        cnn_output_dim: int | None = None,
-        normalized_image: bool = False,
-    ) -> None:
-        super().__init__(observation_space, features_dim=1)
-        extractors: dict[str, nn.Module] = {}
-        total = 0
-        for key, subspace in observation_space.spaces.items():
-            if is_image_space(subspace, normalized_image=normalized_image):
-                extractors[key] = AutoCNN(subspace, features_dim=cnn_output_dim)
-                total += extractors[key].features_dim
-            elif isinstance(subspace, spaces.Box):
-                extractors[key] = BoxScaler(subspace)
-                total += get_flattened_obs_dim(subspace)
-            else:
-                extractors[key] = nn.Flatten()
-                total += get_flattened_obs_dim(subspace)
-        self.extractors = nn.ModuleDict(extractors)
-        self._features_dim = total
-
-    def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
-        return th.cat([ext(observations[k]) for k, ext in self.extractors.items()], dim=1)
-
-
-class BoxScaler(nn.Module):
-    """
-    Flattens a ``Box`` observation and maps each bounded dimension from [low, high] to [−1, 1];
-    unbounded or constant (low == high) dimensions pass through unchanged.
-
-    :param space: the Box space
-    """
-
-    def __init__(self, space: spaces.Box) -> None:
-        super().__init__()
-        low = np.asarray(space.low, dtype=np.float64).reshape(-1)
-        high = np.asarray(space.high, dtype=np.float64).reshape(-1)
-        bounded = np.isfinite(low) & np.isfinite(high) & (high > low)
-        scale = np.where(bounded, 2.0 / np.where(bounded, high - low, 1.0), 1.0)
-        shift = np.where(bounded, -1.0 - low * scale, 0.0)
-        self.register_buffer("scale", th.as_tensor(scale, dtype=th.float32))
-        self.register_buffer("shift", th.as_tensor(shift, dtype=th.float32))
-
-    def forward(self, x: th.Tensor) -> th.Tensor:
-        return th.flatten(x, start_dim=1).float() * self.scale + self.shift
-
-
-class CosineEmbedding(nn.Module):
-    """
-    IQN's τ embedding (paper, "Model Architecture"):
-    φ_j(τ) = ReLU(Σ_{i=0}^{n−1} cos(π i τ) w_ij + b_j), n = ``n_cos`` (64 in the paper).
-
-    :param embedding_dim: output size (the size of the features it multiplies)
-    :param n_cos: number of cosine basis functions n
-    """
-
-    def __init__(self, embedding_dim: int, n_cos: int = 64) -> None:
-        super().__init__()
-        self.n_cos = n_cos
-        self.register_buffer(
-            "freqs", math.pi * th.arange(n_cos, dtype=th.float32), persistent=False
-        )
-        self.linear = nn.Linear(n_cos, embedding_dim)
-
-    def forward(self, taus: th.Tensor) -> th.Tensor:
-        """
-        :param taus: (..., K) quantile levels in [0, 1]
-        :return: (..., K, embedding_dim)
-        """
-        # cos(π i τ) for i = 0..n−1, then the linear map w_ij, b_j and the ReLU
-        return th.relu(self.linear(th.cos(taus.unsqueeze(-1) * self.freqs)))
-
-
-def _mlp(in_dim: int, arch: Sequence[int], norm: str, activation_fn: type[nn.Module]) -> nn.Module:
-    layers: list[nn.Module] = []
-    for width in arch:
-        layers.append(nn.Linear(in_dim, width))
-        if norm == "layer":
-            layers.append(nn.LayerNorm(width))
-        layers.append(activation_fn())
-        in_dim = width
-    return nn.Sequential(*layers)
+__all__ = ["QuantileCritic", "Q2OptPolicy", "CnnPolicy", "MlpPolicy", "MultiInputPolicy"]
 
 
 class QuantileCritic(BaseModel):
@@ -276,28 +94,40 @@ class QuantileCritic(BaseModel):
             features_extractor=features_extractor,
             normalize_images=normalize_images,
         )
-        if variant not in VARIANTS:
-            raise ValueError(f"unknown variant {variant!r}; expected one of {VARIANTS}")
         if norm not in ("layer", "none"):
             raise ValueError(f"unknown norm {norm!r}; expected 'layer' or 'none'")
-        self.variant = variant
-        self.n_quantiles = int(n_quantiles)
+        if not net_arch:
+            raise ValueError("net_arch needs at least one layer")
+        self._variant = get_variant(variant)
         self.features_dim = features_dim
-        self.hidden_dim = hidden_dim
-        self.net_arch = list(net_arch)
-        self.n_cos = n_cos
-        self.norm = norm
-        self.activation_fn = activation_fn
+        self.net_args = dict(
+            variant=self._variant.name,
+            n_quantiles=int(n_quantiles),
+            hidden_dim=hidden_dim,
+            net_arch=list(net_arch),
+            n_cos=n_cos,
+            norm=norm,
+            activation_fn=activation_fn,
+        )
+        arch = self.net_args["net_arch"]
         action_dim = int(np.prod(action_space.shape))
         self.state_proj = nn.Linear(features_dim, hidden_dim)
         self.action_proj = nn.Linear(action_dim, hidden_dim)
-        if not self.net_arch:
-            raise ValueError("net_arch needs at least one layer")
-        self.mlp = _mlp(hidden_dim, self.net_arch[:-1], norm, activation_fn)
-        dim = self.net_arch[-2] if len(self.net_arch) > 1 else hidden_dim
-        self.tau_embedding = CosineEmbedding(dim, n_cos) if variant == "q2f" else None
-        self.last = _mlp(dim, self.net_arch[-1:], norm, activation_fn)
-        self.out = nn.Linear(self.net_arch[-1], self.n_quantiles if variant == "q2r" else 1)
+        self.mlp = mlp(hidden_dim, arch[:-1], norm, activation_fn)
+        dim = arch[-2] if len(arch) > 1 else hidden_dim
+        self.tau_embedding = CosineEmbedding(dim, n_cos) if self._variant.takes_taus else None
+        self.last = mlp(dim, arch[-1:], norm, activation_fn)
+        self.out = nn.Linear(arch[-1], self._variant.head_size(int(n_quantiles)))
+
+    @property
+    def variant(self) -> str:
+        """The variant's name."""
+        return self._variant.name
+
+    @property
+    def n_quantiles(self) -> int:
+        """N of the variant (the head size of q2r)."""
+        return self.net_args["n_quantiles"]
 
     def embed_state(self, obs: PyTorchObs) -> th.Tensor:
         """
@@ -322,7 +152,7 @@ class QuantileCritic(BaseModel):
         """
         x = th.relu(state_emb.unsqueeze(1) + self.action_proj(actions))  # (B, S, d)
         x = self.mlp(x)  # (B, S, d')
-        if self.variant == "q2f":
+        if self._variant.takes_taus:
             if taus is None or taus.dim() != 2 or taus.shape[0] != state_emb.shape[0]:
                 shape = None if taus is None else tuple(taus.shape)
                 raise ValueError(
@@ -350,13 +180,7 @@ class QuantileCritic(BaseModel):
             dict(
                 features_extractor=self.features_extractor,
                 features_dim=self.features_dim,
-                variant=self.variant,
-                n_quantiles=self.n_quantiles,
-                hidden_dim=self.hidden_dim,
-                net_arch=self.net_arch,
-                n_cos=self.n_cos,
-                norm=self.norm,
-                activation_fn=self.activation_fn,
+                **self.net_args,
             )
         )
         return data
@@ -373,25 +197,21 @@ class Q2OptPolicy(BasePolicy):
     torch's global RNG (seeded by SB3's ``seed``). Actions are optimised in the scaled [−1, 1]
     space and unscaled to the Box bounds by ``predict`` (``squash_output=True``).
 
+    Settings are held once: the critic's in :attr:`net_args`, acting's in :attr:`cem_config`.
+
     :param observation_space: observation space
     :param action_space: bounded Box action space
     :param lr_schedule: learning-rate schedule
     :param variant: "qtopt", "q2r" or "q2f"
     :param n_quantiles: q2r: N fixed midpoints (default 100); q2f: N sampled τ for the online
         quantiles in training (default 32); qtopt: 1
-    :param n_policy_quantiles: q2f: K sampled τ'' scored by CEM when acting and in the target's
-        argmax (default 8 for CPU speed; IQN acts with 32)
-    :param policy_tau_sampling: q2f: how the K levels τ'' are drawn: "stratified" (default, one
-        per stratum [k/K, (k+1)/K)) or "uniform" (K independent U[0, 1] draws)
     :param risk: distortion spec β for q2f (``sb3_q2opt.risk.distortion``); for q2r a spec that
         becomes quantile weights (``sb3_q2opt.risk.quantile_weights``) or a sequence of N weights
     :param binary_action_dims: action dimensions that CEM treats as Bernoulli (±1)
-    :param cem_iterations: CEM iterations (paper: 2)
-    :param cem_samples: CEM samples per iteration (paper: 64)
-    :param cem_elites: CEM elites per iteration
+    :param cem: a :class:`~sb3_q2opt.selector.CEMConfig` (CEM budget, q2f's policy levels)
     :param cem_seed: seed of the deterministic CEM generator
     :param hidden_dim: d of :class:`QuantileCritic`
-    :param net_arch: widths of the critic's final fully connected layers
+    :param net_arch: widths of the critic's final fully connected layers (default (64, 64))
     :param n_cos: n of the cosine τ embedding
     :param norm: "layer" or "none"
     :param activation_fn: activation
@@ -401,6 +221,9 @@ class Q2OptPolicy(BasePolicy):
     :param normalize_images: divide images by 255
     :param optimizer_class: optimizer (paper: Adam)
     :param optimizer_kwargs: its kwargs, without the learning rate
+    :param cem_keywords: the fields of ``cem`` under their ``Q2Opt`` names (``cem_iterations``,
+        ``cem_samples``, ``cem_elites``, ``n_policy_quantiles``, ``policy_tau_sampling``); they
+        override ``cem``
     """
 
     critic: QuantileCritic
@@ -415,13 +238,9 @@ class Q2OptPolicy(BasePolicy):
         lr_schedule: Schedule,
         variant: str = "q2f",
         n_quantiles: int | None = None,
-        n_policy_quantiles: int = 8,
-        policy_tau_sampling: str = "stratified",
         risk: Any = None,
         binary_action_dims: Sequence[int] = (),
-        cem_iterations: int = 2,
-        cem_samples: int = 64,
-        cem_elites: int = 6,
+        cem: CEMConfig | None = None,
         cem_seed: int = 0,
         hidden_dim: int = 64,
         net_arch: Sequence[int] | None = None,
@@ -433,58 +252,59 @@ class Q2OptPolicy(BasePolicy):
         normalize_images: bool = True,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
+        **cem_keywords: Any,
     ) -> None:
         if not isinstance(action_space, spaces.Box):
             raise ValueError(f"Q2Opt needs a Box action space, got {action_space}")
-        if features_extractor_class is None:
-            features_extractor_class = self.default_features_extractor_class
+        unknown = set(cem_keywords) - set(CEMConfig.KEYWORDS)
+        if unknown:
+            raise TypeError(f"Q2OptPolicy got unexpected keyword arguments {sorted(unknown)}")
         super().__init__(
             observation_space,
             action_space,
-            features_extractor_class=features_extractor_class,
+            features_extractor_class=features_extractor_class
+            or self.default_features_extractor_class,
             features_extractor_kwargs=features_extractor_kwargs,
             optimizer_class=optimizer_class,
             optimizer_kwargs=optimizer_kwargs,
             normalize_images=normalize_images,
             squash_output=True,
         )
-        if variant not in VARIANTS:
-            raise ValueError(f"unknown variant {variant!r}; expected one of {VARIANTS}")
-        self.variant = variant
-        self.n_quantiles = DEFAULT_N_QUANTILES[variant] if n_quantiles is None else int(n_quantiles)
-        if variant == "qtopt":
-            self.n_quantiles = 1
-        if self.n_quantiles < 1 or n_policy_quantiles < 1:
-            raise ValueError(
-                f"n_quantiles and n_policy_quantiles must be >= 1, got {self.n_quantiles} "
-                f"and {n_policy_quantiles}"
-            )
-        self.n_policy_quantiles = int(n_policy_quantiles)
-        self.policy_tau_sampling = policy_tau_sampling
+        kind = get_variant(variant)
+        self.net_args: dict[str, Any] = dict(
+            variant=kind.name,
+            n_quantiles=kind.n_quantiles(n_quantiles),
+            hidden_dim=hidden_dim,
+            net_arch=[64, 64] if net_arch is None else list(net_arch),
+            n_cos=n_cos,
+            norm=norm,
+            activation_fn=activation_fn,
+        )
+        self.cem_config = CEMConfig.from_keywords(
+            {**(cem or CEMConfig()).keywords(), **cem_keywords}
+        )
         self.risk = risk
         self.binary_action_dims = tuple(int(d) for d in binary_action_dims)
-        self.cem_iterations = cem_iterations
-        self.cem_samples = cem_samples
-        self.cem_elites = cem_elites
         self.cem_seed = int(cem_seed)
-        self.hidden_dim = hidden_dim
-        self.net_arch = [64, 64] if net_arch is None else list(net_arch)
-        self.n_cos = n_cos
-        self.norm = norm
-        self.activation_fn = activation_fn
         self.selector = CEMActionSelector.from_settings(
-            variant=variant,
+            kind,
             action_dim=int(np.prod(action_space.shape)),
             binary_dims=self.binary_action_dims,
-            iterations=cem_iterations,
-            samples=cem_samples,
-            elites=cem_elites,
-            n_quantiles=self.n_quantiles,
-            n_policy_quantiles=self.n_policy_quantiles,
+            config=self.cem_config,
+            n_quantiles=self.net_args["n_quantiles"],
             risk=risk,
-            tau_sampling=policy_tau_sampling,
         )
         self._build(lr_schedule)
+
+    @property
+    def variant(self) -> str:
+        """The variant's name."""
+        return self.net_args["variant"]
+
+    @property
+    def n_quantiles(self) -> int:
+        """N: q2r's midpoints, q2f's sampled τ in training, 1 for qtopt."""
+        return self.net_args["n_quantiles"]
 
     def make_critic(self) -> QuantileCritic:
         """A fresh critic with its own features extractor."""
@@ -494,14 +314,8 @@ class Q2OptPolicy(BasePolicy):
             self.action_space,
             features_extractor=features_extractor,
             features_dim=features_extractor.features_dim,
-            variant=self.variant,
-            n_quantiles=self.n_quantiles,
-            hidden_dim=self.hidden_dim,
-            net_arch=self.net_arch,
-            n_cos=self.n_cos,
-            norm=self.norm,
-            activation_fn=self.activation_fn,
             normalize_images=self.normalize_images,
+            **self.net_args,
         ).to(self.device)
 
     def _build(self, lr_schedule: Schedule) -> None:
@@ -603,21 +417,11 @@ class Q2OptPolicy(BasePolicy):
         data = super()._get_constructor_parameters()
         data.update(
             dict(
-                variant=self.variant,
-                n_quantiles=self.n_quantiles,
-                n_policy_quantiles=self.n_policy_quantiles,
-                policy_tau_sampling=self.policy_tau_sampling,
+                **self.net_args,
                 risk=self.risk,
                 binary_action_dims=self.binary_action_dims,
-                cem_iterations=self.cem_iterations,
-                cem_samples=self.cem_samples,
-                cem_elites=self.cem_elites,
+                cem=self.cem_config,
                 cem_seed=self.cem_seed,
-                hidden_dim=self.hidden_dim,
-                net_arch=self.net_arch,
-                n_cos=self.n_cos,
-                norm=self.norm,
-                activation_fn=self.activation_fn,
                 lr_schedule=self._dummy_schedule,
                 optimizer_class=self.optimizer_class,
                 optimizer_kwargs=self.optimizer_kwargs,

@@ -7,6 +7,7 @@ import torch as th
 
 from sb3_q2opt.bellman import BellmanUpdater, CEMActionSelector, quantile_midpoints
 from sb3_q2opt.cem import CEM
+from sb3_q2opt.selector import CEMConfig
 
 CANDIDATES = th.tensor([[-1.0], [0.0], [1.0]])  # the actions the exact "CEM" below compares
 
@@ -191,7 +192,9 @@ def test_stratified_policy_taus_one_per_stratum_and_seeded():
     # each level is U[0, 1] in distribution: pooled over a column's position, the mean is 1/2
     assert abs(float(taus.mean()) - 0.5) < 0.01
     # the distortion applies to the stratified levels: CVaR(0.5) halves them
-    averse = CEMActionSelector.from_settings("q2f", 1, n_policy_quantiles=8, risk="cvar(0.5)")
+    averse = CEMActionSelector.from_settings(
+        "q2f", 1, config=CEMConfig(n_policy_quantiles=8), risk="cvar(0.5)"
+    )
     th.testing.assert_close(
         averse.policy_taus(500, "cpu", th.Generator().manual_seed(3)), 0.5 * taus
     )

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch as th
 from stable_baselines3.common.evaluation import evaluate_policy
-from test_q2opt import ReachEnv
+from stable_baselines3.common.monitor import Monitor
 
 from sb3_q2opt import Q2Opt
 
@@ -20,12 +20,8 @@ class RandomPolicy:
         return np.stack([self.space.sample() for _ in range(len(obs))]), state
 
 
-def _success(policy, seed: int, episodes: int = 100) -> float:
-    env = ReachEnv(max_steps=2)
-    env.reset(seed=seed)
-    from stable_baselines3.common.monitor import Monitor
-
-    env = Monitor(env)
+def _success(policy, env_class, seed: int, episodes: int = 100) -> float:
+    env = Monitor(env_class(max_steps=2))
     env.reset(seed=seed)
     rewards, _ = evaluate_policy(policy, env, n_eval_episodes=episodes, return_episode_rewards=True)
     return float(np.mean(np.array(rewards) > 0.5))
@@ -42,10 +38,10 @@ def one_thread():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("variant", ["qtopt", "q2r", "q2f"])
-def test_variant_beats_random(variant):
+def test_variant_beats_random(variant, reach_env):
     # Reach the 2-D target shown in the observation within ±0.4 and press terminate, in at most
     # 2 steps: random acting succeeds ~16% of the time (0.5·0.16 at step 1 + 0.5·0.16 at step 2).
-    env = ReachEnv(max_steps=2)
+    env = reach_env(max_steps=2)
     model = Q2Opt(
         "MlpPolicy",
         env,
@@ -64,7 +60,7 @@ def test_variant_beats_random(variant):
         seed=0,
     )
     model.learn(500)
-    learned = _success(model, seed=123)
-    random = _success(RandomPolicy(env.action_space, 0), seed=123)
+    learned = _success(model, reach_env, seed=123)
+    random = _success(RandomPolicy(env.action_space, 0), reach_env, seed=123)
     assert random < 0.3
     assert learned > max(0.6, random + 0.35), (variant, learned, random)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import warnings
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
@@ -18,68 +17,15 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from sb3_q2opt import Q2Opt
 from sb3_q2opt.policies import QuantileCritic
 
-FAST = dict(
-    batch_size=8,
-    buffer_size=200,
-    learning_starts=10,
-    exploration_steps=10,
-    exploration_policy="random",
-    cem_samples=8,
-    cem_elites=2,
-    n_quantiles=None,
-    seed=0,
-)
 
-
-class ReachEnv(gym.Env):
-    """One- or few-step task: move to the target shown in the observation and press terminate.
-
-    Action ``[x, y, terminate]`` (``binary_action_dims == (2,)``); reward 1 at the end if the
-    last ``(x, y)`` is within ``tol`` (max-norm) of the target, else 0; ``info["is_success"]``.
-    """
-
-    def __init__(self, max_steps: int = 1, tol: float = 0.4, image: int = 0, dict_obs=False):
-        self.max_steps, self.tol, self.image, self.dict_obs = max_steps, tol, image, dict_obs
-        vec = spaces.Box(-1, 1, (3,), np.float32)
-        if image:
-            img = spaces.Box(0, 255, (image, image, 3), np.uint8)
-            self.observation_space = spaces.Dict(image=img, state=vec) if dict_obs else img
-        else:
-            self.observation_space = vec
-        self.action_space = spaces.Box(-1, 1, (3,), np.float32)
-        self.binary_action_dims = (2,)
-
-    def _obs(self):
-        vec = np.r_[self.target, self.t / self.max_steps].astype(np.float32)
-        if not self.image:
-            return vec
-        img = np.zeros((self.image, self.image, 3), np.uint8)
-        cx, cy = ((self.target + 1) / 2 * (self.image - 1)).astype(int)
-        img[cy, cx] = 255
-        return {"image": img, "state": vec} if self.dict_obs else img
-
-    def reset(self, seed=None, options=None):
-        super().reset(seed=seed)
-        self.target = self.np_random.uniform(-1, 1, 2).astype(np.float32)
-        self.t = 0
-        return self._obs(), {}
-
-    def step(self, action):
-        self.t += 1
-        done = bool(action[2] > 0) or self.t >= self.max_steps
-        success = done and float(np.abs(action[:2] - self.target).max()) < self.tol
-        info = {"is_success": success} if done else {}
-        return self._obs(), float(success), done, False, info
-
-
-def test_defaults_follow_the_paper():
-    model = Q2Opt("MlpPolicy", ReachEnv(), seed=0)
+def test_defaults_follow_the_paper(reach_env):
+    model = Q2Opt("MlpPolicy", reach_env(), seed=0)
     assert model.variant == "q2f" and model.gamma == 0.9 and model.kappa == 0.002
     assert (model.cem_iterations, model.cem_samples, model.cem_elites) == (2, 64, 6)
     assert model.exploration_steps == 5000 and model.epsilon == 0.2
     assert model.learning_rate == 1e-4 and model.batch_size == 64
     assert (model.n_quantiles, model.n_target_quantiles) == (32, 32)
-    assert Q2Opt("MlpPolicy", ReachEnv(), variant="q2r").n_quantiles == 100
+    assert Q2Opt("MlpPolicy", reach_env(), variant="q2r").n_quantiles == 100
     assert isinstance(model.policy.optimizer, th.optim.Adam)
     assert model.binary_action_dims == (2,)
     assert model.policy.selector.cem.binary_dims == (2,)
@@ -88,25 +34,25 @@ def test_defaults_follow_the_paper():
     assert not model.replay_buffer.handle_timeout_termination
 
 
-def test_bad_arguments():
+def test_bad_arguments(reach_env):
     with pytest.raises(ValueError, match="variant"):
-        Q2Opt("MlpPolicy", ReachEnv(), variant="dqn")
+        Q2Opt("MlpPolicy", reach_env(), variant="dqn")
     with pytest.raises(ValueError, match="nonsense"):
-        Q2Opt("MlpPolicy", ReachEnv(), risk="nonsense(2)")
+        Q2Opt("MlpPolicy", reach_env(), risk="nonsense(2)")
     with pytest.raises(ValueError, match="qtopt"):
-        Q2Opt("MlpPolicy", ReachEnv(), variant="qtopt", risk="cvar(0.4)")
+        Q2Opt("MlpPolicy", reach_env(), variant="qtopt", risk="cvar(0.4)")
     with pytest.raises(ValueError, match="Box action space"):
         Q2Opt("MlpPolicy", "CartPole-v1")
     with pytest.raises(ValueError, match="exploration_policy"):
-        Q2Opt("MlpPolicy", ReachEnv(), exploration_policy="greedy")
+        Q2Opt("MlpPolicy", reach_env(), exploration_policy="greedy")
     with pytest.raises(ValueError, match="epsilon"):
-        Q2Opt("MlpPolicy", ReachEnv(), epsilon=1.5)
+        Q2Opt("MlpPolicy", reach_env(), epsilon=1.5)
     with pytest.raises(ValueError, match="weights"):
-        Q2Opt("MlpPolicy", ReachEnv(), variant="q2r", n_quantiles=4, risk=[1.0, 1.0])
+        Q2Opt("MlpPolicy", reach_env(), variant="q2r", n_quantiles=4, risk=[1.0, 1.0])
     with pytest.raises(ValueError, match="tau_sampling 'iid'"):
-        Q2Opt("MlpPolicy", ReachEnv(), policy_tau_sampling="iid")
+        Q2Opt("MlpPolicy", reach_env(), policy_tau_sampling="iid")
 
-    class Unbounded(ReachEnv):
+    class Unbounded(reach_env):
         def __init__(self):
             super().__init__()
             self.action_space = spaces.Box(-np.inf, np.inf, (3,), np.float32)
@@ -116,9 +62,9 @@ def test_bad_arguments():
 
 
 @pytest.mark.parametrize("variant", ["qtopt", "q2r", "q2f"])
-def test_learn_with_two_envs_logs_success_rate(variant, tmp_path):
-    env = make_vec_env(lambda: ReachEnv(), n_envs=2, seed=0)
-    model = Q2Opt("MlpPolicy", env, variant=variant, **FAST)
+def test_learn_with_two_envs_logs_success_rate(variant, tmp_path, reach_env, fast):
+    env = make_vec_env(lambda: reach_env(), n_envs=2, seed=0)
+    model = Q2Opt("MlpPolicy", env, variant=variant, **fast)
     model.set_logger(configure(str(tmp_path), ["csv"]))
     model.learn(60, log_interval=5)
     assert model.num_timesteps == 60
@@ -133,11 +79,11 @@ def test_learn_with_two_envs_logs_success_rate(variant, tmp_path):
     assert actions.shape == (2, 3) and set(np.unique(actions[:, 2])) <= {-1.0, 1.0}
 
 
-def test_eval_and_checkpoint_callbacks(tmp_path):
-    env = ReachEnv()
-    model = Q2Opt("MlpPolicy", env, **FAST)
+def test_eval_and_checkpoint_callbacks(tmp_path, reach_env, fast):
+    env = reach_env()
+    model = Q2Opt("MlpPolicy", env, **fast)
     eval_cb = EvalCallback(
-        make_vec_env(ReachEnv, n_envs=1, seed=1),
+        make_vec_env(reach_env, n_envs=1, seed=1),
         n_eval_episodes=3,
         eval_freq=20,
         log_path=str(tmp_path),
@@ -162,16 +108,16 @@ class TinyExtractor(BaseFeaturesExtractor):
         return th.tanh(self.net(obs.flatten(1)))
 
 
-def test_policy_kwargs_custom_features_extractor():
+def test_policy_kwargs_custom_features_extractor(reach_env, fast):
     model = Q2Opt(
         "MlpPolicy",
-        ReachEnv(),
+        reach_env(),
         policy_kwargs=dict(features_extractor_class=TinyExtractor, net_arch=[16, 8], hidden_dim=12),
-        **FAST,
+        **fast,
     )
     for critic in (model.policy.critic, model.policy.critic_target1, model.policy.critic_target2):
         assert isinstance(critic.features_extractor, TinyExtractor)
-        assert critic.features_dim == 7 and critic.hidden_dim == 12
+        assert critic.features_dim == 7 and critic.net_args["hidden_dim"] == 12
     # each critic has its own extractor
     assert (
         model.policy.critic.features_extractor is not model.policy.critic_target1.features_extractor
@@ -179,9 +125,9 @@ def test_policy_kwargs_custom_features_extractor():
     model.learn(20)
 
 
-def test_multi_input_policy_on_dict_obs():
-    env = ReachEnv(image=40, dict_obs=True)
-    model = Q2Opt("MultiInputPolicy", env, **FAST)
+def test_multi_input_policy_on_dict_obs(reach_env, fast):
+    env = reach_env(image=40, dict_obs=True)
+    model = Q2Opt("MultiInputPolicy", env, **fast)
     assert not model.replay_buffer.optimize_memory_usage  # SB3's DictReplayBuffer cannot
     model.learn(16)
     obs, _ = env.reset(seed=3)
@@ -189,8 +135,8 @@ def test_multi_input_policy_on_dict_obs():
     assert action.shape == (3,)
 
 
-def test_cnn_policy_on_images_keeps_uint8_frames():
-    model = Q2Opt("CnnPolicy", ReachEnv(image=40), **FAST)
+def test_cnn_policy_on_images_keeps_uint8_frames(reach_env, fast):
+    model = Q2Opt("CnnPolicy", reach_env(image=40), **fast)
     assert model.replay_buffer.observations.dtype == np.uint8
     model.learn(14)
     assert model._n_updates > 0
@@ -212,11 +158,11 @@ class RecordingExplorer:
         return np.tile([0.5, -0.5, 0.3], (n, 1)).astype(np.float32), state
 
 
-def test_custom_exploration_policy_gets_episode_starts():
+def test_custom_exploration_policy_gets_episode_starts(reach_env, fast):
     explorer = RecordingExplorer()
-    env = ReachEnv(max_steps=3, tol=0.0)  # 0.3 presses terminate: every episode lasts 1 step
+    env = reach_env(max_steps=3, tol=0.0)  # 0.3 presses terminate: every episode lasts 1 step
     kwargs = {
-        **FAST,
+        **fast,
         "exploration_policy": explorer,
         "exploration_steps": 6,
         "learning_starts": 100,
@@ -230,16 +176,16 @@ def test_custom_exploration_policy_gets_episode_starts():
     np.testing.assert_allclose(stored, np.tile([0.5, -0.5, 1.0], (6, 1)))
 
 
-def test_scripted_exploration_falls_back_to_random_with_a_warning():
-    model = Q2Opt("MlpPolicy", ReachEnv(), **{**FAST, "exploration_policy": "scripted"})
-    with pytest.warns(UserWarning, match="scripted"):
+def test_scripted_exploration_falls_back_to_random_with_a_warning(reach_env, fast):
+    model = Q2Opt("MlpPolicy", reach_env(), **{**fast, "exploration_policy": "scripted"})
+    with pytest.warns(UserWarning, match="offers no such policy"):
         model.learn(5)
-    assert model._exploration_impl == "random"
+    assert model._exploration.predictor is None  # uniform random actions
 
 
-def test_epsilon_greedy_after_exploration():
+def test_epsilon_greedy_after_exploration(reach_env, fast):
     # ε = 1: every action after exploration is uniform random, not CEM's deterministic choice
-    model = Q2Opt("MlpPolicy", ReachEnv(), **{**FAST, "epsilon": 1.0, "learning_starts": 1000})
+    model = Q2Opt("MlpPolicy", reach_env(), **{**fast, "epsilon": 1.0, "learning_starts": 1000})
     model.learn(40)
     assert model.current_epsilon == 1.0
     actions = model.replay_buffer.actions[10:40, 0]
@@ -247,8 +193,8 @@ def test_epsilon_greedy_after_exploration():
     assert set(np.unique(actions[:, 2])) <= {-1.0, 1.0}
 
 
-def test_target_networks_are_delayed_as_documented():
-    model = Q2Opt("MlpPolicy", ReachEnv(), **{**FAST, "tau": 0.5, "target_lag": 3})
+def test_target_networks_are_delayed_as_documented(reach_env, fast):
+    model = Q2Opt("MlpPolicy", reach_env(), **{**fast, "tau": 0.5, "target_lag": 3})
     model.learn(10)  # learning_starts = 10: no update yet
     policy = model.policy
 
@@ -284,8 +230,8 @@ class SwappedBuffer:
         return data
 
 
-def test_train_only_samples_through_replay_buffer_sample():
-    model = Q2Opt("MlpPolicy", ReachEnv(), **{**FAST, "variant": "q2r"})
+def test_train_only_samples_through_replay_buffer_sample(reach_env, fast):
+    model = Q2Opt("MlpPolicy", reach_env(), **{**fast, "variant": "q2r"})
     model.learn(30)
     model.replay_buffer = SwappedBuffer(model.replay_buffer)
     before = th.nn.utils.parameters_to_vector(model.policy.critic.parameters()).detach().clone()
@@ -295,13 +241,13 @@ def test_train_only_samples_through_replay_buffer_sample():
     assert not th.allclose(before, after)
 
 
-def test_qtopt_warns_once_on_rewards_outside_unit_interval():
-    class Penalty(ReachEnv):
+def test_qtopt_warns_once_on_rewards_outside_unit_interval(reach_env, fast):
+    class Penalty(reach_env):
         def step(self, action):
             obs, r, term, trunc, info = super().step(action)
             return obs, r - 0.01, term, trunc, info
 
-    model = Q2Opt("MlpPolicy", Penalty(), **{**FAST, "variant": "qtopt"})
+    model = Q2Opt("MlpPolicy", Penalty(), **{**fast, "variant": "qtopt"})
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         model.learn(20)
@@ -309,16 +255,15 @@ def test_qtopt_warns_once_on_rewards_outside_unit_interval():
     assert len(msgs) == 1 and "clipped" in msgs[0]
 
 
-def test_learn_offline_delegates_to_data(monkeypatch):
-    import sys
-    import types
+def test_learn_offline_delegates_to_offline(monkeypatch, reach_env, fast):
+    from sb3_q2opt import q2opt
 
     calls = []
-    fake = types.ModuleType("sb3_q2opt.data")
-    fake.learn_offline = lambda model, dataset, steps, callback=None, progress_bar=False: (
+
+    def fake(model, dataset, steps, callback=None, progress_bar=False):
         calls.append((model, dataset, steps, callback, progress_bar))
-    )
-    monkeypatch.setitem(sys.modules, "sb3_q2opt.data", fake)
-    model = Q2Opt("MlpPolicy", ReachEnv(), **FAST)
+
+    monkeypatch.setattr(q2opt, "learn_offline", fake)
+    model = Q2Opt("MlpPolicy", reach_env(), **fast)
     assert model.learn_offline("bingrasp/x-v0", 5, progress_bar=True) is model
     assert calls == [(model, "bingrasp/x-v0", 5, None, True)]

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch as th
-from test_q2opt import FAST, ReachEnv
 
 from sb3_q2opt import Q2Opt
 
@@ -24,13 +25,13 @@ def _state(net: th.nn.Module) -> dict[str, th.Tensor]:
 
 
 @pytest.mark.parametrize(("variant", "risk"), CASES, ids=[f"{v}-{r}" for v, r in CASES])
-def test_save_load_gives_identical_deterministic_actions(variant, risk, tmp_path):
+def test_save_load_gives_identical_deterministic_actions(variant, risk, tmp_path, reach_env, fast):
     model = Q2Opt(
         "MlpPolicy",
-        ReachEnv(),
+        reach_env(),
         variant=variant,
         risk=risk,
-        **{**FAST, "target_lag": 7, "tau": 0.3, "cem_iterations": 3},
+        **{**fast, "target_lag": 7, "tau": 0.3, "cem_iterations": 3},
     )
     model.learn(30)  # 20 updates: θ, θ̄1 and θ̄2 all differ
     p = model.policy
@@ -42,7 +43,7 @@ def test_save_load_gives_identical_deterministic_actions(variant, risk, tmp_path
     before, _ = model.predict(obs, deterministic=True)
     model.save(tmp_path / "m.zip")
 
-    loaded = Q2Opt.load(tmp_path / "m.zip", env=ReachEnv())
+    loaded = Q2Opt.load(tmp_path / "m.zip", env=reach_env())
     after, _ = loaded.predict(obs, deterministic=True)
     np.testing.assert_array_equal(before, after)
     q = loaded.policy
@@ -52,7 +53,8 @@ def test_save_load_gives_identical_deterministic_actions(variant, risk, tmp_path
         for k in a:
             th.testing.assert_close(a[k], b[k], rtol=0, atol=0)
     assert (loaded.variant, loaded.risk) == (variant, risk)
-    assert (q.cem_iterations, q.cem_samples, q.cem_elites) == (3, 8, 2)
+    assert (q.cem_config.iterations, q.cem_config.samples, q.cem_config.elites) == (3, 8, 2)
+    assert (loaded.cem_iterations, loaded.cem_samples, loaded.cem_elites) == (3, 8, 2)
     assert (loaded.target_lag, loaded.tau, loaded.n_quantiles) == (7, 0.3, model.n_quantiles)
     assert q.binary_action_dims == (2,)
     if variant == "q2f" and risk is not None:
@@ -67,8 +69,8 @@ def test_save_load_gives_identical_deterministic_actions(variant, risk, tmp_path
     np.testing.assert_array_equal(alone.predict(obs, deterministic=True)[0], before)
 
 
-def test_policy_tau_sampling_survives_save_load(tmp_path):
-    model = Q2Opt("MlpPolicy", ReachEnv(), policy_tau_sampling="uniform", **FAST)
+def test_policy_tau_sampling_survives_save_load(tmp_path, reach_env, fast):
+    model = Q2Opt("MlpPolicy", reach_env(), policy_tau_sampling="uniform", **fast)
     assert model.policy.selector.tau_sampling == "uniform"
     obs = np.zeros((2, 3), np.float32)
     before, _ = model.predict(obs, deterministic=True)
@@ -78,11 +80,11 @@ def test_policy_tau_sampling_survives_save_load(tmp_path):
     assert loaded.policy.selector.tau_sampling == "uniform"
     assert loaded.bellman.selector is loaded.policy.selector  # the targets' argmax too
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], before)
-    assert Q2Opt("MlpPolicy", ReachEnv(), **FAST).policy.selector.tau_sampling == "stratified"
+    assert Q2Opt("MlpPolicy", reach_env(), **fast).policy.selector.tau_sampling == "stratified"
 
 
-def test_callable_risk_survives_save_load(tmp_path):
-    model = Q2Opt("MlpPolicy", ReachEnv(), risk=lambda t: t**2, **FAST)
+def test_callable_risk_survives_save_load(tmp_path, reach_env, fast):
+    model = Q2Opt("MlpPolicy", reach_env(), risk=lambda t: t**2, **fast)
     obs = np.zeros((2, 3), np.float32)
     before, _ = model.predict(obs, deterministic=True)
     model.save(tmp_path / "c.zip")
@@ -92,11 +94,11 @@ def test_callable_risk_survives_save_load(tmp_path):
     th.testing.assert_close(loaded.policy.selector.distortion(taus), taus**2)
 
 
-def test_replay_buffer_round_trip(tmp_path):
-    model = Q2Opt("CnnPolicy", ReachEnv(image=40), **FAST)
+def test_replay_buffer_round_trip(tmp_path, reach_env, fast):
+    model = Q2Opt("CnnPolicy", reach_env(image=40), **fast)
     model.learn(25)
     model.save_replay_buffer(tmp_path / "buf.pkl")
-    other = Q2Opt("CnnPolicy", ReachEnv(image=40), **FAST)
+    other = Q2Opt("CnnPolicy", reach_env(image=40), **fast)
     other.load_replay_buffer(tmp_path / "buf.pkl")
     a, b = model.replay_buffer, other.replay_buffer
     assert b.pos == a.pos == 25 and b.optimize_memory_usage
@@ -108,3 +110,28 @@ def test_replay_buffer_round_trip(tmp_path):
     other.learning_starts = 0
     other.learn(5, reset_num_timesteps=False)
     assert other._n_updates > 0
+
+
+FIXTURES = Path(__file__).resolve().parent / "fixtures" / "models_v0_1"
+OLD_MODELS = sorted(p.stem for p in FIXTURES.glob("*.zip"))
+
+
+def test_the_old_fixture_models_are_there():
+    assert OLD_MODELS == ["q2f_mlp_wang", "q2f_multiinput", "q2r_cnn", "q2r_mlp_cvar", "qtopt_mlp"]
+
+
+@pytest.mark.parametrize("name", OLD_MODELS)
+def test_models_saved_before_the_restructuring_load_and_act_the_same(name):
+    # saved by tests/fixtures/models_v0_1/make_fixtures.py with the code of commit d23b816
+    expected = np.load(FIXTURES / "expected_actions.npz")
+    keys = [k for k in expected.files if k.startswith(f"{name}/obs")]
+    if keys == [f"{name}/obs"]:
+        obs = expected[f"{name}/obs"]
+    else:
+        obs = {k.rsplit("/", 1)[1]: expected[k] for k in keys}
+    model = Q2Opt.load(FIXTURES / f"{name}.zip", device="cpu")
+    actions, _ = model.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(actions, expected[f"{name}/actions"])
+    # their CEM settings come back from the old attribute layout
+    assert (model.cem.samples, model.cem.elites) == (16, 3)
+    assert model.policy.cem_config == model.cem

@@ -1,0 +1,179 @@
+"""Scripted-then-ε-greedy exploration (paper, "Experimental Setup": the first 5000 steps act with
+a scripted policy, then ε-greedy around the CEM policy with ε = 0.2).
+
+Nothing here is env-specific: the exploration policy is a name the env offers through its
+``named_policies`` (:mod:`sb3_q2opt.protocol`), ``"random"``, an object with SB3's ``predict``,
+or a factory ``(env, seed) -> predictor``.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from sb3_q2opt.protocol import make_named_policy, named_policies
+
+__all__ = ["Exploration"]
+
+
+class Exploration:
+    """
+    Which actions the algorithm takes while it learns.
+
+    - env steps ``t < steps``: the exploration policy acts (its actions are stored scaled, with
+      binary dimensions as exactly ±1);
+    - afterwards: the greedy CEM policy, each env independently replaced by a uniform random
+      action with probability ``epsilon``.
+
+    The predictor is built on first use (:meth:`bind`), from the env the algorithm learns on.
+
+    :param steps: env steps acting with ``policy`` (paper: 5000)
+    :param policy: a name in the env's ``named_policies`` (default ``"scripted"``: the paper's
+        scripted policy where the env offers one; elsewhere uniform random actions, with one
+        warning), ``"random"``, an object with ``predict``, or a factory ``(env, seed)``
+    :param epsilon: ε of the ε-greedy phase (paper: 0.2)
+    :raises ValueError: a negative ``steps``, ``epsilon`` outside [0, 1], or a ``policy`` that is
+        neither a name, a predictor nor a factory
+    """
+
+    def __init__(self, steps: int = 5000, policy: Any = "scripted", epsilon: float = 0.2) -> None:
+        if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 0:
+            raise ValueError(f"exploration_steps must be an int >= 0, got {steps!r}")
+        if not 0.0 <= float(epsilon) <= 1.0:
+            raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
+        self.factory: Callable[[Any, int | None], Any] | None = None
+        self.predictor: Any = None
+        if isinstance(policy, str):
+            if not policy:
+                raise ValueError("exploration_policy must not be an empty name")
+        elif isinstance(policy, type) or (callable(policy) and not hasattr(policy, "predict")):
+            self.factory = policy
+        elif callable(getattr(policy, "predict", None)):
+            self.predictor = policy
+        else:
+            raise ValueError(
+                "exploration_policy must be a policy name (e.g. 'scripted', 'random'), an object "
+                f"with predict(), or a factory (env, seed) -> predictor; got {policy!r}"
+            )
+        self.steps = int(steps)
+        self.policy = policy
+        self.epsilon = float(epsilon)
+        self._bound = self.predictor is not None
+        self._state: Any = None
+        self._starts: np.ndarray | None = None
+
+    @property
+    def name(self) -> str:
+        """The policy's name as saved with a model ("custom" for objects and factories)."""
+        return self.policy if isinstance(self.policy, str) else "custom"
+
+    def check_env(self, env: Any) -> None:
+        """Refuse a policy name that ``env`` does not offer (except the default "scripted", which
+        falls back to random actions with a warning, see :meth:`bind`).
+
+        :raises ValueError: naming the policies the env offers
+        """
+        name = self.policy if isinstance(self.policy, str) else None
+        offered = named_policies(env)
+        if name is not None and name not in ("random", "scripted") and name not in offered:
+            raise ValueError(
+                f"exploration_policy={name!r}: the env offers no such policy (its named_policies: "
+                f"{', '.join(sorted(offered)) or 'none'}); use 'random', an object with "
+                "predict(), or a factory (env, seed) -> predictor"
+            )
+
+    def bind(self, env: Any, seed: int | None) -> None:
+        """Build the exploration predictor for ``env`` (once; later calls do nothing).
+
+        :param env: the env (or VecEnv) the algorithm learns on
+        :param seed: the predictor's seed
+        """
+        if self._bound:
+            return
+        self._bound = True
+        if self.factory is not None:
+            self.predictor = self.factory(env, seed)
+        elif self.policy != "random":
+            if self.policy in named_policies(env):
+                self.predictor = make_named_policy(env, self.policy, seed)
+            elif self.steps > 0:
+                env_id = getattr(getattr(env, "spec", None), "id", None) or type(env).__name__
+                warnings.warn(
+                    f"exploration_policy={self.policy!r}: the env {env_id} offers no such policy "
+                    f"(see sb3_q2opt.protocol); the first {self.steps} steps act with uniform "
+                    "random actions instead",
+                    stacklevel=4,
+                )
+
+    def epsilon_at(self, timestep: int) -> float:
+        """1.0 while the exploration policy acts, ``epsilon`` afterwards."""
+        return 1.0 if timestep < self.steps else self.epsilon
+
+    def episode_ended(self, dones: np.ndarray) -> None:
+        """Tell a stateful exploration policy which envs start a new episode next."""
+        self._starts = np.asarray(dones, dtype=bool).copy()
+
+    def scaled_actions(self, timestep: int, obs: Any, n_envs: int, policy: Any) -> np.ndarray:
+        """
+        The next actions of ``n_envs`` envs, in the scaled [−1, 1] space, binary dimensions ±1.
+
+        :param timestep: env steps so far
+        :param obs: the current observations (a VecEnv batch)
+        :param n_envs: number of envs
+        :param policy: the learned :class:`~sb3_q2opt.policies.Q2OptPolicy` (its ``predict``,
+            ``scale_action`` and ``canonical``)
+        :return: scaled actions (n_envs, A)
+        """
+
+        def scaled(actions: Any) -> np.ndarray:
+            return policy.canonical(policy.scale_action(np.asarray(actions).reshape(n_envs, -1)))
+
+        if timestep < self.steps:
+            if self.predictor is None:
+                return self.random_actions(n_envs, policy)
+            starts = self._starts
+            if starts is None or self._state is None:
+                starts = np.ones(n_envs, dtype=bool)
+            actions, self._state = self.predictor.predict(
+                obs, state=self._state, episode_start=starts, deterministic=False
+            )
+            return scaled(actions)
+        actions = scaled(policy.predict(obs, deterministic=False)[0])
+        # ε-greedy around CEM: each env independently takes a uniform random action w.p. ε
+        explore = np.random.rand(n_envs) < self.epsilon
+        if explore.any():
+            actions[explore] = self.random_actions(int(explore.sum()), policy)
+        return actions
+
+    def random_actions(self, n: int, policy: Any) -> np.ndarray:
+        """``n`` uniform random scaled actions (binary dimensions ±1 with probability 1/2).
+
+        :param n: number of actions
+        :param policy: gives the action space and the binary encoding (``canonical``)
+        """
+        dim = int(np.prod(policy.action_space.shape))
+        return policy.canonical(np.random.uniform(-1.0, 1.0, size=(n, dim)))
+
+    @classmethod
+    def restore(cls, steps: int, name: str, epsilon: float, previous: Any) -> Exploration:
+        """The exploration of a model built or loaded with these saved settings.
+
+        :param steps: ``exploration_steps``
+        :param name: the saved policy name ("custom" for an object or factory, never saved)
+        :param epsilon: ``epsilon``
+        :param previous: the :class:`Exploration` of this process, which may hold the object
+        """
+        policy: Any = name
+        if name == "custom":
+            held = previous is not None and previous.name == "custom"
+            policy = previous.policy if held else "random"
+            if not held:
+                warnings.warn(
+                    "the custom exploration policy is not saved with the model; exploring with "
+                    "uniform random actions",
+                    stacklevel=3,
+                )
+        return cls(steps, policy, epsilon)
