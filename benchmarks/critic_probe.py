@@ -1,0 +1,242 @@
+"""Critic probe: does a critic trained on scripted data tell a held grasp from an empty close?
+
+The cheapest test of what the online runs need first. It records a scripted BinGrasp dataset once
+(cached under ``--cache``, a Minari dataset made by ``sb3_q2opt.datasets.collect``), splits its
+episodes into train (75%) and held-out (25%), puts the train transitions into a ``Q2Opt`` model's
+replay buffer and runs the project's own ``Q2Opt.train`` (full TD training on every transition:
+CEM targets on θ̄2, θ̄1's values, the variant's loss) for ``--steps`` gradient steps. Every
+``--eval-every`` steps it scores the held-out episodes with the critic's ψ
+(``Q2OptPolicy.score_actions``, the quantity CEM maximises):
+
+- **final**: the last transition (the scripted policy's terminate, gripper closed): ψ of the
+  episodes that lifted an object vs. those that did not, and the ROC AUC of ψ between them;
+- **close**: one step earlier (the close command), where only the image and the state before the
+  close tell whether it will hold.
+
+    python benchmarks/critic_probe.py --variants qtopt q2r q2f --steps 1000
+    python benchmarks/critic_probe.py --variants q2r --set kappa=1 learning_rate=1e-3
+
+A few minutes per variant on one CPU core at 64×64 (500 episodes, 1000 steps).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from scipy.stats import rankdata
+from stable_baselines3.common.logger import configure
+
+import grasp_gym  # noqa: F401  (registers BinGrasp-v0 / -v1)
+from sb3_q2opt import Q2Opt, datasets
+
+
+def roc_auc(positive: np.ndarray, negative: np.ndarray) -> float:
+    """P(score of a positive > score of a negative), ties counting 1/2 (Mann-Whitney U)."""
+    if len(positive) == 0 or len(negative) == 0:
+        return float("nan")
+    ranks = rankdata(np.concatenate([positive, negative]))
+    u = ranks[: len(positive)].sum() - len(positive) * (len(positive) + 1) / 2
+    return float(u / (len(positive) * len(negative)))
+
+
+def _dataset(args: argparse.Namespace, env_kwargs: dict[str, Any]):
+    name = f"{args.env.lower().replace('-', '_')}_{args.obs_mode}_{args.image_size}px"
+    dataset_id = f"probe/{name}_scripted{args.episodes}_s{args.seed}-v0"
+    try:
+        return datasets.load(dataset_id, data_path=args.cache)
+    except datasets.DatasetError:
+        pass
+    return datasets.collect(
+        args.env,
+        env_kwargs=env_kwargs,
+        policy="scripted",
+        episodes=args.episodes,
+        dataset_id=dataset_id,
+        workers=args.workers,
+        seed=args.seed,
+        data_path=args.cache,
+        progress_bar=False,
+    )
+
+
+def _at(obs: Any, index: np.ndarray | int) -> Any:
+    if isinstance(obs, dict):
+        return {k: np.asarray(v)[index] for k, v in obs.items()}
+    return np.asarray(obs)[index]
+
+
+def _stack(items: list[Any]) -> Any:
+    if isinstance(items[0], dict):
+        return {k: np.stack([x[k] for x in items]) for k in items[0]}
+    return np.stack(items)
+
+
+def split_episodes(episodes: list[Any], held_out: float, seed: int) -> tuple[list, list]:
+    """A seeded split of the episodes into (train, held-out)."""
+    order = np.random.default_rng(seed).permutation(len(episodes))
+    n_test = max(2, int(round(held_out * len(episodes))))
+    return [episodes[i] for i in order[n_test:]], [episodes[i] for i in order[:n_test]]
+
+
+def fill_buffer(model: Q2Opt, episodes: list[Any]) -> int:
+    """Add every transition of ``episodes`` to ``model.replay_buffer``, actions as Q2Opt stores
+    them (scaled, binary dimensions ±1)."""
+    # the model's env transposes images to channels-first (VecTransposeImage), as its buffer holds
+    transpose = getattr(model.env, "transpose_observations", lambda obs: obs)
+    n = 0
+    for ep in episodes:
+        actions = model.policy.canonical(model.policy.scale_action(np.asarray(ep.actions)))
+        for t in range(len(ep.rewards)):
+            done = bool(ep.terminations[t] or ep.truncations[t])
+            model.replay_buffer.add(
+                transpose(_stack([_at(ep.observations, t)])),
+                transpose(_stack([_at(ep.observations, t + 1)])),
+                actions[t : t + 1],
+                np.array([ep.rewards[t]], dtype=np.float32),
+                np.array([done]),
+                [{}],
+            )
+            n += 1
+    return n
+
+
+def probe_points(episodes: list[Any], back: int) -> tuple[Any, np.ndarray, np.ndarray]:
+    """(observations, actions (B, 1, A), success) of each episode's transition ``back`` steps
+    before its end (0: the final one); episodes shorter than that are skipped."""
+    obs, acts, success = [], [], []
+    for ep in episodes:
+        t = len(ep.rewards) - 1 - back
+        if t < 0:
+            continue
+        obs.append(_at(ep.observations, t))
+        acts.append(np.asarray(ep.actions)[t])
+        success.append(bool(ep.rewards[-1] > 0.5))
+    return _stack(obs), np.stack(acts)[:, None, :], np.asarray(success)
+
+
+def score(model: Q2Opt, points: tuple[Any, np.ndarray, np.ndarray]) -> dict[str, float]:
+    """Held-out AUC and mean ψ of successful vs failed episodes at these transitions."""
+    obs, acts, success = points
+    psi = model.policy.score_actions(obs, acts)[:, 0]
+    return {
+        "auc": roc_auc(psi[success], psi[~success]),
+        "psi_success": float(psi[success].mean()) if success.any() else float("nan"),
+        "psi_failure": float(psi[~success].mean()) if (~success).any() else float("nan"),
+    }
+
+
+def run_probe(
+    variant: str,
+    settings: dict[str, Any],
+    env: gym.Env,
+    train: list[Any],
+    test: list[Any],
+    steps: int,
+    eval_every: int,
+    seed: int,
+) -> list[dict[str, Any]]:
+    """Train one critic on ``train`` and score it on ``test`` every ``eval_every`` steps."""
+    policy = (
+        "MultiInputPolicy" if isinstance(env.observation_space, gym.spaces.Dict) else "CnnPolicy"
+    )
+    n_transitions = sum(len(ep.rewards) for ep in train)
+    model = Q2Opt(
+        policy,
+        env,
+        variant=variant,
+        seed=seed,
+        **{"buffer_size": n_transitions + 2, "learning_starts": 0, **settings},
+    )
+    model.set_logger(configure(None, []))
+    fill_buffer(model, train)
+    final, close = probe_points(test, 0), probe_points(test, 1)
+    rows, done, start = [], 0, time.perf_counter()
+    while done < steps:
+        chunk = min(eval_every, steps - done)
+        model.train(gradient_steps=chunk, batch_size=model.batch_size)
+        done += chunk
+        f, c = score(model, final), score(model, close)
+        rows.append(
+            {
+                "variant": variant,
+                "steps": done,
+                **{f"final_{k}": v for k, v in f.items()},
+                **{f"close_{k}": v for k, v in c.items()},
+                "train_s": round(time.perf_counter() - start, 1),
+            }
+        )
+        r = rows[-1]
+        final_txt = f"AUC {r['final_auc']:.3f} ψ {r['final_psi_success']:.3f} vs "
+        final_txt += f"{r['final_psi_failure']:.3f}"
+        close_txt = f"AUC {r['close_auc']:.3f} ψ {r['close_psi_success']:.3f} vs "
+        close_txt += f"{r['close_psi_failure']:.3f}"
+        print(
+            f"{variant:6s} {done:6d} steps | final {final_txt} | close {close_txt} | "
+            f"{r['train_s']:.0f} s",
+            flush=True,
+        )
+    return rows
+
+
+def _settings(pairs: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep:
+            raise SystemExit(f"critic_probe: --set takes key=value, got {pair!r}")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="BinGrasp-v1")
+    p.add_argument("--variants", nargs="+", default=["qtopt", "q2r", "q2f"])
+    p.add_argument("--steps", type=int, default=1000, help="gradient steps per critic")
+    p.add_argument("--eval-every", type=int, default=250)
+    p.add_argument("--episodes", type=int, default=500, help="scripted episodes recorded")
+    p.add_argument("--held-out", type=float, default=0.25)
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--obs-mode", default="rgb_proprio")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="Q2Opt settings")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2, help="processes recording the dataset")
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--cache", default="runs/probe_cache", help="where the dataset is kept")
+    p.add_argument("--out", default=None, help="write the rows as json here")
+    args = p.parse_args()
+    th.set_num_threads(args.threads)
+    env_kwargs = {"image_size": args.image_size, "obs_mode": args.obs_mode}
+    episodes = list(_dataset(args, env_kwargs).iterate_episodes())
+    train, test = split_episodes(episodes, args.held_out, args.seed)
+    rate = np.mean([ep.rewards[-1] > 0.5 for ep in episodes])
+    settings = _settings(args.set)
+    print(
+        f"{args.env} {args.obs_mode} {args.image_size}px: {len(episodes)} scripted episodes "
+        f"(success {rate:.2f}), {len(train)} train / {len(test)} held out; settings {settings}"
+    )
+    env = gym.make(args.env, **env_kwargs)
+    rows = []
+    for variant in args.variants:
+        rows += run_probe(
+            variant, settings, env, train, test, args.steps, args.eval_every, args.seed
+        )
+    env.close()
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps({"settings": settings, "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
