@@ -1,4 +1,5 @@
-"""Tests of sb3_q2opt.data: Minari datasets, crash safety, export, streaming sampler, offline RL.
+"""Tests of sb3_q2opt.datasets and sb3_q2opt.offline: Minari datasets, crash safety, export,
+streaming sampler, offline RL.
 
 Tiny envs defined here (importable by spawned workers as ``test_data:...``) keep the tests fast;
 every dataset lives in a temporary ``MINARI_DATASETS_PATH``.
@@ -8,6 +9,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -21,13 +24,39 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+from stable_baselines3.common.env_util import make_vec_env
 
-from sb3_q2opt import data
-from sb3_q2opt.data import DatasetError, DatasetReplay
+from sb3_q2opt import Q2Opt, datasets
+from sb3_q2opt.datasets import DatasetError, DatasetReplay
+from sb3_q2opt.offline import learn_offline
+from sb3_q2opt.rollout import stack_observations
 
 TESTS_DIR = Path(__file__).resolve().parent
 IMAGE_ID = "test_data:Q2DataTinyImage-v0"
 BOX_ID = "test_data:Q2DataTinyBox-v0"
+DICT_ID = "test_data:Q2DataTinyDict-v0"
+# registered by importing this module only: a spawned worker must find the registering package
+PLAIN_BOX_ID = "Q2DataTinyBoxPlain-v0"
+
+
+class NoisyPolicy:
+    """A named policy of TinyImageEnv: random actions from its own seed, terminating at step 3."""
+
+    def __init__(self, env, seed=None):
+        self.rng = np.random.default_rng(seed)
+        self.action_space = env.action_space
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=False):
+        t = 0 if state is None else state
+        action = self.rng.uniform(-1, 1, 6).astype(np.float32)
+        action[5] = 1.0 if t >= 2 else -1.0
+        return action, t + 1
+
+
+def _refuse(env, seed=None):
+    raise ValueError("this controller needs a bigger image")
 
 
 class TinyImageEnv(gym.Env):
@@ -56,6 +85,7 @@ class TinyImageEnv(gym.Env):
         self.action_space = spaces.Box(-1.0, 1.0, (6,), np.float32)
         self.binary_action_dims = (4, 5)
         self.gamma = 0.9
+        self.named_policies = {"noisy": NoisyPolicy, "refuses": _refuse}
         self._total_steps = 0
 
     def _obs(self) -> np.ndarray:
@@ -109,9 +139,41 @@ class TinyBoxEnv(gym.Env):
         return self._s.copy(), float(action[0]), self._t >= self.max_steps, False, {}
 
 
+class TinyDictEnv(gym.Env):
+    """Dict observations: an (8, 8, 3) uint8 image and a float (3,) state; a Box(-2, 2) action."""
+
+    def __init__(self, max_steps: int = 4):
+        self.max_steps = max_steps
+        self.observation_space = spaces.Dict(
+            {
+                "image": spaces.Box(0, 255, (8, 8, 3), np.uint8),
+                "state": spaces.Box(-np.inf, np.inf, (3,), np.float32),
+            }
+        )
+        self.action_space = spaces.Box(-2.0, 2.0, (2,), np.float32)
+
+    def _obs(self):
+        return {"image": self._img.copy(), "state": self._s.copy()}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self._img = self.np_random.integers(0, 256, (8, 8, 3), dtype=np.uint8)
+        self._s = self.np_random.normal(size=3).astype(np.float32)
+        self._t = 0
+        return self._obs(), {}
+
+    def step(self, action):
+        self._t += 1
+        self._s = (self._s + action[0]).astype(np.float32)
+        self._img = np.roll(self._img, 1, axis=0)
+        return self._obs(), float(action[1]), self._t >= self.max_steps, False, {"t": self._t}
+
+
 for _id, _entry in [
     ("Q2DataTinyImage-v0", "test_data:TinyImageEnv"),
     ("Q2DataTinyBox-v0", "test_data:TinyBoxEnv"),
+    ("Q2DataTinyDict-v0", "test_data:TinyDictEnv"),
+    (PLAIN_BOX_ID, "test_data:TinyBoxEnv"),
 ]:
     if _id not in gym.registry:
         gym.register(id=_id, entry_point=_entry)
@@ -138,13 +200,14 @@ def _episodes(dataset) -> list:
 
 
 def _assert_same_episode(a, b) -> None:
-    assert a.observations.dtype == b.observations.dtype == np.uint8
+    assert a.observations.dtype == b.observations.dtype
     assert a.observations.tobytes() == b.observations.tobytes()
     np.testing.assert_array_equal(a.actions, b.actions)
     np.testing.assert_array_equal(a.rewards, b.rewards)
     np.testing.assert_array_equal(a.terminations, b.terminations)
     np.testing.assert_array_equal(a.truncations, b.truncations)
-    for key in data.INFO_KEYS:
+    assert set(a.infos) == set(b.infos)
+    for key in a.infos:
         np.testing.assert_array_equal(a.infos[key], b.infos[key])
 
 
@@ -161,7 +224,7 @@ def _by_collection_index(dataset) -> list:
 
 
 def test_collect_round_trip_same_bytes_as_a_replay():
-    ds = data.collect(
+    ds = datasets.collect(
         IMAGE_ID,
         policy="random",
         epsilon=0.0,
@@ -175,11 +238,16 @@ def test_collect_round_trip_same_bytes_as_a_replay():
     assert loaded.total_episodes == ds.total_episodes == 4
     eps = _episodes(loaded)
     assert loaded.total_steps == sum(len(e) for e in eps)
-    seeds = data._episode_seeds(3, 4)
+    # each episode's (reset seed, policy seed), as the metadata documents them
+    seeds = [
+        np.random.SeedSequence(3, spawn_key=(j,)).generate_state(2, dtype=np.uint32)
+        for j in range(4)
+    ]
     metas = list(loaded.storage.get_episode_metadata(range(4)))
     env = gym.make(IMAGE_ID)
     for j, (ep, meta) in enumerate(zip(eps, metas, strict=True)):
-        assert meta["seed"] == seeds[j][0] and meta["collection_index"] == j
+        assert meta["seed"] == seeds[j][0] and meta["policy_seed"] == seeds[j][1]
+        assert meta["collection_index"] == j and meta["worker"] == 0
         assert meta["total_steps"] == len(ep)
         assert ep.observations.shape == (len(ep) + 1, 16, 16, 3)
         assert ep.actions.dtype == np.float32 and ep.actions.shape == (len(ep), 6)
@@ -204,7 +272,7 @@ def test_collect_round_trip_same_bytes_as_a_replay():
     assert meta["jpeg_encoding"] is False and meta["observation_space"] == env.observation_space
     assert loaded.env_spec.id == "Q2DataTinyImage-v0"
     # determinism: the same call gives the same bytes
-    again = data.collect(
+    again = datasets.collect(
         IMAGE_ID,
         policy="random",
         episodes=4,
@@ -217,7 +285,7 @@ def test_collect_round_trip_same_bytes_as_a_replay():
 
 
 def test_collect_with_predict_object_epsilon_and_kwargs():
-    ds = data.collect(
+    ds = datasets.collect(
         IMAGE_ID,
         env_kwargs={"max_steps": 8},
         policy=FixedPolicy(),
@@ -229,8 +297,8 @@ def test_collect_with_predict_object_epsilon_and_kwargs():
     for ep in _episodes(ds):
         assert len(ep) == 3  # FixedPolicy terminates at its third step
         np.testing.assert_allclose(ep.actions[:, 0], 0.5)
-    assert data.dataset_env_kwargs("tiny/obj-v0") == {"max_steps": 8}
-    noisy = data.collect(
+    assert datasets.dataset_env_kwargs("tiny/obj-v0") == {"max_steps": 8}
+    noisy = datasets.collect(
         IMAGE_ID,
         env_kwargs={"max_steps": 8},
         policy=FixedPolicy(),
@@ -243,32 +311,29 @@ def test_collect_with_predict_object_epsilon_and_kwargs():
     assert not np.allclose(acts[:, 0], 0.5)  # epsilon = 1: every action random
 
 
-def test_two_workers_give_the_same_episodes():
-    one = data.collect(
-        IMAGE_ID, policy="random", episodes=5, dataset_id="tiny/w1-v0", seed=11, progress_bar=False
-    )
-    two = data.collect(
-        IMAGE_ID,
-        policy="random",
-        episodes=5,
-        dataset_id="tiny/w2-v0",
-        seed=11,
-        workers=2,
-        progress_bar=False,
-    )
-    data.validate(two)
-    assert two.total_episodes == 5 and two.total_steps == one.total_steps
-    metas = list(two.storage.get_episode_metadata(range(5)))
-    assert sorted(m["worker"] for m in metas)[-1] <= 1
+def _collect_with_1_and_2_workers(env_id: str, name: str, **kwargs):
+    """Collect the same call with 1 and 2 workers; assert they hold the same episodes."""
+    kwargs = {"progress_bar": False, **kwargs}
+    one = datasets.collect(env_id, dataset_id=f"tiny/{name}-v0", **kwargs)
+    two = datasets.collect(env_id, dataset_id=f"tiny/{name}-v1", workers=2, **kwargs)
+    assert two.total_episodes == one.total_episodes and two.total_steps == one.total_steps
     for a, b in zip(_by_collection_index(one), _by_collection_index(two), strict=True):
         _assert_same_episode(a, b)
+    return one, two
+
+
+def test_two_workers_give_the_same_episodes():
+    _, two = _collect_with_1_and_2_workers(IMAGE_ID, "w", policy="random", episodes=5, seed=11)
+    datasets.validate(two)
+    metas = list(two.storage.get_episode_metadata(range(5)))
+    assert sorted(m["worker"] for m in metas)[-1] <= 1
     assert not list((Path(two.storage.data_path) / "episodes").glob(".tmp-*"))
 
 
 def test_keyboard_interrupt_keeps_finished_episodes():
     # max_steps 5, random terminate: the interrupt lands inside a later episode
-    with pytest.raises(data.CollectionInterrupted) as info:
-        data.collect(
+    with pytest.raises(datasets.CollectionInterrupted) as info:
+        datasets.collect(
             IMAGE_ID,
             env_kwargs={"interrupt_at_step": 9},
             policy="random",
@@ -280,9 +345,9 @@ def test_keyboard_interrupt_keeps_finished_episodes():
     assert isinstance(info.value, KeyboardInterrupt)
     kept = info.value.episodes
     assert kept >= 1
-    ds = data.load("tiny/int-v0")
+    ds = datasets.load("tiny/int-v0")
     assert ds.total_episodes == kept and ds.storage.metadata["q2opt"]["status"] == "interrupted"
-    full = data.collect(
+    full = datasets.collect(
         IMAGE_ID,
         policy="random",
         episodes=kept,
@@ -297,7 +362,7 @@ def test_keyboard_interrupt_keeps_finished_episodes():
 _KILL_SCRIPT = """
 import sys
 sys.path.insert(0, {tests!r})
-from sb3_q2opt.data import collect
+from sb3_q2opt.datasets import collect
 collect({env!r}, env_kwargs={{"step_delay": 0.02}}, policy="random", episodes=10_000,
         dataset_id="tiny/kill-v0", seed=2, workers={workers}, progress_bar=False)
 """
@@ -323,12 +388,12 @@ def test_sigkill_keeps_finished_episodes_and_dataset_loads(datasets_path, worker
         if proc.poll() is None:
             proc.kill()
     time.sleep(0.5)  # workers die with their parent: nothing is added afterwards
-    ds = data.load("tiny/kill-v0")  # validates every episode
+    ds = datasets.load("tiny/kill-v0")  # validates every episode
     n = ds.total_episodes
     assert n >= 4
     assert minari.load_dataset("tiny/kill-v0").total_episodes == n
     assert json.loads(meta.read_text())["total_episodes"] == n
-    ref = data.collect(
+    ref = datasets.collect(
         IMAGE_ID, policy="random", episodes=n, dataset_id="tiny/kill-v1", seed=2, progress_bar=False
     )
     got = {e.rewards.tobytes() + e.observations.tobytes(): e for e in _by_collection_index(ds)}
@@ -337,7 +402,7 @@ def test_sigkill_keeps_finished_episodes_and_dataset_loads(datasets_path, worker
             _assert_same_episode(a, b)
     else:  # two workers finish episodes out of order; each kept one equals its reference
         ref_by_index = _by_collection_index(
-            data.collect(
+            datasets.collect(
                 IMAGE_ID,
                 policy="random",
                 episodes=n + 4,
@@ -352,19 +417,87 @@ def test_sigkill_keeps_finished_episodes_and_dataset_loads(datasets_path, worker
     assert len(got) == n
 
 
+def test_named_policy_is_the_envs_own_fresh_per_episode_and_seeded():
+    one, _ = _collect_with_1_and_2_workers(IMAGE_ID, "named", policy="noisy", episodes=3, seed=4)
+    assert one.storage.metadata["q2opt"]["policy"] == "noisy"
+    metas = list(one.storage.get_episode_metadata(one.episode_indices))
+    env = gym.make(IMAGE_ID)
+    for ep, meta in zip(_episodes(one), metas, strict=True):
+        # a fresh NoisyPolicy per episode, seeded with the episode's policy seed
+        fresh = NoisyPolicy(env, seed=meta["policy_seed"])
+        want = [fresh.predict(None, t if t else None)[0] for t in range(len(ep))]
+        np.testing.assert_array_equal(ep.actions, np.stack(want))
+
+
+def test_unknown_or_refusing_named_policy():
+    with pytest.raises(DatasetError, match="unknown policy 'scripted'.*'noisy', 'refuses'") as info:
+        datasets.collect(
+            IMAGE_ID, policy="scripted", episodes=1, dataset_id="tiny/nn-v0", progress_bar=False
+        )
+    assert "tiny/nn-v0" in str(info.value)
+    with pytest.raises(DatasetError, match="offers no named policies"):
+        datasets.collect(
+            BOX_ID, policy="scripted", episodes=1, dataset_id="tiny/nn-v0", progress_bar=False
+        )
+    with pytest.raises(DatasetError, match="'tiny/nn-v0': policy 'refuses': .*bigger image"):
+        datasets.collect(
+            IMAGE_ID, policy="refuses", episodes=1, dataset_id="tiny/nn-v0", progress_bar=False
+        )
+    assert not (Path(os.environ["MINARI_DATASETS_PATH"]) / "tiny/nn-v0").exists()
+
+
+def test_workers_register_an_id_the_parent_registered():
+    # PLAIN_BOX_ID exists only once this module is imported: spawned workers import the package
+    # of its entry point themselves
+    _collect_with_1_and_2_workers(PLAIN_BOX_ID, "plain", policy="random", episodes=3, seed=6)
+
+
+_IMPORTS_SCRIPT = """
+import sys
+import sb3_q2opt.offline, sb3_q2opt.datasets
+assert "sb3_q2opt.datasets.collection" not in sys.modules  # collect is lazy
+import sb3_q2opt.datasets.collection  # the submodule first: the function stays the function
+from sb3_q2opt.datasets import collect
+import sb3_q2opt.data
+assert callable(collect) and sb3_q2opt.data.collect is collect
+assert "grasp_gym" not in sys.modules, "sb3_q2opt imported grasp_gym"
+"""
+
+
+def test_imports_have_no_cycle_and_no_env_package():
+    subprocess.run([sys.executable, "-c", _IMPORTS_SCRIPT], check=True, timeout=120)
+
+
+def test_old_import_paths_are_the_same_objects():
+    import sb3_q2opt.data
+    import sb3_q2opt.offline
+
+    for name in datasets.__all__:
+        assert getattr(sb3_q2opt.data, name) is getattr(datasets, name)
+    assert sb3_q2opt.data.learn_offline is sb3_q2opt.offline.learn_offline
+
+
 # ------------------------------------------------------------------------------------------- #
 # replay-buffer export
 # ------------------------------------------------------------------------------------------- #
 
 
-def _fill_buffer(buffer, n_envs: int, steps: int, seed: int = 0):
-    """Step n_envs TinyImage envs with random actions into ``buffer`` (SB3's add protocol)."""
-    envs = [TinyImageEnv() for _ in range(n_envs)]
+def _fill_buffer(buffer, n_envs: int, steps: int, seed: int = 0, make=TinyImageEnv):
+    """Step n_envs ``make()`` envs with random actions into ``buffer`` (SB3's add protocol).
+
+    The buffer gets the actions scaled to [-1, 1], as SB3 stores them; the returned episodes
+    (per env, a list of dicts of obs / act / rew / term) hold the env actions.
+    """
+    envs = [make() for _ in range(n_envs)]
+    space = envs[0].action_space
+    low, high = space.low.astype(np.float64), space.high.astype(np.float64)
     rng = np.random.default_rng(seed)
-    obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)])
-    episodes = [[{"obs": [obs[i]], "act": [], "rew": [], "term": []}] for i in range(n_envs)]
+    first = [e.reset(seed=seed + i)[0] for i, e in enumerate(envs)]
+    episodes = [[{"obs": [first[i]], "act": [], "rew": [], "term": []}] for i in range(n_envs)]
     for _ in range(steps):
-        acts = rng.uniform(-1, 1, (n_envs, 6)).astype(np.float32)
+        scaled = rng.uniform(-1, 1, (n_envs, *space.shape)).astype(np.float32)
+        acts = (low + 0.5 * (scaled.astype(np.float64) + 1.0) * (high - low)).astype(np.float32)
+        obs = [ep[-1]["obs"][-1] for ep in episodes]
         nxt, rews, dones, infos = [], [], [], []
         for i, e in enumerate(envs):
             o, r, term, trunc, _ = e.step(acts[i])
@@ -380,15 +513,19 @@ def _fill_buffer(buffer, n_envs: int, steps: int, seed: int = 0):
             if term or trunc:
                 o, _ = e.reset()
                 episodes[i].append({"obs": [o], "act": [], "rew": [], "term": []})
-        buffer.add(obs, np.stack(nxt), acts, np.array(rews), np.array(dones), infos)
-        obs = np.stack([ep[-1]["obs"][-1] for ep in episodes])
+        buffer.add(
+            stack_observations(obs),
+            stack_observations(nxt),
+            scaled,
+            np.array(rews),
+            np.array(dones),
+            infos,
+        )
     return episodes
 
 
 @pytest.mark.parametrize("optimize", [False, True])
 def test_export_replay_buffer_episodes(optimize):
-    from stable_baselines3.common.buffers import ReplayBuffer
-
     env = TinyImageEnv()
     buf = ReplayBuffer(
         200,
@@ -399,8 +536,8 @@ def test_export_replay_buffer_episodes(optimize):
         handle_timeout_termination=not optimize,
     )
     truth = _fill_buffer(buf, 2, 23)
-    ds = data.export_replay_buffer(buf, "tiny/export-v0", env=IMAGE_ID)
-    data.validate(ds, env.observation_space, env.action_space)
+    ds = datasets.export_replay_buffer(buf, "tiny/export-v0", env=IMAGE_ID)
+    datasets.validate(ds, env.observation_space, env.action_space)
     eps = _episodes(ds)
     metas = list(ds.storage.get_episode_metadata(ds.episode_indices))
     expected = [(i, ep) for i in range(2) for ep in truth[i] if ep["act"]]
@@ -424,15 +561,13 @@ def test_export_replay_buffer_episodes(optimize):
 
 
 def test_export_wrapped_buffer_keeps_the_newest_transitions():
-    from stable_baselines3.common.buffers import ReplayBuffer
-
     env = TinyImageEnv()
     buf = ReplayBuffer(
         7, env.observation_space, env.action_space, n_envs=1, handle_timeout_termination=True
     )
     truth = _fill_buffer(buf, 1, 18)
     assert buf.full
-    ds = data.export_replay_buffer(buf, "tiny/wrap-v0", env=IMAGE_ID)
+    ds = datasets.export_replay_buffer(buf, "tiny/wrap-v0", env=IMAGE_ID)
     assert ds.total_steps == 7
     flat_act = np.concatenate([np.stack(ep["act"]) for ep in truth[0] if ep["act"]])
     got = np.concatenate([ep.actions for ep in _episodes(ds)])
@@ -442,15 +577,13 @@ def test_export_wrapped_buffer_keeps_the_newest_transitions():
 
 
 def test_export_unscales_actions_and_transposes_channel_first_images():
-    from stable_baselines3.common.buffers import ReplayBuffer
-
     box = TinyBoxEnv()
     buf = ReplayBuffer(10, box.observation_space, box.action_space, n_envs=1)
     obs, _ = box.reset(seed=0)
     scaled = np.array([[0.5, -1.0]], np.float32)  # SB3 stores actions scaled to [-1, 1]
     nxt, r, term, _, _ = box.step(np.array([1.0, -2.0], np.float32))
     buf.add(obs[None], nxt[None], scaled, np.array([r]), np.array([term]), [{}])
-    ds = data.export_replay_buffer(buf, "tiny/scale-v0", env=BOX_ID)
+    ds = datasets.export_replay_buffer(buf, "tiny/scale-v0", env=BOX_ID)
     np.testing.assert_allclose(_episodes(ds)[0].actions, [[1.0, -2.0]])
 
     img = TinyImageEnv()
@@ -460,9 +593,125 @@ def test_export_unscales_actions_and_transposes_channel_first_images():
     o1, r, term, _, _ = img.step(np.zeros(6, np.float32))
     t = lambda x: np.transpose(x, (2, 0, 1))[None]  # noqa: E731
     buf.add(t(o0), t(o1), np.zeros((1, 6), np.float32), np.array([r]), np.array([True]), [{}])
-    ds = data.export_replay_buffer(buf, "tiny/chw-v0", env=IMAGE_ID)
+    ds = datasets.export_replay_buffer(buf, "tiny/chw-v0", env=IMAGE_ID)
     ep = _episodes(ds)[0]
     assert ep.observations.tobytes() == np.stack([o0, o1]).tobytes()
+
+
+# ------------------------------------------------------------------------------------------- #
+# every kind of dataset, read back through Minari's public API only
+# ------------------------------------------------------------------------------------------- #
+
+
+def _replayed(env_id: str, env_kwargs: dict, seed: int, actions: np.ndarray):
+    """The observations (stacked) and rewards of stepping ``actions`` from ``reset(seed)``."""
+    env = gym.make(env_id, **env_kwargs)
+    obs, _ = env.reset(seed=seed)
+    frames, rewards = [obs], []
+    for a in actions:
+        obs, r, *_ = env.step(a)
+        frames.append(obs)
+        rewards.append(r)
+    env.close()
+    return stack_observations(frames), np.asarray(rewards)
+
+
+def _assert_same_obs(got, want) -> None:
+    if isinstance(want, dict):
+        assert set(got) == set(want)
+        for key in want:
+            assert got[key].dtype == want[key].dtype
+            assert got[key].tobytes() == want[key].tobytes()
+    else:
+        assert got.dtype == want.dtype and got.tobytes() == want.tobytes()
+
+
+def _truth_of_export(truth: list) -> list[dict]:
+    """The episodes an export of the buffer filled by ``_fill_buffer`` must hold, in order."""
+    out = []
+    for column in truth:
+        for ep in column:
+            if ep["act"]:
+                out.append(
+                    {
+                        "obs": stack_observations(ep["obs"]),
+                        "act": np.stack(ep["act"]),
+                        "rew": np.asarray(ep["rew"]),
+                        "term": np.asarray(ep["term"]),
+                    }
+                )
+    return out
+
+
+def test_minari_public_api_reads_every_kind_of_dataset():
+    kw = {"episodes": 3, "policy": "random", "seed": 8, "progress_bar": False}
+    datasets.collect(IMAGE_ID, dataset_id="kinds/single-v0", **kw)
+    datasets.collect(IMAGE_ID, dataset_id="kinds/workers-v0", workers=2, **kw)
+    datasets.collect(DICT_ID, dataset_id="kinds/dict-v0", **kw)
+    box_buffer = ReplayBuffer(50, TinyImageEnv().observation_space, TinyImageEnv().action_space)
+    box_truth = _fill_buffer(box_buffer, 1, 12, seed=3)
+    datasets.export_replay_buffer(box_buffer, "kinds/export-v0", env=IMAGE_ID)
+    dict_env = TinyDictEnv()
+    dict_buffer = DictReplayBuffer(50, dict_env.observation_space, dict_env.action_space)
+    dict_truth = _fill_buffer(dict_buffer, 1, 10, seed=4, make=TinyDictEnv)
+    datasets.export_replay_buffer(dict_buffer, "kinds/dict-export-v0", env=DICT_ID)
+
+    ids = {
+        "kinds/single-v0": IMAGE_ID,
+        "kinds/workers-v0": IMAGE_ID,
+        "kinds/dict-v0": DICT_ID,
+        "kinds/export-v0": IMAGE_ID,
+        "kinds/dict-export-v0": DICT_ID,
+    }
+    assert set(ids) <= set(minari.list_local_datasets())
+    for dataset_id, env_id in ids.items():
+        ds = minari.load_dataset(dataset_id)
+        env = gym.make(env_id)
+        assert ds.observation_space == env.observation_space
+        assert ds.action_space == env.action_space
+        recovered = ds.recover_environment()
+        assert recovered.observation_space == env.observation_space
+        episodes = list(ds.iterate_episodes())
+        assert len(episodes) == ds.total_episodes >= 2
+        assert sum(len(e) for e in episodes) == ds.total_steps
+        assert [e.id for e in episodes] == list(ds.episode_indices)
+        metas = list(ds.storage.get_episode_metadata(ds.episode_indices))
+        if "export" in dataset_id:
+            truth = _truth_of_export(box_truth if dataset_id == "kinds/export-v0" else dict_truth)
+            assert len(truth) == len(episodes)
+            for ep, want in zip(episodes, truth, strict=True):
+                _assert_same_obs(ep.observations, want["obs"])
+                np.testing.assert_array_equal(ep.actions, want["act"])
+                np.testing.assert_allclose(ep.rewards, want["rew"], rtol=1e-6)
+                np.testing.assert_array_equal(ep.terminations, want["term"])
+        else:  # a collection: the stored actions replayed from the stored seed give the episode
+            assert sorted(m["collection_index"] for m in metas) == list(range(3))
+            for ep, meta in zip(episodes, metas, strict=True):
+                frames, rewards = _replayed(env_id, {}, int(meta["seed"]), ep.actions)
+                _assert_same_obs(ep.observations, frames)
+                np.testing.assert_array_equal(ep.rewards, rewards)
+                assert ep.terminations[-1] and not ep.truncations.any()
+        ds.set_seed(0)
+        by_id = {e.id: e for e in episodes}
+        for sampled in ds.sample_episodes(2):
+            np.testing.assert_array_equal(sampled.actions, by_id[sampled.id].actions)
+            _assert_same_obs(sampled.observations, by_id[sampled.id].observations)
+        recovered.close()
+        env.close()
+    cli = shutil.which("minari", path=os.path.dirname(sys.executable))
+    if cli is not None:  # the CLI of this Minari version describes each dataset
+        for dataset_id in ids:
+            shown = subprocess.run(
+                [cli, "show", dataset_id],
+                capture_output=True,
+                text=True,
+                timeout=120,
+                env={**os.environ, "COLUMNS": "200"},
+            )
+            assert shown.returncode == 0, shown.stderr
+            total = minari.load_dataset(dataset_id).total_episodes
+            assert dataset_id in shown.stdout and "Total Episodes" in shown.stdout
+            assert re.search(rf"Total Episodes\W+{total}\b", shown.stdout), shown.stdout
 
 
 # ------------------------------------------------------------------------------------------- #
@@ -472,7 +721,7 @@ def test_export_unscales_actions_and_transposes_channel_first_images():
 
 @pytest.fixture
 def tiny_dataset():
-    return data.collect(
+    return datasets.collect(
         IMAGE_ID,
         env_kwargs={"truncate_at": 2, "max_steps": 5},
         policy="random",
@@ -528,7 +777,7 @@ def test_sampler_seeded_and_streaming_equals_cached(tiny_dataset):
 
 
 def test_sampler_channel_first_and_action_scaling():
-    box = data.collect(
+    box = datasets.collect(
         BOX_ID, policy="random", episodes=2, dataset_id="tiny/box-v0", progress_bar=False
     )
     rb = DatasetReplay(box, device="cpu", seed=0)
@@ -537,7 +786,7 @@ def test_sampler_channel_first_and_action_scaling():
     np.testing.assert_allclose(tr["actions"][0], ep.actions[0] / 2.0, rtol=1e-6)  # [-2,2]->[-1,1]
     np.testing.assert_array_equal(tr["observations"][0], ep.observations[0])
 
-    img = data.collect(
+    img = datasets.collect(
         IMAGE_ID, policy="random", episodes=2, dataset_id="tiny/img-v0", progress_bar=False
     )
     chw = spaces.Box(0, 255, (3, 16, 16), np.uint8)
@@ -555,11 +804,11 @@ def test_sampler_channel_first_and_action_scaling():
 
 def test_unknown_and_malformed_ids(tiny_dataset):
     with pytest.raises(DatasetError, match="unknown dataset 'tiny/nope-v0'.*tiny/sample-v0"):
-        data.load("tiny/nope-v0")
+        datasets.load("tiny/nope-v0")
     with pytest.raises(DatasetError, match="malformed dataset id 'no version'"):
-        data.load("no version")
+        datasets.load("no version")
     with pytest.raises(DatasetError, match="'tiny/sample-v0' already exists"):
-        data.collect(
+        datasets.collect(
             IMAGE_ID, policy="random", episodes=1, dataset_id="tiny/sample-v0", progress_bar=False
         )
 
@@ -579,7 +828,7 @@ def test_unknown_and_malformed_ids(tiny_dataset):
 def test_collect_bad_arguments(kwargs, match):
     args = {"policy": "random", "episodes": 1, **kwargs}
     with pytest.raises(DatasetError, match=match) as info:
-        data.collect(IMAGE_ID, dataset_id="tiny/bad-v0", progress_bar=False, **args)
+        datasets.collect(IMAGE_ID, dataset_id="tiny/bad-v0", progress_bar=False, **args)
     assert "tiny/bad-v0" in str(info.value)
     assert not (Path(os.environ["MINARI_DATASETS_PATH"]) / "tiny/bad-v0").exists()
 
@@ -594,22 +843,22 @@ def test_truncated_episode_file(tiny_dataset):
     with open(path, "r+b") as f:
         f.truncate(size // 2)
     with pytest.raises(DatasetError, match="dataset 'tiny/sample-v0', episode 2"):
-        data.load("tiny/sample-v0")
+        datasets.load("tiny/sample-v0")
 
 
 def test_truncated_main_file_and_corrupt_metadata(tiny_dataset):
     data_dir = Path(tiny_dataset.storage.data_path)
     (data_dir / "metadata.json").write_text('{"total_episodes": ')
     with pytest.raises(DatasetError, match="'tiny/sample-v0': corrupt metadata.json"):
-        data.load("tiny/sample-v0")
-    other = data.collect(
+        datasets.load("tiny/sample-v0")
+    other = datasets.collect(
         IMAGE_ID, policy="random", episodes=2, dataset_id="tiny/main-v0", progress_bar=False
     )
     main = Path(other.storage.data_path) / "main_data.hdf5"
     with open(main, "r+b") as f:
         f.truncate(100)
     with pytest.raises(DatasetError, match="tiny/main-v0"):
-        data.load("tiny/main-v0")
+        datasets.load("tiny/main-v0")
 
 
 def test_mismatched_lengths(tiny_dataset):
@@ -619,16 +868,16 @@ def test_mismatched_lengths(tiny_dataset):
         del g["rewards"]
         g.create_dataset("rewards", data=rewards[:-1])
     with pytest.raises(DatasetError, match="episode 1: .* actions but .* rewards"):
-        data.load("tiny/sample-v0")
+        datasets.load("tiny/sample-v0")
 
 
 def test_space_mismatch(tiny_dataset):
     wrong_img = spaces.Box(0, 255, (32, 32, 3), np.uint8)
     act = spaces.Box(-1, 1, (6,), np.float32)
     with pytest.raises(DatasetError, match="16x16 images .* expects 32x32 images"):
-        data.validate(tiny_dataset, wrong_img, act)
+        datasets.validate(tiny_dataset, wrong_img, act)
     with pytest.raises(DatasetError, match="'tiny/sample-v0': action space"):
-        data.validate(
+        datasets.validate(
             tiny_dataset, tiny_dataset.observation_space, spaces.Box(-1, 1, (4,), np.float32)
         )
     with pytest.raises(DatasetError, match="16x16"):
@@ -645,7 +894,7 @@ def _critic_params(model) -> th.Tensor:
 
 
 def test_learn_offline_changes_the_critic_without_env_steps():
-    ds = data.collect(
+    ds = datasets.collect(
         IMAGE_ID,
         env_kwargs={"image_size": 36},
         policy="random",
@@ -653,13 +902,8 @@ def test_learn_offline_changes_the_critic_without_env_steps():
         dataset_id="tiny/offline-v0",
         progress_bar=False,
     )
-    from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
-
-    q2opt = pytest.importorskip("sb3_q2opt.q2opt", reason="Q2Opt has not landed yet")
-    from stable_baselines3.common.env_util import make_vec_env
-
     env = make_vec_env(IMAGE_ID, n_envs=1, seed=0, env_kwargs={"image_size": 36})
-    model = q2opt.Q2Opt(
+    model = Q2Opt(
         "CnnPolicy",
         env,
         variant="q2r",
@@ -691,24 +935,23 @@ def test_learn_offline_changes_the_critic_without_env_steps():
     cb = Count()
     eval_env = make_vec_env(IMAGE_ID, n_envs=1, seed=1, env_kwargs={"image_size": 36})
     ev = EvalCallback(eval_env, eval_freq=2, n_eval_episodes=1, verbose=0)
-    out = data.learn_offline(model, ds, 3, callback=[cb, ev])
+    out = learn_offline(model, ds, 3, callback=[cb, ev])
     assert out is model
     assert model.num_timesteps == 0
     assert not th.equal(before, _critic_params(model))
     assert cb.started and cb.ended and cb.n_calls == 3
     assert np.isfinite(ev.last_mean_reward)  # it evaluated (after gradient step 2)
-    if hasattr(type(model), "learn_offline"):  # the algorithm's entry point delegates here
-        before = _critic_params(model)
-        model.learn_offline("tiny/offline-v0", gradient_steps=2)
-        assert not th.equal(before, _critic_params(model)) and model.num_timesteps == 0
+    before = _critic_params(model)  # the algorithm's entry point delegates to learn_offline
+    assert model.learn_offline("tiny/offline-v0", gradient_steps=2) is model
+    assert not th.equal(before, _critic_params(model)) and model.num_timesteps == 0
     assert model.replay_buffer is buffer_before
     # a dataset that does not fit the model: DatasetError before any gradient step
-    small = data.collect(
+    small = datasets.collect(
         IMAGE_ID, policy="random", episodes=1, dataset_id="tiny/offline-v1", progress_bar=False
     )
     before = _critic_params(model)
     with pytest.raises(DatasetError, match="tiny/offline-v1"):
-        data.learn_offline(model, small, 2)
+        learn_offline(model, small, 2)
     assert th.equal(before, _critic_params(model))
     with pytest.raises(DatasetError, match="unknown dataset"):
-        data.learn_offline(model, "tiny/none-v0", 2)
+        learn_offline(model, "tiny/none-v0", 2)
