@@ -1,6 +1,7 @@
 """grasp_gym: the Q2-Opt paper's simulated bin-grasping MDP as Gymnasium environments.
 
-``import grasp_gym`` registers every id in :data:`ENV_IDS`; ``gym.make("grasp_gym:BinGrasp-v0")``
+``import grasp_gym`` registers every id in :data:`ENV_IDS` (``BinGrasp-v1``, and ``BinGrasp-v0``
+for models and results made with the first release); ``gym.make("grasp_gym:BinGrasp-v1")``
 imports the package itself (Gymnasium 1.x has no entry-point plugins).
 """
 
@@ -12,7 +13,7 @@ __version__ = "0.1.0"
 
 ENV_IDS: list[str] = []
 
-for _name, _kwargs in [("BinGrasp-v0", {})]:
+for _name, _kwargs in [("BinGrasp-v0", {"version": 0}), ("BinGrasp-v1", {"version": 1})]:
     if _name not in gym.registry:
         gym.register(
             id=_name,

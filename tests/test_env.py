@@ -108,24 +108,56 @@ def test_spaces_and_attributes(env):
     assert info["num_objects"] == 4
 
 
-def test_rgb_proprio_matches_documented_space():
-    env = make(obs_mode="rgb_proprio")
+@pytest.mark.parametrize("version", [1, 0])
+def test_rgb_proprio_matches_documented_space(version):
+    env = make(obs_mode="rgb_proprio", version=version)
     try:
         space = env.observation_space
         assert isinstance(space, gym.spaces.Dict)
         assert space["image"].shape == (SIZE, SIZE, 3)
-        assert space["state"].shape == (3,) and space["state"].dtype == np.float32
+        assert space["state"].shape == (4 - (version == 0),) and space["state"].dtype == np.float32
         obs, _ = env.reset(seed=1)
         assert space.contains(obs)
-        closed, height, left = obs["state"]
-        assert closed == 0.0 and left == 20.0
-        assert height == pytest.approx(0.25 - 0.015, abs=2e-3)
+        state = dict(zip(["closed", "closure", "height", "left"], obs["state"], strict=False))
+        if version == 0:  # v0: no measured closure
+            state = dict(zip(["closed", "height", "left"], obs["state"], strict=True))
+        assert state["closed"] == 0.0 and state["left"] == 20.0
+        assert state["height"] == pytest.approx(0.25 - 0.015, abs=2e-3)
+        assert state.get("closure", 0.0) == pytest.approx(0.0, abs=0.01)  # open
+        # down 5 cm and close, in the air: the fingers close on nothing
         obs, *_ = env.step(np.array([0, 0, -1, 0, 1, -1], np.float32))
         assert space.contains(obs)
-        assert obs["state"][0] == 1.0 and obs["state"][2] == 19.0
-        assert obs["state"][1] == pytest.approx(0.25 - 0.05 - 0.015, abs=3e-3)
+        assert obs["state"][0] == 1.0 and obs["state"][-1] == 19.0
+        assert obs["state"][-2] == pytest.approx(0.25 - 0.05 - 0.015, abs=3e-3)
+        if version == 1:
+            assert obs["state"][1] > 0.95
     finally:
         env.close()
+
+
+def test_measured_closure_tells_a_held_object_from_an_empty_close():
+    # the scripted policy's close step: after it, the finger closure is ~1 on nothing and well
+    # below 1 when an object sits between the fingers (the encoders a real gripper has)
+    env = make(obs_mode="rgb_proprio", num_objects=10)
+    policy = ScriptedGraspPolicy(env, seed=0)
+    held, empty = [], []
+    try:
+        for seed in range(8):
+            obs, _ = env.reset(seed=seed)
+            state, start, closure = None, np.array([True]), []
+            while True:
+                action, state = policy.predict(obs, state=state, episode_start=start)
+                start = np.array([False])
+                obs, reward, terminated, _, info = env.step(action)
+                closure.append(float(obs["state"][1]))
+                if terminated:
+                    break
+            (held if info["is_success"] else empty).append(closure[-2])  # after the close
+            assert reward == (1.0 if info["is_success"] else 0.0)  # v1: no penalty on the end
+    finally:
+        env.close()
+    assert held and empty
+    assert max(held) < 0.95 < min(empty)
 
 
 @pytest.mark.parametrize("renderer", RENDERERS)
@@ -227,14 +259,18 @@ def test_object_names_and_sim_are_read_only_views(env):
         _ = env.sim
 
 
-def test_terminate_at_once_is_no_success(env):
+@pytest.mark.parametrize(("version", "penalty"), [(1, 0.0), (0, -0.01)])
+def test_terminate_at_once_is_no_success(version, penalty):
+    # v1: stopping at once costs nothing, as in the paper; v0 charged the step penalty
+    env = make(version=version)
     env.reset(seed=0)
     obs, reward, terminated, truncated, info = env.step(np.array([0, 0, 0, 0, 1, 1], np.float32))
     assert terminated and not truncated
     assert info["is_success"] is False
-    assert reward == pytest.approx(-0.01)
+    assert reward == pytest.approx(penalty)
     with pytest.raises(RuntimeError, match="reset"):
         env.step(np.zeros(6, np.float32))
+    env.close()
 
 
 def test_step_limit_ends_episode_and_infos():

@@ -24,6 +24,8 @@ from grasp_gym.policies import NAMED_POLICIES
 from grasp_gym.sim import RENDERERS, Sim
 
 OBS_MODES = ("rgb", "rgb_proprio")
+#: Versions of the MDP (see BinGraspEnv's Version History): BinGrasp-v<version>.
+VERSIONS = (0, 1)
 MIN_IMAGE_SIZE = 32
 #: Linear and angular velocity damping of objects while they settle at reset, and after.
 SETTLE_DAMPING = 2.0
@@ -71,14 +73,29 @@ class BinGraspEnv(gym.Env, EzPickle):
     ## Observation Space
 
     ``obs_mode="rgb"``: ``Box(0, 255, (image_size, image_size, 3), uint8)``, the camera image.
-    ``obs_mode="rgb_proprio"``: ``Dict(image=<that Box>, state=Box(float32, (3,)))`` with
-    QT-Opt's low-dimensional state: ``[gripper closed (0 or 1), height of the TCP above the bin
-    floor (m, in [0, 0.3]), steps left (in [0, max_steps])]``.
+    ``obs_mode="rgb_proprio"``: ``Dict(image=<that Box>, state=Box(float32, (4,)))`` with
+    QT-Opt's low-dimensional state, what a real robot's own sensors report:
+
+    | Num | State                                                        | Min | Max         |
+    |-----|--------------------------------------------------------------|-----|-------------|
+    | 0   | gripper command: closed (1) or open (0)                      | 0   | 1           |
+    | 1   | measured finger closure ``1 − opening / finger_open``         | 0   | 1           |
+    | 2   | height of the TCP above the bin floor (m)                    | 0   | 0.3         |
+    | 3   | steps left                                                   | 0   | max_steps   |
+
+    The measured closure (the finger encoders) is ~0 when open, ~1 when closed on nothing and
+    in between when the fingers hold an object: it is what tells the gripper status, for which
+    QT-Opt's state has it. ``version=0`` (``BinGrasp-v0``) has the 3-number state of the first
+    release, ``[gripper command, height, steps left]``.
 
     ## Rewards
 
-    −0.01 every step; +1 more on the last step when the grasp succeeds (that step's reward is
-    0.99). Algorithms should discount with ``env.unwrapped.gamma = 0.9`` (the paper's).
+    The paper's: −0.01 for every step that does not end the episode; the step that ends it
+    gives 1 when the grasp succeeds and 0 when it fails, so stopping at once costs nothing
+    (paper, "Experimental Setup" and "Risk-Sensitive Policies": "stopping immediately (which
+    does not induce any reward penalty)"). ``version=0`` charges −0.01 on the last step too
+    (0.99 for a success, −0.01 for a failure). Algorithms should discount with
+    ``env.unwrapped.gamma = 0.9`` (the paper's).
 
     ## Starting State
 
@@ -147,10 +164,15 @@ class BinGraspEnv(gym.Env, EzPickle):
     :param max_substeps: physics steps an action may take at most.
     :param max_settle_steps: physics steps (of twice ``time_step``) the objects may take at most
         to come to rest at reset.
+    :param version: 1 (``BinGrasp-v1``) or 0 (``BinGrasp-v0``, for models and results made with
+        it); see Version History.
     :raises ValueError: an argument out of its range (the message names it).
 
     ## Version History
 
+    * v1: the ``rgb_proprio`` state adds the measured finger closure (4 numbers); the last step's
+      reward is 1 or 0 without the step penalty, as in the paper. Actions, objects, success
+      check and the 20-step budget are unchanged.
     * v0: initial version (gantry arm, procedural and random_urdfs objects, lift-and-check).
     """
 
@@ -182,6 +204,7 @@ class BinGraspEnv(gym.Env, EzPickle):
         solver_iterations: int = 20,
         max_substeps: int = 48,
         max_settle_steps: int = 240,
+        version: int = 1,
     ) -> None:
         EzPickle.__init__(
             self,
@@ -202,6 +225,7 @@ class BinGraspEnv(gym.Env, EzPickle):
             solver_iterations=solver_iterations,
             max_substeps=max_substeps,
             max_settle_steps=max_settle_steps,
+            version=version,
         )
         self._sim: Sim | None = None
         # ---- validate everything before any simulator exists
@@ -216,6 +240,8 @@ class BinGraspEnv(gym.Env, EzPickle):
             raise ValueError(f"image_size must be >= {MIN_IMAGE_SIZE}, got {image_size}")
         if obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
+        if version not in VERSIONS:
+            raise ValueError(f"version must be one of {VERSIONS}, got {version!r}")
         if renderer not in RENDERERS:
             raise ValueError(f"renderer must be one of {RENDERERS}, got {renderer!r}")
         self._num_objects = _check_num_objects(num_objects, "num_objects")
@@ -244,6 +270,7 @@ class BinGraspEnv(gym.Env, EzPickle):
         self.render_mode = render_mode
         self.image_size = int(image_size)
         self.obs_mode = obs_mode
+        self.version = int(version)
         self.object_set = object_set
         self.object_split = object_split
         self.object_seed = object_seed
@@ -256,9 +283,12 @@ class BinGraspEnv(gym.Env, EzPickle):
         if obs_mode == "rgb":
             self.observation_space = image_space
         else:
-            high = np.array([1.0, self.robot_config.workspace_high[2], self.max_steps], np.float32)
+            high = [1.0, 1.0, self.robot_config.workspace_high[2], self.max_steps]
+            if self.version == 0:
+                del high[1]  # no measured closure
+            high = np.array(high, np.float32)
             self.observation_space = spaces.Dict(
-                image=image_space, state=spaces.Box(np.zeros(3, np.float32), high, dtype=np.float32)
+                image=image_space, state=spaces.Box(np.zeros_like(high), high, dtype=np.float32)
             )
         self.action_space = spaces.Box(-1.0, 1.0, (6,), np.float32)
 
@@ -358,8 +388,9 @@ class BinGraspEnv(gym.Env, EzPickle):
         self.robot.apply_action(a[:4], close=bool(a[4] > 0))
         force = self._simulate(self.max_substeps)
         self._steps += 1
-        reward = -0.01
         terminated = bool(a[5] > 0) or self._steps >= self.max_steps
+        # −0.01 per step; v1: the last step gives 1 or 0 only (v0 charged it the penalty too)
+        reward = -0.01 if not terminated or self.version == 0 else 0.0
         info: dict[str, Any] = {}
         if terminated:
             self.robot.start_lift()
@@ -525,9 +556,10 @@ class BinGraspEnv(gym.Env, EzPickle):
         if self.obs_mode == "rgb":
             return self._frame
         height = float(self.robot.tcp()[2]) - BIN_FLOOR_Z
-        state = np.array(
-            [float(self.robot.closed), height, float(self.max_steps - self._steps)], np.float32
-        )
+        state = [float(self.robot.closed), self.robot.finger_closure(), height]
+        if self.version == 0:
+            del state[1]  # v0: no measured closure
+        state = np.array([*state, float(self.max_steps - self._steps)], np.float32)
         state = np.clip(
             state, self.observation_space["state"].low, self.observation_space["state"].high
         )

@@ -144,6 +144,16 @@ class GantryGripper:
         )
         self._command()
 
+    def finger_opening(self) -> float:
+        """Measured half-opening of the gripper (m): the mean finger joint position, as a real
+        gripper's finger encoders report it (``finger_open`` when open, about 0 when closed on
+        nothing, the object's half-width when holding one)."""
+        return float(np.mean(self.sim.joint_positions(ROBOT_NAME, self.finger_joints)))
+
+    def finger_closure(self) -> float:
+        """``1 − opening / finger_open`` clipped to [0, 1]: 0 open, 1 closed on nothing."""
+        return float(np.clip(1.0 - self.finger_opening() / self.config.finger_open, 0.0, 1.0))
+
     def tcp(self) -> np.ndarray:
         """Current (x, y, z, yaw) of the tool-centre point."""
         return self.sim.joint_positions(ROBOT_NAME, self.arm_joints)
