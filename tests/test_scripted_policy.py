@@ -34,7 +34,7 @@ def test_success_rate_on_seeded_episodes(env):
             if terminated:
                 break
         successes.append(info["is_success"])
-        assert reward == pytest.approx(0.99 if info["is_success"] else -0.01)
+        assert reward == (1.0 if info["is_success"] else 0.0)  # v1: no penalty on the last step
         if info["is_success"]:  # the lifted object is the highest one
             lifted_heights.append(max(env.sim.bounds(n)[0][2] for n in env.object_names))
     assert sum(successes) >= 4, successes
