@@ -4,7 +4,7 @@ Builds three Minari datasets on the *train* objects:
 
 1. ``online``: every transition of an online QT-Opt run (``Q2Opt(variant="qtopt")`` trained for
    ``--online-steps`` env steps, scripted exploration first, then epsilon-greedy CEM), exported
-   with ``sb3_q2opt.data.export_replay_buffer``;
+   with ``sb3_q2opt.datasets.export_replay_buffer``;
 2. ``scripted``: the scripted exploration policy (``collect(policy="scripted")``; paper: 46%);
 3. ``oracle``: the privileged near-optimal :class:`grasp_gym.policies.OracleGraspPolicy`
    (paper: 89%), ``collect(policy="oracle")``, which binds it to collect's own env.
@@ -29,7 +29,15 @@ import time
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
+from stable_baselines3.common.env_util import make_vec_env
+from tqdm.auto import tqdm
+
+import grasp_gym  # noqa: F401  (registers BinGrasp-v0)
+from sb3_q2opt import Q2Opt, datasets
+from sb3_q2opt.protocol import make_named_policy
+from sb3_q2opt.rollout import run_episodes
 
 METHODS = ("qtopt", "q2r", "q2f")
 DATASETS = ("online", "scripted", "oracle")
@@ -44,10 +52,6 @@ def _env_kwargs(args: argparse.Namespace, split: str) -> dict[str, Any]:
 
 
 def _make_vec(args: argparse.Namespace, split: str, seed: int):
-    from stable_baselines3.common.env_util import make_vec_env
-
-    import grasp_gym  # noqa: F401  (registers BinGrasp-v0)
-
     return make_vec_env("BinGrasp-v0", n_envs=1, seed=seed, env_kwargs=_env_kwargs(args, split))
 
 
@@ -61,27 +65,30 @@ def episode_successes(dataset: Any) -> np.ndarray:
     return np.asarray(out, dtype=bool)
 
 
-def evaluate(model: Any, args: argparse.Namespace, episodes: int, desc: str = "eval") -> float:
-    """Success rate of ``model`` (deterministic CEM) on seeded test-object episodes."""
-    from tqdm.auto import tqdm
-
-    env = _make_vec(args, "test", args.seed + 10_000)
-    successes: list[bool] = []
-    obs = env.reset()
-    with tqdm(total=episodes, desc=desc, unit="ep", leave=False, disable=args.no_progress) as bar:
-        while len(successes) < episodes:
-            action, _ = model.predict(obs, deterministic=True)
-            obs, _, dones, infos = env.step(action)
-            if dones[0]:
-                successes.append(bool(infos[0].get("is_success", False)))
-                bar.update(1)
+def _success_rate(
+    env: gym.Env, policy: Any, seeds: list[int | None], desc: str, args: argparse.Namespace
+) -> float:
+    """Success rate of ``policy`` over one episode per reset seed (then closes ``env``)."""
+    with tqdm(total=len(seeds), desc=desc, unit="ep", leave=False, disable=args.no_progress) as bar:
+        episodes = run_episodes(
+            env, policy, len(seeds), seeds=seeds, on_episode=lambda _: bar.update(1)
+        )
     env.close()
-    return float(np.mean(successes))
+    return float(np.mean([bool(e.success) for e in episodes]))
 
 
-def _new_model(variant: str, env: Any, args: argparse.Namespace, **kwargs: Any):
-    from sb3_q2opt import Q2Opt
+def evaluate(model: Any, args: argparse.Namespace, episodes: int, desc: str = "eval") -> float:
+    """Success rate of ``model`` (deterministic CEM) on seeded test-object episodes.
 
+    The first reset is seeded and the env's RNG continues from there: the same episodes for
+    every model.
+    """
+    env = gym.make("BinGrasp-v0", **_env_kwargs(args, "test"))
+    seeds = [args.seed + 10_000] + [None] * (episodes - 1)
+    return _success_rate(env, model, seeds, desc, args)
+
+
+def _new_model(variant: str, env: Any, args: argparse.Namespace, **kwargs: Any) -> Q2Opt:
     return Q2Opt(
         "CnnPolicy",
         env,
@@ -95,8 +102,6 @@ def _new_model(variant: str, env: Any, args: argparse.Namespace, **kwargs: Any):
 
 def build_online(args: argparse.Namespace, data_path: Path) -> tuple[Any, float]:
     """Train QT-Opt online, export its replay buffer; return it and the online policy's success."""
-    from sb3_q2opt import data
-
     env = _make_vec(args, "train", args.seed)
     model = _new_model(
         "qtopt",
@@ -108,7 +113,7 @@ def build_online(args: argparse.Namespace, data_path: Path) -> tuple[Any, float]
         train_freq=args.train_freq,
     )
     model.learn(total_timesteps=args.online_steps, progress_bar=not args.no_progress)
-    dataset = data.export_replay_buffer(
+    dataset = datasets.export_replay_buffer(
         model,
         "bingrasp/online-v0",
         data_path=data_path,
@@ -121,9 +126,7 @@ def build_online(args: argparse.Namespace, data_path: Path) -> tuple[Any, float]
 
 def build_collected(args: argparse.Namespace, data_path: Path, policy: str) -> Any:
     """A dataset of ``policy``'s episodes ("scripted" or "oracle"), recorded with ``collect``."""
-    from sb3_q2opt import data
-
-    return data.collect(
+    return datasets.collect(
         "BinGrasp-v0",
         env_kwargs=_env_kwargs(args, "train"),
         policy=policy,
@@ -136,27 +139,10 @@ def build_collected(args: argparse.Namespace, data_path: Path, policy: str) -> A
 
 
 def oracle_success(args: argparse.Namespace, split: str, episodes: int) -> float:
-    """Success of OracleGraspPolicy (policy seed ``args.seed``) on env seeds 0..episodes-1."""
-    import gymnasium as gym
-
-    import grasp_gym  # noqa: F401
-    from grasp_gym.policies import OracleGraspPolicy
-
+    """Success of the env's oracle (policy seed ``args.seed``) on env seeds 0..episodes-1."""
     env = gym.make("BinGrasp-v0", **_env_kwargs(args, split))
-    policy = OracleGraspPolicy(env, seed=args.seed)
-    successes = []
-    for ep in range(episodes):
-        obs, _ = env.reset(seed=ep)
-        state, start = None, True
-        while True:
-            action, state = policy.predict(obs, state=state, episode_start=np.array([start]))
-            start = False
-            obs, _, terminated, truncated, info = env.step(action)
-            if terminated or truncated:
-                break
-        successes.append(bool(info["is_success"]))
-    env.close()
-    return float(np.mean(successes))
+    oracle = make_named_policy(env, "oracle", args.seed)
+    return _success_rate(env, oracle, list(range(episodes)), f"oracle {split}", args)
 
 
 def train_offline(
@@ -215,7 +201,7 @@ def plot(
     online_success: float | None,
     path: Path,
 ) -> None:
-    import matplotlib
+    import matplotlib  # lazy: only the full run plots, the tests and --oracle-only do not
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -1,9 +1,10 @@
-"""Dataset collection throughput: steps/s of ``sb3_q2opt.data.collect`` with 1 and 2 workers.
+"""Dataset collection throughput: steps/s of ``sb3_q2opt.datasets.collect`` with 1 and 2 workers.
 
-Anchor: the same env and policy stepped in a bare loop without recording (same episodes, same
-seeds), so the table shows what recording costs and what a second worker buys. Env creation is
-counted (each run makes its envs, workers are spawned processes that import torch and the env);
-after an untimed warm-up episode pair. On a 2-core machine shared with others, numbers are noisy.
+Anchor: the same env and policy stepped in a bare loop without recording
+(``sb3_q2opt.rollout.run_episodes``, the same reset and policy seeds), so the table shows what
+recording costs and what a second worker buys. Env creation is counted (each run makes its envs,
+workers are spawned processes that import torch and the env); after an untimed warm-up episode
+pair. On a 2-core machine shared with others, numbers are noisy.
 
     python benchmarks/collect_throughput.py [--env BinGrasp-v0] [--image-size 64]
         [--policy scripted|random] [--episodes 12]
@@ -17,6 +18,28 @@ import tempfile
 import time
 
 import gymnasium as gym
+import numpy as np
+
+import grasp_gym  # noqa: F401  (registers BinGrasp-v0)
+from sb3_q2opt import datasets
+from sb3_q2opt.protocol import make_named_policy
+from sb3_q2opt.rollout import run_episodes
+
+
+def bare_loop(env_id: str, env_kwargs: dict, policy: str, seed: int, episodes: int) -> int:
+    """Steps of ``episodes`` episodes run as ``collect`` runs them, nothing stored."""
+    env = gym.make(env_id, **env_kwargs)
+    steps = 0
+    for j in range(episodes):
+        reset_seed, policy_seed = (
+            int(s) for s in np.random.SeedSequence(seed, spawn_key=(j,)).generate_state(2)
+        )
+        # "random" is built in; any other name is one of the env's own controllers, fresh
+        predictor = None if policy == "random" else make_named_policy(env, policy, policy_seed)
+        (episode,) = run_episodes(env, predictor, 1, seeds=[reset_seed])
+        steps += len(episode)
+    env.close()
+    return steps
 
 
 def main() -> None:
@@ -27,25 +50,10 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=12)
     args = parser.parse_args()
 
-    import grasp_gym  # noqa: F401  (registers BinGrasp-v0)
-    from sb3_q2opt import data
-
     env_kwargs = {"image_size": args.image_size}
-    spec = data._parse_policy(args.policy, "bench/none-v0", True)
-
-    # warm-up (imports, object generation caches), not timed
-    env = gym.make(args.env, **env_kwargs)
-    for reset_seed, policy_seed in data._episode_seeds(1, 2):
-        data._run_episode(env, data._Actor(spec, env, 0.0), reset_seed, policy_seed, ())
-    env.close()
-    # anchor: bare loop, same seeds and policy, nothing stored
+    bare_loop(args.env, env_kwargs, args.policy, 1, 2)  # warm-up (imports, caches), not timed
     start = time.perf_counter()
-    env = gym.make(args.env, **env_kwargs)
-    actor = data._Actor(spec, env, 0.0)
-    steps = 0
-    for reset_seed, policy_seed in data._episode_seeds(0, args.episodes):
-        steps += len(data._run_episode(env, actor, reset_seed, policy_seed, data.INFO_KEYS))
-    env.close()
+    steps = bare_loop(args.env, env_kwargs, args.policy, 0, args.episodes)
     bare = steps / (time.perf_counter() - start)
     print(
         f"{args.env} {args.image_size}x{args.image_size}, policy {args.policy}, "
@@ -56,7 +64,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as root:
         for workers in (1, 2):
             start = time.perf_counter()
-            ds = data.collect(
+            ds = datasets.collect(
                 args.env,
                 env_kwargs=env_kwargs,
                 policy=args.policy,

@@ -16,7 +16,6 @@ Timings on a shared machine are noisy; the ratio is what to compare.
 from __future__ import annotations
 
 import argparse
-import os
 import tempfile
 import time
 
@@ -24,6 +23,8 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
+
+from sb3_q2opt import datasets
 
 
 def _rate(fn, seconds: float) -> float:
@@ -63,19 +64,18 @@ def main() -> None:
         obs = rng.integers(0, 256, (1, size, size, 3), dtype=np.uint8) if done else nxt
 
     with tempfile.TemporaryDirectory() as root:
-        os.environ["MINARI_DATASETS_PATH"] = root
-        from sb3_q2opt import data
-
         t0 = time.perf_counter()
-        ds = data.export_replay_buffer(buf, "bench/sampling-v0", env=None)
+        ds = datasets.export_replay_buffer(buf, "bench/sampling-v0", data_path=root)
         print(
             f"exported {ds.total_steps} transitions ({ds.total_episodes} episodes) "
             f"in {time.perf_counter() - t0:.1f} s"
         )
         frame = size * size * 3
-        cached = data.DatasetReplay(ds, obs_space, act_space, device="cpu", seed=0, preload=True)
+        cached = datasets.DatasetReplay(
+            ds, obs_space, act_space, device="cpu", seed=0, preload=True
+        )
         n_frames = ds.total_steps + ds.total_episodes
-        streamed = data.DatasetReplay(
+        streamed = datasets.DatasetReplay(
             ds, obs_space, act_space, device="cpu", seed=0, cache_bytes=n_frames * frame // 10
         )
         fast = ReplayBuffer(args.transitions, obs_space, act_space, device="cpu", n_envs=1)

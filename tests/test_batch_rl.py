@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from sb3_q2opt import datasets
+
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "batch_rl.py"
 _spec = importlib.util.spec_from_file_location("batch_rl", _PATH)
 batch_rl = importlib.util.module_from_spec(_spec)
@@ -27,11 +29,9 @@ def test_quick_args_and_bad_sizes():
 
 
 def test_oracle_dataset_round_trip_and_offline_step(args, tmp_path):
-    from sb3_q2opt import data
-
     args.episodes = 2
     ds = batch_rl.build_collected(args, tmp_path / "datasets", "oracle")
-    again = data.load("bingrasp/oracle-v0", data_path=tmp_path / "datasets")
+    again = datasets.load("bingrasp/oracle-v0", data_path=tmp_path / "datasets")
     assert again.total_episodes == ds.total_episodes == 2
     successes = batch_rl.episode_successes(again)
     assert successes.shape == (2,) and successes.all()  # the oracle grasps these two
@@ -42,6 +42,11 @@ def test_oracle_dataset_round_trip_and_offline_step(args, tmp_path):
     args.gradient_steps, args.eval_every, args.eval_episodes = 1, 1, 1
     curve = batch_rl.train_offline("q2f", ds, "oracle", args)
     assert len(curve) == 1 and curve[0][0] == 1 and curve[0][1] in (0.0, 1.0)
+
+
+def test_oracle_success_runs_the_envs_oracle(args):
+    rate = batch_rl.oracle_success(args, "test", 2)
+    assert 0.0 <= rate <= 1.0 and rate * 2 == int(rate * 2)
 
 
 def test_results_table_layout(args):
