@@ -29,6 +29,7 @@ from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_q2opt import Q2Opt, datasets
+from sb3_q2opt import data as old_data  # the former module, a re-export
 from sb3_q2opt.datasets import DatasetError, DatasetReplay
 from sb3_q2opt.offline import learn_offline
 from sb3_q2opt.rollout import stack_observations
@@ -469,12 +470,9 @@ def test_imports_have_no_cycle_and_no_env_package():
 
 
 def test_old_import_paths_are_the_same_objects():
-    import sb3_q2opt.data
-    import sb3_q2opt.offline
-
     for name in datasets.__all__:
-        assert getattr(sb3_q2opt.data, name) is getattr(datasets, name)
-    assert sb3_q2opt.data.learn_offline is sb3_q2opt.offline.learn_offline
+        assert getattr(old_data, name) is getattr(datasets, name)
+    assert old_data.learn_offline is learn_offline
 
 
 # ------------------------------------------------------------------------------------------- #

@@ -134,6 +134,7 @@ class _Actor:
 
 
 def _info_arrays(infos: list[dict[str, Any]], keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """One (T + 1,) array per info key the env reported at least once (defaults where absent)."""
     out: dict[str, np.ndarray] = {}
     for key in keys:
         present = [info[key] for info in infos if key in info]
@@ -149,6 +150,7 @@ def _info_arrays(infos: list[dict[str, Any]], keys: tuple[str, ...]) -> dict[str
 
 
 def _stored(episode: Episode, info_keys: tuple[str, ...], **attrs: Any) -> _EpisodeArrays:
+    """``episode`` as written to disk, with its reset seed and ``attrs`` as episode attributes."""
     return _EpisodeArrays(
         observations=stack_observations(episode.observations),
         actions=episode.actions,
@@ -161,4 +163,5 @@ def _stored(episode: Episode, info_keys: tuple[str, ...], **attrs: Any) -> _Epis
 
 
 def _summary(episode: Episode) -> dict[str, Any]:
+    """What the collecting process's progress bar needs of a finished episode."""
     return {"steps": len(episode), "return": episode.total_reward, "success": episode.success}
