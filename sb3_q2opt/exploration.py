@@ -9,14 +9,20 @@ or a factory ``(env, seed) -> predictor``.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 
-from sb3_q2opt.protocol import make_named_policy, named_policies
+from sb3_q2opt.protocol import binary_action_dims, make_named_policy, named_policies
 
 __all__ = ["Exploration"]
+
+
+def _check_unit(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not 0.0 <= value <= 1.0:
+        raise ValueError(f"{name} must be in [0, 1], got {value!r}")
+    return float(value)
 
 
 class Exploration:
@@ -25,8 +31,15 @@ class Exploration:
 
     - env steps ``t < steps``: the exploration policy acts (its actions are stored scaled, with
       binary dimensions as exactly ±1);
-    - afterwards: the greedy CEM policy, each env independently replaced by a uniform random
-      action with probability ``epsilon``.
+    - afterwards: the greedy CEM policy, each env independently replaced by a random action with
+      probability ``epsilon``; with ``mix > 0`` each episode that starts after the hand-over is
+      driven by the exploration policy instead with probability ``mix`` (its episodes keep
+      coming into the replay).
+
+    Random actions are uniform on [−1, 1] in the continuous dimensions; binary dimension ``i``
+    (of the env's ``binary_action_dims``) is on with probability ``binary_probs[i]`` (0.5 each
+    by default: a uniform action). An episode-ending switch on with probability 1/2 ends half
+    of the random steps' episodes; a small probability keeps random steps inside episodes.
 
     The predictor is built on first use (:meth:`bind`), from the env the algorithm learns on.
 
@@ -35,15 +48,28 @@ class Exploration:
         scripted policy where the env offers one; elsewhere uniform random actions, with one
         warning), ``"random"``, an object with ``predict``, or a factory ``(env, seed)``
     :param epsilon: ε of the ε-greedy phase (paper: 0.2)
-    :raises ValueError: a negative ``steps``, ``epsilon`` outside [0, 1], or a ``policy`` that is
-        neither a name, a predictor nor a factory
+    :param binary_probs: probability that each binary dimension is on in a random action: one
+        number for all, or one per binary dimension
+    :param mix: share of the episodes after the hand-over that the exploration policy drives
+    :raises ValueError: a negative ``steps``; ``epsilon``, ``mix`` or a probability outside
+        [0, 1]; or a ``policy`` that is neither a name, a predictor nor a factory
     """
 
-    def __init__(self, steps: int = 5000, policy: Any = "scripted", epsilon: float = 0.2) -> None:
+    def __init__(
+        self,
+        steps: int = 5000,
+        policy: Any = "scripted",
+        epsilon: float = 0.2,
+        binary_probs: float | Sequence[float] = 0.5,
+        mix: float = 0.0,
+    ) -> None:
         if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 0:
             raise ValueError(f"exploration_steps must be an int >= 0, got {steps!r}")
-        if not 0.0 <= float(epsilon) <= 1.0:
-            raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
+        _check_unit("epsilon", epsilon)
+        _check_unit("exploration_mix", mix)
+        probs = np.atleast_1d(np.asarray(binary_probs, dtype=np.float64))
+        if probs.ndim != 1 or not all(0.0 <= p <= 1.0 for p in probs):
+            raise ValueError(f"random_binary_probs must be numbers in [0, 1], got {binary_probs!r}")
         self.factory: Callable[[Any, int | None], Any] | None = None
         self.predictor: Any = None
         if isinstance(policy, str):
@@ -61,9 +87,12 @@ class Exploration:
         self.steps = int(steps)
         self.policy = policy
         self.epsilon = float(epsilon)
+        self.binary_probs = probs
+        self.mix = float(mix)
         self._bound = self.predictor is not None
         self._state: Any = None
         self._starts: np.ndarray | None = None
+        self._driven: np.ndarray | None = None  # envs whose episode the exploration policy drives
 
     @property
     def name(self) -> str:
@@ -76,6 +105,12 @@ class Exploration:
 
         :raises ValueError: naming the policies the env offers
         """
+        dims = binary_action_dims(env)
+        if len(self.binary_probs) not in (1, len(dims)):
+            raise ValueError(
+                f"random_binary_probs has {len(self.binary_probs)} values but the env has "
+                f"{len(dims)} binary action dimensions {dims}"
+            )
         name = self.policy if isinstance(self.policy, str) else None
         offered = named_policies(env)
         if name is not None and name not in ("random", "scripted") and name not in offered:
@@ -124,47 +159,62 @@ class Exploration:
         :param obs: the current observations (a VecEnv batch)
         :param n_envs: number of envs
         :param policy: the learned :class:`~sb3_q2opt.policies.Q2OptPolicy` (its ``predict``,
-            ``scale_action`` and ``canonical``)
+            ``scale_action``, ``canonical`` and ``binary_action_dims``)
         :return: scaled actions (n_envs, A)
         """
 
         def scaled(actions: Any) -> np.ndarray:
             return policy.canonical(policy.scale_action(np.asarray(actions).reshape(n_envs, -1)))
 
-        if timestep < self.steps:
-            if self.predictor is None:
-                return self.random_actions(n_envs, policy)
-            starts = self._starts
-            if starts is None or self._state is None:
-                starts = np.ones(n_envs, dtype=bool)
-            actions, self._state = self.predictor.predict(
+        starts = self._starts
+        if starts is None or self._state is None:
+            starts = np.ones(n_envs, dtype=bool)
+        before = timestep < self.steps
+        if self._driven is None or before:
+            self._driven = np.full(n_envs, before)
+        elif self.mix > 0.0 and starts.any():
+            # after the hand-over, a new episode is the exploration policy's with probability mix
+            self._driven[starts] = np.random.rand(int(starts.sum())) < self.mix
+        teacher = None
+        if self.predictor is not None and (before or self.mix > 0.0):
+            teacher, self._state = self.predictor.predict(
                 obs, state=self._state, episode_start=starts, deterministic=False
             )
-            return scaled(actions)
+            teacher = scaled(teacher)
+        if before:
+            return self.random_actions(n_envs, policy) if teacher is None else teacher
         actions = scaled(policy.predict(obs, deterministic=False)[0])
-        # ε-greedy around CEM: each env independently takes a uniform random action w.p. ε
+        # ε-greedy around CEM: each env independently takes a random action w.p. ε
         explore = np.random.rand(n_envs) < self.epsilon
         if explore.any():
             actions[explore] = self.random_actions(int(explore.sum()), policy)
+        if teacher is not None:
+            actions[self._driven] = teacher[self._driven]
         return actions
 
     def random_actions(self, n: int, policy: Any) -> np.ndarray:
-        """``n`` uniform random scaled actions (binary dimensions ±1 with probability 1/2).
+        """``n`` random scaled actions: uniform continuous dimensions, binary dimension ``i`` on
+        with probability ``binary_probs[i]``.
 
         :param n: number of actions
-        :param policy: gives the action space and the binary encoding (``canonical``)
+        :param policy: gives the action space and the binary dimensions
         """
         dim = int(np.prod(policy.action_space.shape))
-        return policy.canonical(np.random.uniform(-1.0, 1.0, size=(n, dim)))
+        u = np.random.uniform(-1.0, 1.0, size=(n, dim)).astype(np.float32)
+        dims = list(policy.binary_action_dims)
+        if dims:
+            # u > 1 − 2p is on with probability p (for p = 1/2: u > 0, a uniform action)
+            on = u[:, dims] > (1.0 - 2.0 * np.broadcast_to(self.binary_probs, (len(dims),)))
+            u[:, dims] = np.where(on, 1.0, -1.0)
+        return policy.canonical(u)
 
     @classmethod
-    def restore(cls, steps: int, name: str, epsilon: float, previous: Any) -> Exploration:
+    def restore(cls, name: str, previous: Any, **settings: Any) -> Exploration:
         """The exploration of a model built or loaded with these saved settings.
 
-        :param steps: ``exploration_steps``
         :param name: the saved policy name ("custom" for an object or factory, never saved)
-        :param epsilon: ``epsilon``
         :param previous: the :class:`Exploration` of this process, which may hold the object
+        :param settings: ``steps``, ``epsilon``, ``binary_probs``, ``mix``
         """
         policy: Any = name
         if name == "custom":
@@ -176,4 +226,4 @@ class Exploration:
                     "uniform random actions",
                     stacklevel=3,
                 )
-        return cls(steps, policy, epsilon)
+        return cls(policy=policy, **settings)

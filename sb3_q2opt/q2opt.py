@@ -118,6 +118,10 @@ class Q2Opt(OffPolicyAlgorithm):
     :param exploration_policy: a name the env offers ("scripted"), "random", an object with
         ``predict`` or a factory ``(env, seed)`` (:class:`~sb3_q2opt.exploration.Exploration`)
     :param epsilon: ε of the ε-greedy policy after exploration (paper: 0.2)
+    :param random_binary_probs: probability that a binary action dimension is on in a random
+        action (one number, or one per ``binary_action_dims``; 0.5: uniform)
+    :param exploration_mix: share of the episodes after ``exploration_steps`` that
+        ``exploration_policy`` still drives
     :param max_grad_norm: gradient-norm clip (None: no clipping)
     :param replay_buffer_class: replay buffer class (None: ReplayBuffer / DictReplayBuffer)
     :param replay_buffer_kwargs: its kwargs
@@ -164,6 +168,8 @@ class Q2Opt(OffPolicyAlgorithm):
         exploration_steps: int = 5000,
         exploration_policy: Any = "scripted",
         epsilon: float = 0.2,
+        random_binary_probs: float | tuple[float, ...] = 0.5,
+        exploration_mix: float = 0.0,
         max_grad_norm: float | None = 10.0,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
@@ -179,7 +185,9 @@ class Q2Opt(OffPolicyAlgorithm):
         kind = get_variant(variant)
         kappa = check_kappa(kappa)
         kind.resolve_risk(risk, kind.n_quantiles(n_quantiles))  # a bad risk fails before set-up
-        exploration = Exploration(exploration_steps, exploration_policy, epsilon)
+        exploration = Exploration(
+            exploration_steps, exploration_policy, epsilon, random_binary_probs, exploration_mix
+        )
         self.cem = CEMConfig(
             iterations=cem_iterations,
             samples=cem_samples,
@@ -227,6 +235,8 @@ class Q2Opt(OffPolicyAlgorithm):
         self.target_lag = target_lag
         self.exploration_steps, self.epsilon = exploration.steps, exploration.epsilon
         self.exploration_policy = exploration.name
+        self.random_binary_probs = tuple(float(p) for p in exploration.binary_probs)
+        self.exploration_mix = exploration.mix
         self._exploration = exploration  # holds a custom policy object (not saved)
         self.max_grad_norm = max_grad_norm
         self.binary_action_dims = binary_action_dims(self.env) if self.env is not None else ()
@@ -264,10 +274,12 @@ class Q2Opt(OffPolicyAlgorithm):
             selector=self.policy.selector,
         )
         self._exploration = Exploration.restore(
-            self.exploration_steps,
             self.exploration_policy,
-            self.epsilon,
             self.__dict__.get("_exploration"),
+            steps=self.exploration_steps,
+            epsilon=self.epsilon,
+            binary_probs=getattr(self, "random_binary_probs", 0.5),  # older models: uniform
+            mix=getattr(self, "exploration_mix", 0.0),
         )
 
     def _excluded_save_params(self) -> list[str]:

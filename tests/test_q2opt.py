@@ -267,3 +267,62 @@ def test_learn_offline_delegates_to_offline(monkeypatch, reach_env, fast):
     model = Q2Opt("MlpPolicy", reach_env(), **fast)
     assert model.learn_offline("bingrasp/x-v0", 5, progress_bar=True) is model
     assert calls == [(model, "bingrasp/x-v0", 5, None, True)]
+
+
+def test_random_binary_probs_set_how_often_a_switch_is_on(reach_env, fast):
+    from sb3_q2opt.exploration import Exploration
+
+    model = Q2Opt("MlpPolicy", reach_env(), **fast)
+    np.random.seed(0)
+    for p in (0.0, 0.05, 0.5, 1.0):
+        actions = Exploration(binary_probs=p).random_actions(20_000, model.policy)
+        on = actions[:, 2] > 0
+        assert set(np.unique(actions[:, 2])) <= {-1.0, 1.0}
+        assert abs(on.mean() - p) < 0.01, (p, on.mean())
+        assert abs(actions[:, 0].mean()) < 0.02 and actions[:, 0].min() < -0.99  # uniform
+    # 0.5 keeps the uniform draw of the first release (u > 0 is on)
+    np.random.seed(1)
+    u = np.random.uniform(-1.0, 1.0, size=(5, 3)).astype(np.float32)
+    np.random.seed(1)
+    a = Exploration(binary_probs=0.5).random_actions(5, model.policy)
+    np.testing.assert_array_equal(a[:, :2], u[:, :2])
+    np.testing.assert_array_equal(a[:, 2], np.where(u[:, 2] > 0, 1.0, -1.0))
+
+
+def test_terminate_probability_keeps_random_episodes_going(reach_env, fast):
+    # ReachEnv's only binary dimension ends the episode: with probability 0 it never ends early
+    env = reach_env(max_steps=5)
+    kwargs = {**fast, "random_binary_probs": 0.0, "learning_starts": 99, "exploration_steps": 40}
+    model = Q2Opt("MlpPolicy", env, **kwargs)
+    model.learn(40)
+    assert (model.replay_buffer.actions[:40, 0, 2] == -1.0).all()
+    assert model.replay_buffer.dones[:40, 0].sum() == 8  # every episode ran its 5 steps
+
+
+def test_exploration_mix_keeps_the_exploration_policy_driving_episodes(reach_env, fast):
+    explorer = RecordingExplorer()
+    kwargs = {**fast, "exploration_policy": explorer, "exploration_steps": 6, "epsilon": 0.0}
+    model = Q2Opt("MlpPolicy", reach_env(max_steps=3, tol=0.0), **kwargs, exploration_mix=1.0)
+    model.learn(20)
+    assert explorer.calls == 20  # asked at every step, before and after the hand-over
+    np.testing.assert_allclose(
+        model.replay_buffer.actions[:20, 0], np.tile([0.5, -0.5, 1.0], (20, 1))
+    )
+    # with no mix the explorer stops at the hand-over
+    explorer = RecordingExplorer()
+    model = Q2Opt(
+        "MlpPolicy", reach_env(max_steps=3, tol=0.0), **{**kwargs, "exploration_policy": explorer}
+    )
+    model.learn(20)
+    assert explorer.calls == 6
+
+
+def test_bad_exploration_settings(reach_env):
+    for kwargs, match in [
+        ({"random_binary_probs": 1.5}, "random_binary_probs"),
+        ({"random_binary_probs": (0.5, 0.5)}, "2 values but the env has 1"),
+        ({"exploration_mix": -0.1}, "exploration_mix"),
+        ({"exploration_steps": -1}, "exploration_steps"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            Q2Opt("MlpPolicy", reach_env(), **kwargs)

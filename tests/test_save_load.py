@@ -135,3 +135,11 @@ def test_models_saved_before_the_restructuring_load_and_act_the_same(name):
     # their CEM settings come back from the old attribute layout
     assert (model.cem.samples, model.cem.elites) == (16, 3)
     assert model.policy.cem_config == model.cem
+
+
+def test_exploration_settings_survive_save_load(tmp_path, reach_env, fast):
+    model = Q2Opt("MlpPolicy", reach_env(), **fast, random_binary_probs=0.05, exploration_mix=0.25)
+    model.save(tmp_path / "m.zip")
+    loaded = Q2Opt.load(tmp_path / "m.zip", env=reach_env())
+    assert tuple(loaded.random_binary_probs) == (0.05,) and loaded.exploration_mix == 0.25
+    assert loaded._exploration.mix == 0.25 and loaded._exploration.binary_probs.tolist() == [0.05]
