@@ -25,6 +25,9 @@ import sys
 import types
 from typing import Any
 
+import gymnasium.spaces
+import numpy as np
+
 # What the anchor's code needs from the old gym (0.21-era API).
 _GYM_VERSION = "0.21.0"
 
@@ -47,8 +50,6 @@ class _Env:
 
 def _np_random(seed: int | None = None):
     """``gym.utils.seeding.np_random`` stand-in: ``(numpy Generator, seed)``."""
-    import numpy as np
-
     seed = int(np.random.SeedSequence(seed).entropy) if seed is None else int(seed)
     return np.random.default_rng(seed), seed
 
@@ -57,8 +58,6 @@ def install_stand_ins() -> None:
     """Install ``gym``, ``gym.spaces``, ``gym.utils.seeding``, ``gym.envs.registration`` and
     ``pkg_resources`` stand-ins in ``sys.modules``, each only where no real module is importable."""
     if importlib.util.find_spec("gym") is None and "gym" not in sys.modules:
-        import gymnasium.spaces
-
         gym = types.ModuleType("gym")
         gym.__version__ = _GYM_VERSION
         gym.Env = _Env

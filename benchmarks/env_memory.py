@@ -19,6 +19,9 @@ import argparse
 import sys
 import time
 
+import gymnasium as gym
+import numpy as np
+
 TARGET_MB = 20.0
 ENV_ID = "grasp_gym:BinGrasp-v0"
 
@@ -56,9 +59,6 @@ def main(argv: list[str] | None = None) -> int:
         args.resets, args.warmup = 100, 10
     if args.resets < 2 or args.warmup < 0 or args.steps < 0 or args.every < 1:
         parser.error("need --resets >= 2, --warmup >= 0, --steps >= 0, --every >= 1")
-
-    import gymnasium as gym
-    import numpy as np
 
     start_rss = rss_mb()
     env = gym.make(

@@ -30,16 +30,22 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
+import random
 import statistics
 import subprocess
 import sys
 import time
 from typing import Any
 
-HERE = os.path.dirname(os.path.abspath(__file__))
+import gymnasium as gym
+import numpy as np
+from _anchor import make_anchor  # benchmarks/ is the script's folder: first on sys.path
+from stable_baselines3.common.vec_env import SubprocVecEnv
+
 ENV_ID = "grasp_gym:BinGrasp-v0"
 NUM_OBJECTS = 10
 MAX_STEPS = 20
@@ -53,13 +59,6 @@ TARGET_RESET_S = 0.25
 
 
 def _worker_anchor(size: int, steps: int, seed: int) -> dict[str, Any]:
-    import random
-
-    import numpy as np
-
-    sys.path.insert(0, HERE)
-    from _anchor import make_anchor
-
     random.seed(seed)
     np.random.seed(seed)  # the anchor draws object choice and placement from the global RNGs
     env = make_anchor(size, num_objects=NUM_OBJECTS, max_steps=MAX_STEPS)
@@ -82,9 +81,7 @@ def _worker_anchor(size: int, steps: int, seed: int) -> dict[str, Any]:
     return {"steps": total, "seconds": seconds, "resets": resets, "lengths": lengths}
 
 
-def _bingrasp_action(rng, n: int | None = None):
-    import numpy as np
-
+def _bingrasp_action(rng: np.random.Generator, n: int | None = None) -> np.ndarray:
     shape = (6,) if n is None else (n, 6)
     action = rng.uniform(-1.0, 1.0, size=shape).astype(np.float32)
     action[..., 5] = -1.0  # terminate held off: every episode runs to the step limit
@@ -92,9 +89,6 @@ def _bingrasp_action(rng, n: int | None = None):
 
 
 def _worker_bingrasp(size: int, steps: int, seed: int, renderer: str) -> dict[str, Any]:
-    import gymnasium as gym
-    import numpy as np
-
     env = gym.make(ENV_ID, image_size=size, num_objects=NUM_OBJECTS, renderer=renderer)
     env.reset(seed=seed)  # untimed warm-up
     act_rng = np.random.default_rng(seed)
@@ -122,12 +116,6 @@ def _worker_bingrasp(size: int, steps: int, seed: int, renderer: str) -> dict[st
 
 
 def _worker_vec(size: int, steps: int, seed: int, renderer: str, n_envs: int) -> dict[str, Any]:
-    import functools
-
-    import gymnasium as gym
-    import numpy as np
-    from stable_baselines3.common.vec_env import SubprocVecEnv
-
     make = functools.partial(
         gym.make, ENV_ID, image_size=size, num_objects=NUM_OBJECTS, renderer=renderer
     )

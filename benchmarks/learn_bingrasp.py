@@ -31,18 +31,41 @@ import os
 import time
 from pathlib import Path
 
-import numpy as np
+import gymnasium as gym
+import torch
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import configure
+
+import grasp_gym  # noqa: F401 - registers BinGrasp-v0
+from q2opt.evaluation import EvalCsvCallback, evaluate, scripted_success, success_rate
+from sb3_q2opt import Q2Opt
+
+
+class KeepBestSuccess(BaseCallback):
+    """Save ``best_model.zip`` when an evaluation's success rate beats every earlier one.
+
+    Runs after each evaluation of its parent :class:`~q2opt.evaluation.EvalCsvCallback` (an
+    evaluation's mean reward would rank a policy that stops at once, -0.01, above one that grasps
+    15% of the time over 20 penalised steps).
+
+    :param path: where the best model goes
+    """
+
+    def __init__(self, path: Path) -> None:
+        super().__init__()
+        self.path = path
+        self.best = -1.0
+
+    def _on_step(self) -> bool:
+        rate = self.parent.rows[-1]["success_rate"]
+        if rate > self.best:
+            self.best = rate
+            self.model.save(self.path)
+        return True
 
 
 def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out: Path) -> dict:
-    from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
-    from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.logger import configure
-
-    import grasp_gym  # noqa: F401
-    from sb3_q2opt import Q2Opt
-    from sb3_q2opt.cli import _EvalCsvCallback, _run_episodes
-
     name = variant + (f"-{risk}" if risk else "")
     run_dir = out / name.replace("(", "").replace(")", "")
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -53,7 +76,7 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
     }
     test_kwargs = {**train_kwargs, "object_split": "test"}
     env = make_vec_env("BinGrasp-v0", n_envs=1, seed=args.seed, env_kwargs=train_kwargs)
-    eval_env = make_vec_env("BinGrasp-v0", n_envs=1, seed=args.seed + 1, env_kwargs=train_kwargs)
+    eval_env = gym.make("BinGrasp-v0", **train_kwargs)
     model = Q2Opt(
         "MultiInputPolicy" if args.obs_mode == "rgb_proprio" else "CnnPolicy",
         env,
@@ -68,51 +91,31 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
         seed=args.seed,
         verbose=0,
     )
-    eval_env = model._wrap_env(eval_env)  # the training env's wrappers (VecTransposeImage)
     model.set_logger(configure(str(run_dir / "logs"), ["csv"]))
-    rows = _EvalCsvCallback(run_dir / "eval.csv")
-
-    class _KeepBestSuccess(BaseCallback):
-        """Save ``best_model.zip`` when an evaluation's success rate beats every earlier one.
-
-        (EvalCallback's own ``best_model_save_path`` ranks by mean reward, and on BinGrasp a
-        policy that stops at once, -0.01, outranks one that grasps 15% of the time over 20
-        penalised steps.)
-        """
-
-        best = -1.0
-
-        def _on_step(self) -> bool:
-            rate = rows.rows[-1]["success_rate"]
-            if rate > self.best:
-                self.best = rate
-                self.model.save(run_dir / "best_model.zip")
-            return True
-
-    cb = EvalCallback(
+    rows = EvalCsvCallback(
         eval_env,
-        n_eval_episodes=args.eval_episodes,
+        run_dir / "eval.csv",
         eval_freq=args.eval_freq,
-        deterministic=True,
-        callback_after_eval=CallbackList([rows.make(), _KeepBestSuccess()]),
-        verbose=0,
+        n_eval_episodes=args.eval_episodes,
+        seed=args.seed + 1,
+        callback_after_eval=KeepBestSuccess(run_dir / "best_model.zip"),
     )
     t0 = time.time()
-    model.learn(total_timesteps=args.timesteps, callback=cb, progress_bar=not args.no_progress)
+    model.learn(total_timesteps=args.timesteps, callback=rows, progress_bar=not args.no_progress)
     train_s = time.time() - t0
     model.save(run_dir / "model.zip")
-    test_env = make_vec_env("BinGrasp-v0", n_envs=1, seed=args.seed + 2, env_kwargs=test_kwargs)
-    test = _run_episodes(model, test_env, args.test_episodes)
+    test_env = gym.make("BinGrasp-v0", **test_kwargs)
+    test_seed = args.seed + 2  # the scripted policy's test episodes too (see main)
+    test = success_rate(evaluate(model, test_env, args.test_episodes, test_seed))
     test_best = float("nan")
     if (run_dir / "best_model.zip").is_file():  # model selection on train objects, test held out
         best = Q2Opt.load(run_dir / "best_model.zip", device=model.device)
-        test_env.seed(args.seed + 2)  # the same test episodes as the final model's
-        test_best = float(np.mean(_run_episodes(best, test_env, args.test_episodes)))
+        test_best = success_rate(evaluate(best, test_env, args.test_episodes, test_seed))
     for e in (env, eval_env, test_env):
         e.close()
     return {
         "name": name,
-        "test_success": float(np.mean(test)),
+        "test_success": test,
         "test_success_best": test_best,
         "best_eval": max((r["success_rate"] for r in rows.rows), default=float("nan")),
         "train_s": train_s,
@@ -190,6 +193,7 @@ def _rollout_curve(run_dir: Path) -> tuple[list[int], list[float]]:
 
 def plot(results: list[dict], scripted: float, path: Path) -> None:
     """Left: deterministic evaluations; right: the training episodes themselves."""
+    # lazily: matplotlib takes about a second to import and only the plot needs it
     import matplotlib
 
     matplotlib.use("Agg")
@@ -267,16 +271,14 @@ def main() -> None:
         combine(args.combine, Path(args.out))
         return
     if args.threads:
-        import torch
-
         torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
     test_kwargs = {"image_size": args.image_size, "object_split": "test", "obs_mode": args.obs_mode}
-    from sb3_q2opt.cli import _scripted_success
-
-    scripted = _scripted_success("BinGrasp-v0", test_kwargs, args.test_episodes, args.seed + 2)
+    test_env = gym.make("BinGrasp-v0", **test_kwargs)
+    scripted = scripted_success(test_env, args.test_episodes, args.seed + 2)
+    test_env.close()
     results = [train_variant(v, args.risk, args, out) for v in args.variants]
     header = (
         f"BinGrasp-v0 {args.image_size}x{args.image_size}, {args.timesteps} env steps "

@@ -24,7 +24,7 @@ import numpy as np
 from gymnasium import spaces
 
 import grasp_gym  # noqa: F401 - registers BinGrasp-v0
-from grasp_gym.envs.bin_grasp import BIN_FLOOR_Z
+from grasp_gym.envs.scene import BIN_FLOOR_Z
 from sb3_q2opt import Q2Opt
 
 #: the columns of the scores: the chosen action, terminate now, close, close and terminate

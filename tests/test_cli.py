@@ -1,37 +1,126 @@
-"""The ``q2opt`` command: a tiny end-to-end train/eval run and one-line errors for bad input."""
+"""The ``q2opt`` command and its library (q2opt.evaluation, q2opt.progress): a tiny end-to-end
+train/eval run, progress lines off a terminal, ``--threads``, one-line errors for bad input."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
+import os
 
+import gymnasium as gym
+import numpy as np
 import pytest
+import torch
 
-from sb3_q2opt import cli
+import grasp_gym  # noqa: F401 - registers BinGrasp-v0
+from grasp_gym import ScriptedGraspPolicy
+from q2opt import cli
+from q2opt.evaluation import (
+    EVAL_CSV_FIELDS,
+    evaluate,
+    scripted_success,
+    success_rate,
+)
+from q2opt.progress import ProgressLine, ProgressLogCallback
+from sb3_q2opt.rollout import Episode
+
+#: A training run of a few seconds.
+TINY_TRAIN = [
+    "train", "--image-size", "48", "--timesteps", "40", "--exploration-steps", "20",
+    "--learning-starts", "10", "--batch-size", "8", "--buffer-size", "200",
+    "--eval-freq", "20", "--eval-episodes", "1", "--final-episodes", "2", "--seed", "3",
+]  # fmt: skip
 
 
-def test_train_then_eval_end_to_end(tmp_path, capsys):
-    out = tmp_path / "run"
-    rc = cli.main(
-        [
-            "train", "--image-size", "48", "--timesteps", "40", "--exploration-steps", "20",
-            "--learning-starts", "10", "--batch-size", "8", "--buffer-size", "200",
-            "--eval-freq", "20", "--eval-episodes", "1", "--final-episodes", "2",
-            "--out", str(out), "--no-progress", "--seed", "3",
-        ]
-    )  # fmt: skip
+@pytest.fixture(autouse=True)
+def _restore_threads(monkeypatch):
+    """main() sets torch's thread count and OMP_NUM_THREADS: undo both after each test."""
+    threads = torch.get_num_threads()
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """One tiny training run (stdout captured: not a terminal) shared by the tests below."""
+    out = tmp_path_factory.mktemp("run")
+    threads = torch.get_num_threads()
+    printed = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(printed):
+            rc = cli.main([*TINY_TRAIN, "--out", str(out), "--threads", "1"])
+    finally:
+        torch.set_num_threads(threads)
+        os.environ.pop("OMP_NUM_THREADS", None)
+    return rc, out, printed.getvalue()
+
+
+def test_train_writes_model_csv_plot_and_summary(trained):
+    rc, out, printed = trained
     assert rc == 0
     for name in ("model.zip", "eval.csv", "learning_curve.png", "config.json"):
         assert (out / name).is_file(), name
     rows = list(csv.DictReader((out / "eval.csv").open()))
-    assert len(rows) >= 2  # periodic evaluations + the final one
+    assert tuple(rows[0]) == EVAL_CSV_FIELDS
+    assert len(rows) >= 3  # evaluations at 20 and 40 steps, then the final one
     assert all(0.0 <= float(r["success_rate"]) <= 1.0 for r in rows)
-    printed = capsys.readouterr().out
+    assert int(rows[-1]["episodes"]) == 2 and int(rows[-1]["timesteps"]) == 40
     assert "success rate" in printed
     assert "scripted exploration policy on the same episodes" in printed
 
+
+def test_train_header_and_progress_lines_off_a_terminal(trained):
+    _, _, printed = trained
+    lines = printed.splitlines()
+    assert lines[0].startswith("q2opt train: env BinGrasp-v0") and "threads 1" in lines[0]
+    progress = [ln for ln in lines if ln.startswith("q2opt train: ") and "env steps/s" in ln]
+    assert progress, printed  # at least the closing line
+    assert "40/40 env steps (100%)" in progress[-1] and "episodes" in progress[-1]
+    assert any(ln.startswith("q2opt eval at 20 env steps: success") for ln in lines)
+    assert any(ln.startswith("q2opt final eval: 2/2 episodes") for ln in lines)
+
+
+def test_eval_command_threads_and_progress(trained, capsys):
+    _, out, _ = trained
+    rc = cli.main(["eval", str(out / "model.zip"), "--episodes", "2", "--threads", "2"])
+    assert rc == 0
+    assert torch.get_num_threads() == 2 and os.environ["OMP_NUM_THREADS"] == "2"
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("q2opt eval: model ") and lines[0].endswith("threads 2")
+    assert "image_size 48" in lines[0].replace("'image_size': ", "image_size ")
+    assert any(ln.startswith("q2opt eval: 2/2 episodes") for ln in lines)
+    assert lines[-1].startswith("success rate ") and lines[-1].endswith("over 2 episodes")
+
+
+def test_no_progress_prints_no_progress_lines(trained, capsys):
+    _, out, _ = trained
     rc = cli.main(["eval", str(out / "model.zip"), "--episodes", "2", "--no-progress"])
     assert rc == 0
-    assert "success rate" in capsys.readouterr().out
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 2  # the header and the result
+    assert "threads " + str(cli.default_threads()) in lines[0]
+
+
+def test_main_job_is_the_default(monkeypatch, capsys):
+    seen = {}
+
+    def fake_train(args):
+        seen.update(vars(args))
+        return 0
+
+    monkeypatch.setattr(cli, "cmd_train", fake_train)
+    assert cli.main([]) == 0
+    assert "running the main job" in capsys.readouterr().out
+    assert (seen["timesteps"], seen["image_size"], seen["variant"]) == (3000, 64, "q2f")
+    assert seen["threads"] == cli.default_threads() == torch.get_num_threads()
+
+
+def test_default_threads_is_half_the_cpus_at_most_four():
+    n = cli.default_threads()
+    assert 1 <= n <= 4
+    assert n == max(1, min(4, len(os.sched_getaffinity(0)) // 2))
 
 
 @pytest.mark.parametrize(
@@ -41,6 +130,7 @@ def test_train_then_eval_end_to_end(tmp_path, capsys):
         (["train", "--dataset", "nobody/nothing-v0", "--out", "{tmp}"], "nobody/nothing-v0"),
         (["train", "--image-size", "4", "--timesteps", "5", "--out", "{tmp}"], "image_size"),
         (["train", "--risk", "bogus(1)", "--image-size", "48", "--out", "{tmp}"], "bogus"),
+        (["train", "--env", "NoSuchEnv-v9", "--out", "{tmp}"], "cannot make env"),
     ],
 )
 def test_user_errors_are_one_line(tmp_path, capsys, monkeypatch, argv, message):
@@ -49,13 +139,87 @@ def test_user_errors_are_one_line(tmp_path, capsys, monkeypatch, argv, message):
     rc = cli.main(argv)
     err = capsys.readouterr().err
     assert rc == 2
-    assert err.startswith("q2opt: error:")
+    assert err.startswith("q2opt: error:") and err.count("\n") == 1
     assert message in err
     assert "Traceback" not in err
 
 
-def test_argparse_rejects_bad_numbers(capsys):
+@pytest.mark.parametrize("flag", ["--timesteps", "--threads"])
+def test_argparse_rejects_bad_numbers(capsys, flag):
     with pytest.raises(SystemExit) as exc:
-        cli.main(["train", "--timesteps", "0"])
+        cli.main(["train", flag, "0"])
     assert exc.value.code == 2
     assert "positive integer" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------------- #
+# the library
+# --------------------------------------------------------------------------------------------- #
+
+
+def _episode(success: bool | None, reward: float = 0.0) -> Episode:
+    info = {} if success is None else {"is_success": success}
+    return Episode(
+        actions=np.zeros((1, 6)),
+        rewards=np.array([reward]),
+        terminations=np.array([True]),
+        truncations=np.array([False]),
+        infos=[{}, info],
+    )
+
+
+def test_success_rate():
+    assert success_rate([_episode(True), _episode(False), _episode(True), _episode(None)]) == 0.5
+    assert np.isnan(success_rate([]))
+
+
+def test_evaluate_and_scripted_success_run_the_same_seeded_episodes():
+    env = gym.make("BinGrasp-v0", image_size=32, num_objects=3)
+    try:
+        a = evaluate(ScriptedGraspPolicy(env, seed=4), env, 3, seed=4)
+        b = evaluate(ScriptedGraspPolicy(env, seed=4), env, 3, seed=4)
+        assert [ep.seed for ep in a] == [4, 5, 6]
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_array_equal(x.actions, y.actions)
+        assert scripted_success(env, 3, seed=4) == success_rate(a)
+    finally:
+        env.close()
+    cartpole = gym.make("CartPole-v1")
+    assert scripted_success(cartpole, 1, seed=0) is None  # the env offers no scripted policy
+    cartpole.close()
+
+
+def test_progress_line_is_due_by_work_or_time():
+    now = [0.0]
+    lines: list[str] = []
+    line = ProgressLine(
+        "q2opt x", 1000, "env steps", every=100, every_s=30.0, write=lines.append,
+        clock=lambda: now[0],
+    )  # fmt: skip
+    now[0] = 5.0
+    assert not line.update(50)  # neither 100 steps nor 30 s
+    assert line.update(100, episodes=4, success=0.25)
+    assert lines[-1] == "q2opt x: 100/1000 env steps (10%), 20.0 env steps/s, 4 episodes, " \
+        "success 0.25, 5 s"  # fmt: skip
+    now[0] = 40.0
+    assert line.update(120)  # 30 s since the last line
+    assert not line.update(120, force=True)  # nothing new since
+    assert line.update(130, force=True)
+    assert len(lines) == 3
+    with pytest.raises(ValueError, match="every"):
+        ProgressLine("x", None, "u", every=0)
+
+
+def test_progress_callback_counts_episodes_and_recent_success():
+    lines: list[str] = []
+    cb = ProgressLogCallback(10, every=5, write=lines.append, window=2)
+    cb.num_timesteps = 0
+    for t, (done, success) in enumerate([(0, 0), (1, 1), (0, 0), (1, 0), (1, 0)], start=1):
+        cb.num_timesteps = t
+        cb.locals = {"dones": np.array([bool(done)]), "infos": [{"is_success": bool(success)}]}
+        cb._on_step()
+    assert (cb.episodes, list(cb.recent)) == (3, [False, False])
+    assert lines == ["q2opt train: 5/10 env steps (50%)" + lines[0].split("(50%)")[1]]
+    assert "3 episodes, success 0.00" in lines[0]
+    with pytest.raises(ValueError, match="count"):
+        ProgressLogCallback(10, count="episodes")

@@ -1,0 +1,569 @@
+"""The ``q2opt`` command: train, evaluate and collect datasets from the shell.
+
+``q2opt`` with no arguments runs the README's main job: a short CPU training run of Q2F-Opt on
+BinGrasp-v0 at 64x64 that ends with a success rate, a saved model and a learning-curve plot.
+
+Subcommands::
+
+    q2opt train --env BinGrasp-v0 --variant q2f --risk "wang(-0.75)" --timesteps N \\
+                --image-size 64 --seed 0 --out DIR
+    q2opt train --dataset ID --variant q2f --gradient-steps N --out DIR
+    q2opt eval MODEL.zip --episodes N [--protocol without-replacement] [--object-split test]
+    q2opt collect --env BinGrasp-v0 --image-size 64 --policy scripted|oracle|random|MODEL.zip \\
+                  [--epsilon 0.2] --episodes N --dataset-id bingrasp/NAME-v0 [--workers K]
+
+Each command first prints a header line with its settings (``threads N`` among them). Progress:
+on a terminal a progress bar; otherwise (a pipe, a log file) a plain line every 500 env steps or
+30 s (``train``) or every 10 episodes or 30 s (``eval`` and the final evaluations);
+``--no-progress`` turns both off. ``--threads N`` sets torch's thread count (and
+``OMP_NUM_THREADS`` for worker processes); see :func:`default_threads`.
+
+Errors that a user can fix (a bad argument, an unknown or damaged dataset) are printed as one line
+``q2opt: error: ...`` with exit status 2, never as a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.preprocessing import is_image_space
+
+import grasp_gym  # registers BinGrasp-v0; its evaluate_without_replacement
+from q2opt.evaluation import (
+    EvalCsvCallback,
+    evaluate,
+    plot_learning_curve,
+    scripted_success,
+    success_rate,
+)
+from q2opt.progress import ProgressLine, ProgressLogCallback
+from sb3_q2opt import Q2Opt, datasets
+from sb3_q2opt.rollout import Episode
+
+__all__ = ["CliError", "ENV_INFO_KEY", "MAIN_JOB", "build_parser", "default_threads", "main"]
+
+# Defaults of the README's main job: small enough for a 2-core CPU in a few minutes.
+MAIN_JOB = {
+    "env": "BinGrasp-v0",
+    "variant": "q2f",
+    "timesteps": 3000,
+    "exploration_steps": 1500,
+    "image_size": 64,
+    "seed": 0,
+    "out": "runs/q2opt-main",
+    "eval_freq": 1000,
+    "eval_episodes": 20,
+}
+
+ENV_INFO_KEY = "q2opt_env"  # attribute saved inside the model .zip: env id and kwargs
+#: Progress lines off a terminal: train every this many env steps or seconds ...
+PROGRESS_STEPS, PROGRESS_SECONDS = 500, 30.0
+#: ... evaluations every this many episodes (or seconds).
+PROGRESS_EPISODES = 10
+
+
+class CliError(Exception):
+    """An error the user can fix; printed without a traceback."""
+
+
+# --------------------------------------------------------------------------------------------- #
+# helpers
+# --------------------------------------------------------------------------------------------- #
+
+
+def default_threads() -> int:
+    """Torch threads when ``--threads`` is not given: half the CPUs this process may use, 1 to 4.
+
+    Torch's own default is one thread per core. ``q2opt`` alternates env steps (pybullet,
+    single-threaded) with small-batch gradient steps on small images, which gain little beyond a
+    few threads; a full pool then competes with the env's worker processes and with whatever
+    else runs on the machine (its spinning threads oversubscribe a 2-core CPU). Half the cores,
+    at most 4, leaves room for them; on a 2-core machine that is 1. Measured there with other
+    jobs running (load 4-6): Q2F-Opt training on BinGrasp at 64x64 ran at 6-8 env steps/s with
+    1 thread against 1.1 with torch's default of 2.
+    """
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cpus = os.cpu_count() or 1
+    return max(1, min(4, cpus // 2))
+
+
+def _set_threads(n: int) -> None:
+    torch.set_num_threads(n)
+    os.environ["OMP_NUM_THREADS"] = str(n)  # worker processes started from here inherit it
+
+
+def _env_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    kwargs: dict[str, Any] = {}
+    if getattr(args, "image_size", None) is not None:
+        kwargs["image_size"] = int(args.image_size)
+    if getattr(args, "object_split", None):
+        kwargs["object_split"] = args.object_split
+    if getattr(args, "object_set", None):
+        kwargs["object_set"] = args.object_set
+    if getattr(args, "obs_mode", None):
+        kwargs["obs_mode"] = args.obs_mode
+    return kwargs
+
+
+def _make_env(env_id: str, kwargs: dict[str, Any]) -> gym.Env:
+    """``gym.make(env_id, **kwargs)``; a bad id or bad arguments become a :class:`CliError`."""
+    try:
+        return gym.make(env_id, **kwargs)
+    except gym.error.Error as exc:
+        raise CliError(f"cannot make env {env_id!r}: {exc}") from exc
+    except (TypeError, ValueError) as exc:
+        raise CliError(f"bad env arguments for {env_id!r} {kwargs}: {exc}") from exc
+
+
+def _policy_name(observation_space: spaces.Space) -> str:
+    if isinstance(observation_space, spaces.Dict):
+        return "MultiInputPolicy"
+    if is_image_space(observation_space, check_channels=False):
+        return "CnnPolicy"
+    return "MlpPolicy"
+
+
+def _show_bar(args: argparse.Namespace) -> bool:
+    """A progress bar: on a terminal, unless ``--no-progress``."""
+    return not args.no_progress and sys.stdout.isatty()
+
+
+def _line_writer(args: argparse.Namespace) -> Callable[[str], None] | None:
+    """Where progress lines go: stdout when it is not a terminal; None on one or with
+    ``--no-progress``."""
+    if args.no_progress or sys.stdout.isatty():
+        return None
+    return _print
+
+
+def _print(line: str) -> None:
+    print(line, flush=True)
+
+
+def _episode_log(
+    args: argparse.Namespace, label: str, episodes: int
+) -> Callable[[Episode], None] | None:
+    """A ``run_episodes`` ``on_episode`` hook that prints a progress line every
+    :data:`PROGRESS_EPISODES` episodes (or 30 s) off a terminal; None where no lines are due."""
+    write = _line_writer(args)
+    if write is None:
+        return None
+    line = ProgressLine(
+        label, episodes, "episodes", every=PROGRESS_EPISODES, every_s=PROGRESS_SECONDS, write=write
+    )
+    done: list[Episode] = []
+
+    def on_episode(episode: Episode) -> None:
+        done.append(episode)
+        line.update(len(done), success=success_rate(done), force=len(done) == episodes)
+
+    return on_episode
+
+
+def _header(command: str, args: argparse.Namespace, *names: str, **values: Any) -> None:
+    """Print ``q2opt <command>: <name> <value>, ...`` for the ``names`` of ``args`` (their order),
+    then ``values``, seed and threads."""
+    fields = {**{name: getattr(args, name) for name in names}, **values}
+    fields.update(seed=args.seed, threads=args.threads)
+    shown = ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in fields.items())
+    print(f"q2opt {command}: {shown}", flush=True)
+
+
+# --------------------------------------------------------------------------------------------- #
+# train
+# --------------------------------------------------------------------------------------------- #
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.dataset:
+        return _train_offline(args, out)
+
+    env_kwargs = _env_kwargs(args)
+    eval_env = _make_env(args.env, env_kwargs)  # validates the env arguments before anything else
+    names = ("env", "variant", "risk", "timesteps", "n_envs", "device", "out")
+    _header("train", args, *names, env_kwargs=env_kwargs)
+    env = make_vec_env(args.env, n_envs=args.n_envs, seed=args.seed, env_kwargs=env_kwargs)
+    model_kwargs: dict[str, Any] = {
+        "variant": args.variant,
+        "risk": args.risk,
+        "seed": args.seed,
+        "device": args.device,
+        "verbose": 0,
+    }
+    for name in ("exploration_steps", "batch_size", "buffer_size", "learning_starts"):
+        if getattr(args, name) is not None:
+            model_kwargs[name] = getattr(args, name)
+    try:
+        model = Q2Opt(_policy_name(env.observation_space), env, **model_kwargs)
+    except ValueError as exc:
+        env.close()
+        eval_env.close()
+        raise CliError(str(exc)) from exc
+    setattr(model, ENV_INFO_KEY, {"id": args.env, "kwargs": env_kwargs})
+    model.set_logger(
+        configure(
+            str(out / "logs"),
+            ["stdout", "csv", "tensorboard"] if args.verbose else ["csv", "tensorboard"],
+        )
+    )
+    write = _line_writer(args)
+    rows = EvalCsvCallback(
+        eval_env,
+        out / "eval.csv",
+        eval_freq=max(1, args.eval_freq // args.n_envs),
+        n_eval_episodes=args.eval_episodes,
+        seed=args.seed + 10_000,
+        write=write,
+    )
+    callbacks: list[BaseCallback] = [
+        rows,
+        CheckpointCallback(
+            save_freq=max(1, args.checkpoint_freq // args.n_envs),
+            save_path=str(out / "checkpoints"),
+            name_prefix="q2opt",
+        ),
+    ]
+    if write is not None:
+        callbacks.append(
+            ProgressLogCallback(
+                args.timesteps, every=PROGRESS_STEPS, every_s=PROGRESS_SECONDS, write=write
+            )
+        )
+    t0 = time.time()
+    model.learn(total_timesteps=args.timesteps, callback=callbacks, progress_bar=_show_bar(args))
+    env.close()
+    model_path = out / "model.zip"
+    model.save(model_path, include=[ENV_INFO_KEY])
+    (out / "config.json").write_text(
+        json.dumps({**vars(args), "env_kwargs": env_kwargs}, indent=2, default=str)
+    )
+
+    seed = args.seed + 20_000  # the final episodes: the model's and the scripted policy's
+    episodes = evaluate(
+        model,
+        eval_env,
+        args.final_episodes,
+        seed,
+        on_episode=_episode_log(args, "q2opt final eval", args.final_episodes),
+    )
+    final = success_rate(episodes)
+    rows.add_row(final, sum(ep.total_reward for ep in episodes) / len(episodes), len(episodes))
+    scripted = scripted_success(
+        eval_env,
+        args.final_episodes,
+        seed,
+        on_episode=_episode_log(args, "q2opt scripted baseline", args.final_episodes),
+    )
+    eval_env.close()
+    title = (
+        f"{args.variant}"
+        + (f" {args.risk}" if args.risk else "")
+        + f" on {args.env} {env_kwargs.get('image_size', '')}px"
+    )
+    plot_learning_curve(out / "eval.csv", out / "learning_curve.png", title, baseline=scripted)
+    print(
+        f"success rate {final:.3f} over {args.final_episodes} episodes after "
+        f"{model.num_timesteps} steps ({time.time() - t0:.0f} s)"
+    )
+    if scripted is not None:
+        print(f"scripted exploration policy on the same episodes: {scripted:.3f}")
+    print(f"model: {model_path}\neval csv: {out / 'eval.csv'}\nplot: {out / 'learning_curve.png'}")
+    return 0
+
+
+def _train_offline(args: argparse.Namespace, out: Path) -> int:
+    try:
+        dataset = datasets.load(args.dataset)
+    except datasets.DatasetError as exc:
+        raise CliError(str(exc)) from exc
+    env_kwargs = {**datasets.dataset_env_kwargs(dataset), **_env_kwargs(args)}
+    env = _make_env(args.env, env_kwargs)
+    names = ("dataset", "env", "variant", "risk", "gradient_steps", "device", "out")
+    _header("train", args, *names, env_kwargs=env_kwargs)
+    write = _line_writer(args)
+    progress = (
+        None
+        if write is None
+        else ProgressLogCallback(
+            args.gradient_steps,
+            label="q2opt train --dataset",
+            unit="gradient steps",
+            count="calls",
+            every=PROGRESS_STEPS,
+            every_s=PROGRESS_SECONDS,
+            write=write,
+        )
+    )
+    try:
+        model = Q2Opt(
+            _policy_name(env.observation_space),
+            env,
+            variant=args.variant,
+            risk=args.risk,
+            seed=args.seed,
+            device=args.device,
+            **({"batch_size": args.batch_size} if args.batch_size else {}),
+        )
+        setattr(model, ENV_INFO_KEY, {"id": args.env, "kwargs": env_kwargs})
+        model.learn_offline(
+            dataset,
+            gradient_steps=args.gradient_steps,
+            callback=progress,
+            progress_bar=_show_bar(args),
+        )
+    except (datasets.DatasetError, ValueError) as exc:
+        env.close()
+        raise CliError(str(exc)) from exc
+    model.save(out / "model.zip", include=[ENV_INFO_KEY])
+    episodes = evaluate(
+        model,
+        env,
+        args.final_episodes,
+        args.seed + 20_000,
+        on_episode=_episode_log(args, "q2opt final eval", args.final_episodes),
+    )
+    env.close()
+    print(
+        f"offline {args.variant} on {args.dataset}: success rate {success_rate(episodes):.3f} "
+        f"over {args.final_episodes} episodes"
+    )
+    print(f"model: {out / 'model.zip'}")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------- #
+# eval
+# --------------------------------------------------------------------------------------------- #
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    path = Path(args.model)
+    if not path.exists():
+        raise CliError(f"no such model file: {path}")
+    try:
+        model = Q2Opt.load(path, device=args.device)
+    except Exception as exc:  # noqa: BLE001 - a damaged or foreign zip: say so in one line
+        raise CliError(f"cannot load model {path}: {exc}") from exc
+    info = getattr(model, ENV_INFO_KEY, None) or {}
+    env_id = args.env or info.get("id", "BinGrasp-v0")
+    env_kwargs = dict(info.get("kwargs", {}))
+    if "image_size" not in env_kwargs:
+        shape = getattr(model.observation_space, "shape", None)
+        if shape is not None and len(shape) == 3:
+            env_kwargs["image_size"] = int(shape[1] if shape[0] == 3 else shape[0])
+    env_kwargs.update(_env_kwargs(args))
+    env = _make_env(env_id, env_kwargs)
+    _header("eval", args, "model", "protocol", env=env_id, env_kwargs=env_kwargs)
+    try:
+        if args.protocol == "without-replacement":
+            result = grasp_gym.evaluate_without_replacement(
+                model,
+                env,
+                objects=args.objects,
+                attempts=args.objects,
+                rounds=args.rounds,
+                seed=args.seed,
+            )
+            print(
+                f"success rate {result.success_rate:.3f} over {result.successes.size} attempts "
+                f"({args.rounds} rounds of {args.objects} grasps without replacement)"
+            )
+            return 0
+        episodes = evaluate(
+            model,
+            env,
+            args.episodes,
+            args.seed,
+            on_episode=_episode_log(args, "q2opt eval", args.episodes),
+        )
+    finally:
+        env.close()
+    print(f"success rate {success_rate(episodes):.3f} over {len(episodes)} episodes")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------- #
+# collect
+# --------------------------------------------------------------------------------------------- #
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    env_kwargs = _env_kwargs(args)
+    names = ("env", "policy", "epsilon", "episodes", "dataset_id", "workers")
+    _header("collect", args, *names, env_kwargs=env_kwargs)
+    try:
+        ds = datasets.collect(
+            args.env,
+            env_kwargs=env_kwargs,
+            policy=args.policy,
+            epsilon=args.epsilon,
+            episodes=args.episodes,
+            dataset_id=args.dataset_id,
+            workers=args.workers,
+            seed=args.seed,
+            progress_bar=_show_bar(args),
+        )
+    except datasets.CollectionInterrupted as exc:
+        print(f"q2opt: {exc}", file=sys.stderr)
+        return 130
+    except (datasets.DatasetError, OSError) as exc:
+        raise CliError(str(exc)) from exc
+    print(f"dataset {args.dataset_id}: {ds.total_episodes} episodes, {ds.total_steps} steps")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------- #
+# parser
+# --------------------------------------------------------------------------------------------- #
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``q2opt`` argument parser (its subcommands: train, eval, collect)."""
+    parser = argparse.ArgumentParser(
+        prog="q2opt",
+        description="Quantile QT-Opt on Gymnasium / Stable-Baselines3. With no arguments: the "
+        "README's main job (a short CPU training run on BinGrasp-v0 at 64x64).",
+    )
+    sub = parser.add_subparsers(dest="command")
+
+    def env_args(p: argparse.ArgumentParser, default_env: str | None = "BinGrasp-v0") -> None:
+        p.add_argument("--env", default=default_env, help="Gymnasium env id (default %(default)s)")
+        p.add_argument("--image-size", type=_positive_int, default=None, help="square image size")
+        p.add_argument("--object-split", choices=["train", "test"], default=None)
+        p.add_argument("--object-set", choices=["procedural", "random_urdfs"], default=None)
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--device", default="auto")
+        p.add_argument(
+            "--threads",
+            type=_positive_int,
+            default=None,
+            help=f"torch threads (default: half the CPUs, 1 to 4; here {default_threads()})",
+        )
+        p.add_argument(
+            "--no-progress",
+            action="store_true",
+            help="no progress bar (on a terminal) and no progress lines (elsewhere)",
+        )
+
+    t = sub.add_parser("train", help="train QT-Opt / Q2R-Opt / Q2F-Opt online or from a dataset")
+    env_args(t)
+    t.add_argument("--variant", choices=["qtopt", "q2r", "q2f"], default=MAIN_JOB["variant"])
+    t.add_argument("--risk", default=None, help='risk distortion, e.g. "wang(-0.75)", "cvar(0.4)"')
+    t.add_argument("--timesteps", type=_positive_int, default=MAIN_JOB["timesteps"])
+    t.add_argument(
+        "--exploration-steps",
+        type=int,
+        default=None,
+        help="steps of the scripted exploration policy (algorithm default: 5000)",
+    )
+    t.add_argument("--batch-size", type=_positive_int, default=None)
+    t.add_argument("--buffer-size", type=_positive_int, default=None)
+    t.add_argument(
+        "--learning-starts",
+        type=int,
+        default=None,
+        help="env steps before the first gradient step (algorithm default: 1000)",
+    )
+    t.add_argument("--n-envs", type=_positive_int, default=1)
+    t.add_argument("--eval-freq", type=_positive_int, default=MAIN_JOB["eval_freq"])
+    t.add_argument("--eval-episodes", type=_positive_int, default=MAIN_JOB["eval_episodes"])
+    t.add_argument("--final-episodes", type=_positive_int, default=50)
+    t.add_argument("--checkpoint-freq", type=_positive_int, default=10_000)
+    t.add_argument("--out", default=MAIN_JOB["out"])
+    t.add_argument("--dataset", default=None, help="train offline from this Minari dataset id")
+    t.add_argument("--gradient-steps", type=_positive_int, default=1000)
+    t.add_argument("--verbose", action="store_true", help="also print SB3's logger to stdout")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("eval", help="print a saved model's success rate")
+    e.add_argument("model", help="MODEL.zip saved by q2opt train or Q2Opt.save")
+    env_args(e, default_env=None)
+    e.add_argument("--episodes", type=_positive_int, default=50)
+    e.add_argument("--protocol", choices=["episodes", "without-replacement"], default="episodes")
+    e.add_argument("--objects", type=_positive_int, default=6, help="without-replacement: bin size")
+    e.add_argument("--rounds", type=_positive_int, default=5, help="without-replacement: rounds")
+    e.set_defaults(func=cmd_eval)
+
+    c = sub.add_parser("collect", help="record an episode dataset (Minari)")
+    env_args(c)
+    c.add_argument("--policy", default="scripted", help="scripted | oracle | random | MODEL.zip")
+    c.add_argument("--epsilon", type=float, default=0.0)
+    c.add_argument("--episodes", type=_positive_int, required=True)
+    c.add_argument("--dataset-id", required=True, help="e.g. bingrasp/scripted-v0")
+    c.add_argument("--workers", type=_positive_int, default=1)
+    c.set_defaults(func=cmd_collect)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the ``q2opt`` command line ``argv`` (default: ``sys.argv[1:]``).
+
+    :param argv: the arguments; empty: the README's main job
+    :return: the exit status (0 ok, 2 a user error, 130 interrupted)
+    """
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser()
+    if not argv:  # the README's main job
+        argv = [
+            "train",
+            "--env",
+            MAIN_JOB["env"],
+            "--variant",
+            MAIN_JOB["variant"],
+            "--timesteps",
+            str(MAIN_JOB["timesteps"]),
+            "--exploration-steps",
+            str(MAIN_JOB["exploration_steps"]),
+            "--image-size",
+            str(MAIN_JOB["image_size"]),
+            "--seed",
+            str(MAIN_JOB["seed"]),
+            "--out",
+            MAIN_JOB["out"],
+        ]
+        print(f"q2opt: running the main job: q2opt {' '.join(argv)}", flush=True)
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return 2
+    args.threads = args.threads or default_threads()
+    _set_threads(args.threads)
+    try:
+        return int(args.func(args) or 0)
+    except CliError as exc:
+        print(f"q2opt: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("q2opt: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

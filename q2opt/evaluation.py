@@ -1,0 +1,209 @@
+"""Success rates, periodic evaluation to a csv, learning-curve plots: what ``q2opt`` and the
+benchmarks share.
+
+Every evaluation runs :func:`sb3_q2opt.rollout.run_episodes` on a plain Gymnasium env (not a
+VecEnv) with explicit reset seeds ``seed, seed + 1, ...``, so that two policies evaluated with the
+same seed see the same episodes (the learned model and the scripted baseline, the final model and
+a checkpoint).
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback, EventCallback
+
+from sb3_q2opt.protocol import make_named_policy
+from sb3_q2opt.rollout import Episode, run_episodes
+
+__all__ = [
+    "EVAL_CSV_FIELDS",
+    "EvalCsvCallback",
+    "evaluate",
+    "plot_learning_curve",
+    "scripted_success",
+    "success_rate",
+]
+
+#: Columns of ``eval.csv``.
+EVAL_CSV_FIELDS = ("timesteps", "success_rate", "mean_reward", "episodes", "wall_s")
+
+
+def success_rate(episodes: Sequence[Episode]) -> float:
+    """Fraction of ``episodes`` that end with ``info["is_success"]`` True (nan for none).
+
+    :param episodes: finished episodes (an episode whose env never reports success counts as a
+        failure)
+    """
+    if not episodes:
+        return float("nan")
+    return float(np.mean([bool(ep.success) for ep in episodes]))
+
+
+def evaluate(
+    policy: Any,
+    env: gym.Env,
+    episodes: int,
+    seed: int | None = None,
+    *,
+    deterministic: bool = True,
+    on_episode: Callable[[Episode], None] | None = None,
+) -> list[Episode]:
+    """``episodes`` episodes of ``policy`` on ``env`` with reset seeds ``seed, seed + 1, ...``.
+
+    :param policy: a predictor (SB3's ``predict``: a model takes the env's raw observations)
+    :param env: a single Gymnasium env
+    :param episodes: number of episodes
+    :param seed: first reset seed (None: unseeded)
+    :param deterministic: passed to ``policy.predict``
+    :param on_episode: called with each finished episode
+    :return: the episodes
+    """
+    seeds = None if seed is None else range(seed, seed + episodes)
+    return run_episodes(
+        env, policy, episodes, seeds=seeds, deterministic=deterministic, on_episode=on_episode
+    )
+
+
+def scripted_success(
+    env: gym.Env,
+    episodes: int,
+    seed: int,
+    *,
+    on_episode: Callable[[Episode], None] | None = None,
+) -> float | None:
+    """Success rate of the env's ``"scripted"`` controller (:mod:`sb3_q2opt.protocol`) on the
+    episodes that :func:`evaluate` with the same ``seed`` runs; None when the env offers none.
+
+    :param env: a single Gymnasium env
+    :param episodes: number of episodes
+    :param seed: first reset seed, also the controller's seed
+    :param on_episode: called with each finished episode
+    """
+    try:
+        policy = make_named_policy(env, "scripted", seed)
+    except KeyError:
+        return None
+    return success_rate(evaluate(policy, env, episodes, seed, on_episode=on_episode))
+
+
+class EvalCsvCallback(EventCallback):
+    """Every ``eval_freq`` calls of ``on_step``: deterministic episodes on ``eval_env``, one row of
+    :data:`EVAL_CSV_FIELDS` appended to :attr:`rows` and the whole csv rewritten.
+
+    Each evaluation runs the same episodes (reset seeds ``seed, seed + 1, ...``). After each one
+    ``callback_after_eval`` runs (its ``parent`` is this callback: it reads ``parent.rows[-1]``).
+
+    :param eval_env: a single Gymnasium env (the model's ``predict`` takes its raw observations)
+    :param csv_path: the csv file (rewritten after every row)
+    :param eval_freq: ``on_step`` calls between evaluations (one call per ``VecEnv`` step: divide
+        env steps by ``n_envs``); 0: only :meth:`add_row`
+    :param n_eval_episodes: episodes per evaluation
+    :param seed: first reset seed of every evaluation (None: unseeded)
+    :param callback_after_eval: an SB3 callback run after each evaluation
+    :param write: called with a one-line summary of each evaluation (None: silent)
+    """
+
+    def __init__(
+        self,
+        eval_env: gym.Env,
+        csv_path: str | Path,
+        *,
+        eval_freq: int,
+        n_eval_episodes: int,
+        seed: int | None = None,
+        callback_after_eval: BaseCallback | None = None,
+        write: Callable[[str], None] | None = None,
+    ) -> None:
+        super().__init__(callback_after_eval)
+        self.eval_env = eval_env
+        self.path = Path(csv_path)
+        self.eval_freq = int(eval_freq)
+        self.n_eval_episodes = int(n_eval_episodes)
+        self.seed = seed
+        self.write = write
+        self.rows: list[dict[str, float]] = []
+        self.start = time.time()
+
+    def _on_training_start(self) -> None:
+        self.start = time.time()
+        super()._on_training_start()
+
+    def _on_step(self) -> bool:
+        if self.eval_freq <= 0 or self.n_calls % self.eval_freq != 0:
+            return True
+        episodes = evaluate(self.model, self.eval_env, self.n_eval_episodes, self.seed)
+        row = self.add_row(
+            success_rate(episodes),
+            float(np.mean([ep.total_reward for ep in episodes])),
+            len(episodes),
+        )
+        if self.write is not None:
+            self.write(
+                f"q2opt eval at {row['timesteps']} env steps: success {row['success_rate']:.2f} "
+                f"over {row['episodes']} episodes"
+            )
+        return self._on_event()
+
+    def add_row(self, success: float, mean_reward: float, episodes: int) -> dict[str, float]:
+        """Append a row at the model's current ``num_timesteps`` and rewrite the csv.
+
+        :param success: the evaluation's success rate
+        :param mean_reward: its mean undiscounted return (nan: not measured)
+        :param episodes: its number of episodes
+        :return: the row
+        """
+        row = {
+            "timesteps": int(getattr(getattr(self, "model", None), "num_timesteps", 0)),
+            "success_rate": float(success),
+            "mean_reward": float(mean_reward),
+            "episodes": int(episodes),
+            "wall_s": round(time.time() - self.start, 1),
+        }
+        self.rows.append(row)
+        with self.path.open("w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(EVAL_CSV_FIELDS))
+            writer.writeheader()
+            writer.writerows(self.rows)
+        return row
+
+
+def plot_learning_curve(
+    csv_path: str | Path, png_path: str | Path, title: str, baseline: float | None = None
+) -> None:
+    """Plot evaluation success rate against environment steps from an ``eval.csv``.
+
+    :param csv_path: a csv with :data:`EVAL_CSV_FIELDS`
+    :param png_path: the image to write
+    :param title: the plot's title
+    :param baseline: a horizontal line (the scripted policy's success rate), or None
+    """
+    # lazily: matplotlib takes about a second to import and only the plot needs it
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with Path(csv_path).open() as fh:
+        rows = list(csv.DictReader(fh))
+    xs = [int(r["timesteps"]) for r in rows]
+    ys = [float(r["success_rate"]) for r in rows]
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
+    ax.plot(xs, ys, marker="o", label="evaluation (deterministic CEM)")
+    if baseline is not None:
+        ax.axhline(baseline, color="gray", ls="--", label=f"scripted policy ({baseline:.0%})")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("grasp success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(png_path)
+    plt.close(fig)
