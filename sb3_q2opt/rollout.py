@@ -115,7 +115,9 @@ def run_episodes(
     rng = np.random.default_rng(0) if rng is None else rng
     out: list[Episode] = []
     for seed in seed_list:
-        obs, info = env.reset(seed=seed, options=None if reset_options is None else dict(reset_options))
+        obs, info = env.reset(
+            seed=seed, options=None if reset_options is None else dict(reset_options)
+        )
         frames = [obs] if record_observations else None
         actions, rewards, terms, truncs, infos = [], [], [], [], [info]
         state, start = None, np.ones(1, dtype=bool)
