@@ -28,9 +28,12 @@ __all__ = ["binary_action_dims", "named_policies", "make_named_policy"]
 
 def _env_attr(env: Any, name: str) -> Any:
     """``name`` of the env behind ``env`` (env, wrapper or VecEnv), or None when it has none."""
+    if hasattr(env, "get_attr") and hasattr(env, "num_envs"):  # an SB3 VecEnv
+        # ask first: a SubprocVecEnv's worker dies on a get_attr of a missing attribute
+        if not env.has_attr(name):
+            return None
+        return env.get_attr(name, indices=[0])[0]
     try:
-        if hasattr(env, "get_attr") and hasattr(env, "num_envs"):  # an SB3 VecEnv
-            return env.get_attr(name, indices=[0])[0]
         return env.get_wrapper_attr(name)
     except AttributeError:
         return None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import warnings
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
@@ -326,3 +327,21 @@ def test_bad_exploration_settings(reach_env):
     ]:
         with pytest.raises(ValueError, match=match):
             Q2Opt("MlpPolicy", reach_env(), **kwargs)
+
+
+def test_protocol_reads_a_subproc_vec_env_without_the_attributes(reach_env):
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    from sb3_q2opt import protocol
+
+    class Plain(gym.Env):  # no binary_action_dims, no named_policies
+        observation_space = spaces.Box(-1, 1, (2,), np.float32)
+        action_space = spaces.Box(-1, 1, (2,), np.float32)
+
+    vec = SubprocVecEnv([Plain, reach_env])
+    try:
+        assert protocol.binary_action_dims(vec) == ()
+        assert protocol.named_policies(vec) == {}
+        assert vec.get_attr("binary_action_dims", indices=[1]) == [(2,)]  # workers still alive
+    finally:
+        vec.close()
