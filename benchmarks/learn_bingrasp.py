@@ -1,4 +1,4 @@
-"""Does it learn to grasp?  Train QT-Opt, Q2R-Opt and Q2F-Opt on BinGrasp-v0 within a CPU budget.
+"""Does it learn to grasp?  Train QT-Opt, Q2R-Opt and Q2F-Opt on BinGrasp within a CPU budget.
 
 Each variant trains online on the *train* objects at 64x64 (scripted exploration first, then
 epsilon-greedy CEM, as in the paper's simulation setup) for ``--timesteps`` environment steps, is
@@ -7,6 +7,10 @@ deterministic CEM. The scripted exploration policy, scored on the same test epis
 
     python benchmarks/learn_bingrasp.py                       # the table in docs/results.md
     python benchmarks/learn_bingrasp.py --timesteps 20000 --variants q2f --risk "wang(-0.75)"
+    python benchmarks/learn_bingrasp.py --variants q2r --set kappa=0.002 target_lag=1000
+
+``Q2Opt``'s defaults are the CPU recipe (docs/results.md); ``--set KEY=VALUE ...`` changes any
+of its settings (``--learning-rate`` etc. are shorthands), for the ablations.
 
 Writes ``<out>/results.md`` (the table), ``<out>/results.json`` (the same, for ``--combine``),
 ``<out>/<variant>/eval.csv``, ``<out>/<variant>/model.zip`` (the final model) and
@@ -24,12 +28,14 @@ with ``--combine``:
 from __future__ import annotations
 
 import argparse
+import ast
 import csv
 import json
 import math
 import os
 import time
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import torch
@@ -37,8 +43,14 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 
-import grasp_gym  # noqa: F401 - registers BinGrasp-v0
-from q2opt.evaluation import EvalCsvCallback, evaluate, scripted_success, success_rate
+import grasp_gym  # noqa: F401 - registers BinGrasp-v0 / -v1
+from q2opt.evaluation import (
+    EvalCsvCallback,
+    evaluate,
+    regrasp_after_empty_close,
+    scripted_success,
+    success_rate,
+)
 from sb3_q2opt import Q2Opt
 
 
@@ -75,21 +87,16 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
         "obs_mode": args.obs_mode,
     }
     test_kwargs = {**train_kwargs, "object_split": "test"}
-    env = make_vec_env("BinGrasp-v0", n_envs=1, seed=args.seed, env_kwargs=train_kwargs)
-    eval_env = gym.make("BinGrasp-v0", **train_kwargs)
+    env = make_vec_env(args.env, n_envs=1, seed=args.seed, env_kwargs=train_kwargs)
+    eval_env = gym.make(args.env, **train_kwargs)
     model = Q2Opt(
         "MultiInputPolicy" if args.obs_mode == "rgb_proprio" else "CnnPolicy",
         env,
-        gradient_steps=args.gradient_steps,
-        train_freq=args.train_freq,
-        learning_rate=args.learning_rate,
         variant=variant,
         risk=risk,
-        policy_tau_sampling=args.policy_tau_sampling,
-        exploration_steps=args.exploration_steps,
-        batch_size=args.batch_size,
         seed=args.seed,
         verbose=0,
+        **model_settings(args),
     )
     model.set_logger(configure(str(run_dir / "logs"), ["csv"]))
     rows = EvalCsvCallback(
@@ -104,9 +111,13 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
     model.learn(total_timesteps=args.timesteps, callback=rows, progress_bar=not args.no_progress)
     train_s = time.time() - t0
     model.save(run_dir / "model.zip")
-    test_env = gym.make("BinGrasp-v0", **test_kwargs)
+    test_env = gym.make(args.env, **test_kwargs)
     test_seed = args.seed + 2  # the scripted policy's test episodes too (see main)
-    test = success_rate(evaluate(model, test_env, args.test_episodes, test_seed))
+    test_episodes = evaluate(model, test_env, args.test_episodes, test_seed)
+    test = success_rate(test_episodes)
+    empty_close, regrasp = regrasp_after_empty_close(test_episodes)
+    steps, train_success = _rollout_curve(run_dir)
+    after = [y for x, y in zip(steps, train_success, strict=True) if x >= args.no_collapse_after]
     test_best = float("nan")
     if (run_dir / "best_model.zip").is_file():  # model selection on train objects, test held out
         best = Q2Opt.load(run_dir / "best_model.zip", device=model.device)
@@ -118,9 +129,39 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
         "test_success": test,
         "test_success_best": test_best,
         "best_eval": max((r["success_rate"] for r in rows.rows), default=float("nan")),
+        "empty_close": empty_close,
+        "regrasp": regrasp,
+        "mean_length": float(sum(len(ep) for ep in test_episodes) / len(test_episodes)),
+        "train_min_after": min(after, default=float("nan")),
         "train_s": train_s,
         "csv": run_dir / "eval.csv",
     }
+
+
+def _settings(pairs: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep:
+            raise SystemExit(f"learn_bingrasp: --set takes KEY=VALUE, got {pair!r}")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
+
+
+def model_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """``Q2Opt`` keyword arguments: the shorthand flags that were given, then ``--set``."""
+    flags = {
+        "exploration_steps": args.exploration_steps,
+        "batch_size": args.batch_size,
+        "gradient_steps": args.gradient_steps,
+        "train_freq": args.train_freq,
+        "learning_rate": args.learning_rate,
+        "policy_tau_sampling": args.policy_tau_sampling,
+    }
+    return {**{k: v for k, v in flags.items() if v is not None}, **_settings(args.set)}
 
 
 def read_results(run_out: Path) -> tuple[str, float, list[dict]]:
@@ -140,16 +181,21 @@ def write_table(header: str, scripted: float, results: list[dict], out: Path) ->
         header,
         "",
         "| policy | test success, final model | best eval (train objects) | test success, "
-        "best-eval checkpoint | train time (s) |",
-        "|---|---|---|---|---|",
-        f"| scripted exploration | {scripted:.2f} | | | |",
+        "best-eval checkpoint | closed on nothing / re-opened after | episode length | "
+        "training success, lowest after 10k | train time (s) |",
+        "|---|---|---|---|---|---|---|---|",
+        f"| scripted exploration | {scripted:.2f} | | | | | | |",
     ]
+
+    def num(r: dict, key: str) -> str:  # keys absent in older results.json, or nan
+        value = r.get(key, float("nan"))
+        return "" if math.isnan(value) else f"{value:.2f}"
+
     for r in results:
-        best = r.get("test_success_best", float("nan"))  # absent in older results.json
-        best_s = "" if math.isnan(best) else f"{best:.2f}"
         lines.append(
-            f"| {r['name']} | {r['test_success']:.2f} | {r['best_eval']:.2f} | {best_s} | "
-            f"{r['train_s']:.0f} |"
+            f"| {r['name']} | {r['test_success']:.2f} | {r['best_eval']:.2f} | "
+            f"{num(r, 'test_success_best')} | {num(r, 'empty_close')} / {num(r, 'regrasp')} | "
+            f"{num(r, 'mean_length')} | {num(r, 'train_min_after')} | {r['train_s']:.0f} |"
         )
     table = "\n".join(lines)
     (out / "results.md").write_text(table + "\n")
@@ -230,29 +276,36 @@ def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
+    p.add_argument("--env", default="BinGrasp-v1", help="BinGrasp-v1, or BinGrasp-v0 (old runs)")
     p.add_argument("--variants", nargs="+", default=["qtopt", "q2r", "q2f"])
     p.add_argument("--risk", default=None, help="risk spec for q2f/q2r runs")
     p.add_argument(
         "--policy-tau-sampling",
         choices=("stratified", "uniform"),
-        default="stratified",
+        default=None,
         help="q2f: how the K levels tau'' scored by CEM are drawn (Q2Opt's policy_tau_sampling)",
     )
     p.add_argument("--timesteps", type=int, default=6000)
-    p.add_argument("--exploration-steps", type=int, default=2000)
-    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--exploration-steps", type=int, default=None, help="default: Q2Opt's")
+    p.add_argument("--batch-size", type=int, default=None, help="default: Q2Opt's")
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument(
         "--obs-mode",
         choices=["rgb", "rgb_proprio"],
-        default="rgb",
-        help="rgb_proprio adds QT-Opt's gripper state (closed, height, steps left)",
+        default="rgb_proprio",
+        help="rgb_proprio adds QT-Opt's state (gripper command and measured closure, height, "
+        "steps left)",
     )
+    p.add_argument("--gradient-steps", type=int, default=None, help="per update; Q2Opt's")
+    p.add_argument("--train-freq", type=int, default=None, help="env steps between updates")
+    p.add_argument("--learning-rate", type=float, default=None, help="Adam; default: Q2Opt's")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="Q2Opt settings")
     p.add_argument(
-        "--gradient-steps", type=int, default=1, help="gradient steps per update (see --train-freq)"
+        "--no-collapse-after",
+        type=int,
+        default=10_000,
+        help="the table's lowest training success (last 100 episodes) counts from this step",
     )
-    p.add_argument("--train-freq", type=int, default=1, help="env steps between updates")
-    p.add_argument("--learning-rate", type=float, default=1e-4, help="Adam (paper: 1e-4)")
     p.add_argument("--eval-freq", type=int, default=1000)
     p.add_argument("--eval-episodes", type=int, default=20)
     p.add_argument("--test-episodes", type=int, default=100)
@@ -276,16 +329,14 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
 
     test_kwargs = {"image_size": args.image_size, "object_split": "test", "obs_mode": args.obs_mode}
-    test_env = gym.make("BinGrasp-v0", **test_kwargs)
+    test_env = gym.make(args.env, **test_kwargs)
     scripted = scripted_success(test_env, args.test_episodes, args.seed + 2)
     test_env.close()
     results = [train_variant(v, args.risk, args, out) for v in args.variants]
     header = (
-        f"BinGrasp-v0 {args.image_size}x{args.image_size}, {args.timesteps} env steps "
-        f"({args.exploration_steps} scripted), obs {args.obs_mode}, batch {args.batch_size}, "
-        f"{args.gradient_steps} gradient step(s) every {args.train_freq} env step(s), "
-        f"Adam {args.learning_rate:g}, seed {args.seed}; "
-        f"test objects, {args.test_episodes} episodes"
+        f"{args.env} {args.image_size}x{args.image_size}, {args.timesteps} env steps, obs "
+        f"{args.obs_mode}, Q2Opt defaults + {model_settings(args) or 'nothing'}, seed "
+        f"{args.seed}; test objects, {args.test_episodes} episodes"
     )
     table = write_table(header, scripted, results, out)
     plot(results, scripted, out / "learning_curves.png")

@@ -27,6 +27,7 @@ __all__ = [
     "EvalCsvCallback",
     "evaluate",
     "plot_learning_curve",
+    "regrasp_after_empty_close",
     "scripted_success",
     "success_rate",
 ]
@@ -44,6 +45,34 @@ def success_rate(episodes: Sequence[Episode]) -> float:
     if not episodes:
         return float("nan")
     return float(np.mean([bool(ep.success) for ep in episodes]))
+
+
+#: BinGrasp's gripper action dimension (``> 0`` closes) and the closure that means "closed on
+#: nothing" (``info["finger_closure"]``; holding an object leaves it well below, see docs/env.md).
+GRIPPER_DIM, EMPTY_CLOSURE = 4, 0.95
+
+
+def regrasp_after_empty_close(episodes: Sequence[Episode]) -> tuple[float, float]:
+    """How often a policy that closed on nothing re-opens and tries again (BinGrasp's layout).
+
+    An episode *closes on nothing* when a close command before its last step leaves the fingers
+    closed (``info["finger_closure"] > EMPTY_CLOSURE``); it *re-grasps* when a later step opens
+    the gripper again.
+
+    :param episodes: finished BinGrasp episodes
+    :return: (share of episodes that closed on nothing, share of those that re-opened; nan when
+        none closed on nothing)
+    """
+    empty = regrasped = 0
+    for ep in episodes:
+        close = np.asarray(ep.actions)[:, GRIPPER_DIM] > 0
+        closure = [info.get("finger_closure", 0.0) for info in ep.infos[1:]]
+        misses = [t for t in range(len(ep) - 1) if close[t] and closure[t] > EMPTY_CLOSURE]
+        if misses:
+            empty += 1
+            regrasped += bool((~close[misses[0] + 1 :]).any())
+    n = len(episodes)
+    return (empty / n if n else float("nan")), (regrasped / empty if empty else float("nan"))
 
 
 def evaluate(

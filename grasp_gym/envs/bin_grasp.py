@@ -120,7 +120,9 @@ class BinGraspEnv(gym.Env, EzPickle):
     of steps whose ``max_contact_force`` exceeded ``high_force_threshold``: the simulated
     analogue of the paper's broken gripper fingers). The grip of a held object (about
     ``finger_force`` per finger) stays below the default threshold; pushing into the bin floor or
-    an object with the arm (up to 300 N) exceeds it.
+    an object with the arm (up to 300 N) exceeds it. ``info["finger_closure"]`` is the measured
+    finger closure after the step (as in the ``rgb_proprio`` state; after the lift on the last
+    step), in every observation mode.
 
     ## Named Policies
 
@@ -406,6 +408,7 @@ class BinGraspEnv(gym.Env, EzPickle):
             self._high_force += 1
         info["max_contact_force"] = float(force)
         info["high_force_contacts"] = self._high_force
+        info["finger_closure"] = self.robot.finger_closure()
         return self._observe(), reward, terminated, False, info
 
     def render(self) -> np.ndarray | None:
