@@ -22,10 +22,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import pybullet
-import pybullet_data
 import trimesh
-from pybullet_utils import bullet_client
 from scipy.spatial.transform import Rotation
 
 from grasp_gym.objects import convex_hull
@@ -52,7 +49,8 @@ _LIBC = _c_library()
 def _silenced_c_output() -> Iterator[None]:
     """Send the process's C-level stdout and stderr (fds 1 and 2) to /dev/null for the block.
 
-    pybullet prints a bare ``argv[0]=`` line from C when a client connects; its EGL plugin
+    pybullet prints its build time when imported and a bare ``argv[0]=`` line from C when a
+    client connects; its EGL plugin
     prints its device choice when it loads, the GL vendor at its first images and a goodbye when
     it unloads. Python's ``sys.stdout`` redirection cannot catch those. C's stdio buffers are
     flushed before the descriptors are restored, so nothing buffered leaks out afterwards.
@@ -77,6 +75,13 @@ def _silenced_c_output() -> Iterator[None]:
             os.dup2(copy, fd)
             os.close(copy)
         os.close(devnull)
+
+
+# pybullet prints "pybullet build time: ..." from C when it is imported: keep it off the screen
+with _silenced_c_output():
+    import pybullet  # noqa: E402
+    import pybullet_data  # noqa: E402
+    from pybullet_utils import bullet_client  # noqa: E402
 
 
 @dataclass(frozen=True)

@@ -175,6 +175,28 @@ def _episode_log(
     return on_episode
 
 
+def _collect_log(args: argparse.Namespace) -> Callable[[dict[str, Any]], None] | None:
+    """``collect``'s ``on_episode`` hook: a progress line every :data:`PROGRESS_EPISODES`
+    episodes (or 30 s) off a terminal; None where no lines are due."""
+    write = _line_writer(args)
+    if write is None:
+        return None
+    line = ProgressLine(
+        "q2opt collect",
+        args.episodes,
+        "episodes",
+        every=PROGRESS_EPISODES,
+        every_s=PROGRESS_SECONDS,
+        write=write,
+    )
+
+    def on_episode(summary: dict[str, Any]) -> None:
+        n = summary["episodes"]
+        line.update(n, success=summary["successes"] / n, force=n == args.episodes)
+
+    return on_episode
+
+
 def _header(command: str, args: argparse.Namespace, *names: str, **values: Any) -> None:
     """Print ``q2opt <command>: <name> <value>, ...`` for the ``names`` of ``args`` (their order),
     then ``values``, seed and threads."""
@@ -419,6 +441,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
             workers=args.workers,
             seed=args.seed,
             progress_bar=_show_bar(args),
+            on_episode=_collect_log(args),
         )
     except datasets.CollectionInterrupted as exc:
         print(f"q2opt: {exc}", file=sys.stderr)

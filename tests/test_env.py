@@ -431,3 +431,17 @@ def test_tiny_env_prints_nothing(capfd):
     ctypes.CDLL(None).fflush(None)
     out, err = capfd.readouterr()
     assert out == "" and err == "", (out, err)
+
+
+def test_importing_pybullet_through_grasp_gym_prints_nothing():
+    # pybullet prints "pybullet build time: ..." from C on import; sim.py keeps it off the screen
+    import subprocess
+    import sys
+
+    code = (
+        "import gymnasium as gym, grasp_gym; gym.make('BinGrasp-v1', image_size=32).reset(seed=0)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "pybullet build time" not in out.stdout + out.stderr
+    assert "argv[0]" not in out.stdout + out.stderr

@@ -214,6 +214,7 @@ def collect(
     info_keys: tuple[str, ...] = INFO_KEYS,
     deterministic: bool = True,
     description: str | None = None,
+    on_episode: Callable[[dict[str, Any]], None] | None = None,
 ) -> minari.MinariDataset:
     """Record ``episodes`` episodes of ``env_id`` as the Minari dataset ``dataset_id``.
 
@@ -245,6 +246,9 @@ def collect(
         the env never reports is not recorded)
     :param deterministic: passed to the policy's ``predict``
     :param description: free text stored in the metadata
+    :param on_episode: called after each episode is on disk with its summary (``steps``,
+        ``return``, ``success``) and the counts so far (``episodes``, ``total_steps``,
+        ``successes``), e.g. to print progress where no progress bar shows
     :return: the dataset, as loaded by Minari
     :raises DatasetError: on bad arguments (naming the dataset), an existing dataset id, or a
         failing worker (the finished episodes are kept)
@@ -319,6 +323,15 @@ def collect(
             pbar.update(1)
             pbar.set_postfix(
                 steps=stats["steps"], success=f"{stats['successes'] / stats['ended']:.2f}"
+            )
+        if on_episode is not None:
+            on_episode(
+                {
+                    **summary,
+                    "episodes": stats["ended"],
+                    "total_steps": stats["steps"],
+                    "successes": stats["successes"],
+                }
             )
 
     started = time.perf_counter()
