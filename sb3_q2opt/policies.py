@@ -23,7 +23,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, Flatten
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
-from sb3_q2opt.selector import CEMActionSelector, CEMConfig
+from sb3_q2opt.selector import CEMActionSelector, CEMConfig, observation_seed
 from sb3_q2opt.torch_layers import (  # noqa: F401  (old import paths: sb3_q2opt.policies.X)
     LARGE_IMAGE_SIZE,
     AutoCNN,
@@ -344,13 +344,18 @@ class Q2OptPolicy(BasePolicy):
         """
         return self.selector.select(critic, critic.embed_state(obs), generator)
 
-    def _deterministic_generator(self) -> th.Generator:
+    def _deterministic_generator(self, obs: PyTorchObs) -> th.Generator:
+        """The generator of ``deterministic=True``: seeded by ``cem_seed`` (and, with
+        ``deterministic_seeding="observation"``, by the observations' bytes)."""
+        seed = self.cem_seed
+        if self.cem_config.deterministic_seeding == "observation":
+            seed = observation_seed(obs, seed)
         generator = th.Generator(device=self.device)
-        generator.manual_seed(self.cem_seed)
+        generator.manual_seed(seed)
         return generator
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
-        generator = self._deterministic_generator() if deterministic else None
+        generator = self._deterministic_generator(observation) if deterministic else None
         with th.no_grad():
             actions, _ = self.select_actions(self.critic, observation, generator)
         return actions
@@ -401,7 +406,8 @@ class Q2OptPolicy(BasePolicy):
                     f"score_actions: {arr.shape[0]} action sets for {batch} observations"
                 )
             scaled = th.as_tensor(self.canonical(self.scale_action(arr)), device=emb.device)
-            score = self.selector.scorer(self.critic, emb, self._deterministic_generator())
+            generator = self._deterministic_generator(obs_tensor)
+            score = self.selector.scorer(self.critic, emb, generator)
             scores = score(scaled).cpu().numpy()
         return scores if vectorized else scores[0]
 

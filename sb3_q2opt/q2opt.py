@@ -109,10 +109,12 @@ class Q2Opt(OffPolicyAlgorithm):
     :param n_target_quantiles: N' of q2f (default 32)
     :param n_policy_quantiles: K, q2f's levels τ'' when acting and in the targets (default 8)
     :param policy_tau_sampling: q2f: "stratified" (default) or "uniform" τ''
+    :param deterministic_seeding: "observation" (default) or "fixed": how deterministic CEM is
+        seeded
     :param kappa: Huber threshold κ (paper: 0.002)
     :param cem_iterations: CEM iterations (paper: 2)
     :param cem_samples: CEM samples per iteration (paper: 64)
-    :param cem_elites: CEM elites (QT-Opt: 6); these five form :attr:`cem`, a
+    :param cem_elites: CEM elites (QT-Opt: 6); these six form :attr:`cem`, a
         :class:`~sb3_q2opt.selector.CEMConfig` that documents them
     :param exploration_steps: env steps acting with ``exploration_policy`` (paper: 5000)
     :param exploration_policy: a name the env offers ("scripted"), "random", an object with
@@ -161,6 +163,7 @@ class Q2Opt(OffPolicyAlgorithm):
         n_target_quantiles: int = 32,
         n_policy_quantiles: int = 8,
         policy_tau_sampling: str = "stratified",
+        deterministic_seeding: str = "observation",
         kappa: float = 0.002,
         cem_iterations: int = 2,
         cem_samples: int = 64,
@@ -194,6 +197,7 @@ class Q2Opt(OffPolicyAlgorithm):
             elites=cem_elites,
             n_policy_quantiles=n_policy_quantiles,
             policy_tau_sampling=policy_tau_sampling,
+            deterministic_seeding=deterministic_seeding,
         )
         _check_counts(target_lag=target_lag, n_target_quantiles=n_target_quantiles)
         if env is not None:
@@ -252,8 +256,11 @@ class Q2Opt(OffPolicyAlgorithm):
         raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     def _setup_model(self) -> None:
-        # models saved before CEMConfig existed hold the CEM settings as plain attributes
+        # models saved before CEMConfig existed hold the CEM settings as plain attributes, and
+        # acted deterministically from a fixed seed
         legacy = {k: self.__dict__.pop(k) for k in CEMConfig.KEYWORDS if k in self.__dict__}
+        if legacy:
+            legacy.setdefault("deterministic_seeding", "fixed")
         self.cem = CEMConfig.from_keywords({**self.cem.keywords(), **legacy})
         for key in _POLICY_SETTINGS + tuple(CEMConfig.KEYWORDS):
             self.policy_kwargs.pop(key, None)

@@ -13,6 +13,7 @@ e.g. :class:`sb3_q2opt.policies.QuantileCritic`.
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Protocol
@@ -22,7 +23,23 @@ import torch as th
 from sb3_q2opt.cem import CEM
 from sb3_q2opt.variants import Variant, check_tau_sampling, get_variant
 
-__all__ = ["Critic", "CEMConfig", "CEMActionSelector"]
+__all__ = ["Critic", "CEMConfig", "CEMActionSelector", "SEEDINGS", "observation_seed"]
+
+#: Ways ``predict(deterministic=True)`` seeds its generator (:class:`CEMConfig`).
+SEEDINGS = ("observation", "fixed")
+
+
+def observation_seed(obs: th.Tensor | Mapping[str, th.Tensor], seed: int) -> int:
+    """A 63-bit seed from ``seed`` and the bytes of a batch of observations (Dict keys sorted).
+
+    :param obs: a tensor, or a mapping of tensors
+    :param seed: the policy's seed
+    """
+    digest = hashlib.blake2b(int(seed).to_bytes(8, "little", signed=True), digest_size=8)
+    parts = [obs[k] for k in sorted(obs)] if isinstance(obs, Mapping) else [obs]
+    for part in parts:
+        digest.update(part.detach().cpu().contiguous().numpy().tobytes())
+    return int.from_bytes(digest.digest(), "little") >> 1
 
 
 class Critic(Protocol):
@@ -49,6 +66,11 @@ class CEMConfig:
         U[0, 1], an unbiased ψ with far less variance) or "uniform" (K independent draws, the
         paper's literal τ'' ~ U[0, 1]); with few independent levels the argmax is biased
         towards low-variance actions (docs/algorithm.md)
+    :param deterministic_seeding: how ``predict(deterministic=True)`` seeds CEM and τ'':
+        "observation" (default: from the policy's seed and the bytes of the observations, so the
+        same state always gets the same action and different states get different first
+        candidates) or "fixed" (the policy's seed alone: every call starts from the same
+        candidates; models saved before this setting existed act this way)
     """
 
     iterations: int = 2
@@ -56,9 +78,15 @@ class CEMConfig:
     elites: int = 6
     n_policy_quantiles: int = 8
     policy_tau_sampling: str = "stratified"
+    deterministic_seeding: str = "observation"
 
     def __post_init__(self) -> None:
         check_tau_sampling(self.policy_tau_sampling)
+        if self.deterministic_seeding not in SEEDINGS:
+            raise ValueError(
+                f"unknown deterministic_seeding {self.deterministic_seeding!r}; expected one of "
+                f"{SEEDINGS}"
+            )
         k = self.n_policy_quantiles
         if isinstance(k, bool) or not isinstance(k, int) or k < 1:
             raise ValueError(f"n_policy_quantiles must be an int >= 1, got {k!r}")
@@ -70,6 +98,7 @@ class CEMConfig:
         "cem_elites": "elites",
         "n_policy_quantiles": "n_policy_quantiles",
         "policy_tau_sampling": "policy_tau_sampling",
+        "deterministic_seeding": "deterministic_seeding",
     }
 
     @classmethod

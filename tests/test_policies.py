@@ -197,7 +197,7 @@ def test_score_actions_gives_the_score_cem_found(variant):
     obs = np.random.default_rng(1).uniform(-1, 1, (5, 3)).astype(np.float32)
     best, _ = policy.predict(obs, deterministic=True)
     _, cem_scores = policy.select_actions(
-        policy.critic, th.as_tensor(obs), policy._deterministic_generator()
+        policy.critic, th.as_tensor(obs), policy._deterministic_generator(th.as_tensor(obs))
     )
     scores = policy.score_actions(obs, best[:, None, :])
     assert scores.shape == (5, 1)
@@ -224,3 +224,19 @@ def test_score_actions_bad_input():
         policy.score_actions(obs, np.zeros((3, 1, 4)))
     with pytest.raises(ValueError, match="finite"):
         policy.score_actions(obs, np.full(4, np.nan))
+
+
+@pytest.mark.parametrize("seeding", ["observation", "fixed"])
+def test_deterministic_seeding(seeding):
+    from sb3_q2opt.selector import CEMConfig
+
+    policy = make("q2f", cem=CEMConfig(deterministic_seeding=seeding))
+    obs = np.random.default_rng(3).uniform(-1, 1, (2, 3)).astype(np.float32)
+    a, _ = policy.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(a, policy.predict(obs, deterministic=True)[0])  # reproducible
+    g1 = policy._deterministic_generator(th.as_tensor(obs[:1]))
+    g2 = policy._deterministic_generator(th.as_tensor(obs[1:]))
+    same_start = th.equal(th.rand(4, generator=g1), th.rand(4, generator=g2))
+    assert same_start == (seeding == "fixed")  # observation seeding: other states, other draws
+    with pytest.raises(ValueError, match="deterministic_seeding"):
+        CEMConfig(deterministic_seeding="clock")
