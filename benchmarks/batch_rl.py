@@ -1,4 +1,4 @@
-"""The paper's batch-RL experiment (Q2-Opt, "Batch RL and Exploitation") on BinGrasp-v0.
+"""The paper's batch-RL experiment (Q2-Opt, "Batch RL and Exploitation") on BinGrasp-v1.
 
 Builds three Minari datasets on the *train* objects:
 
@@ -34,7 +34,7 @@ import numpy as np
 from stable_baselines3.common.env_util import make_vec_env
 from tqdm.auto import tqdm
 
-import grasp_gym  # noqa: F401  (registers BinGrasp-v0)
+import grasp_gym  # noqa: F401  (registers BinGrasp-v1)
 from sb3_q2opt import Q2Opt, datasets
 from sb3_q2opt.protocol import make_named_policy
 from sb3_q2opt.rollout import run_episodes
@@ -52,11 +52,11 @@ def _env_kwargs(args: argparse.Namespace, split: str) -> dict[str, Any]:
 
 
 def _make_vec(args: argparse.Namespace, split: str, seed: int):
-    return make_vec_env("BinGrasp-v0", n_envs=1, seed=seed, env_kwargs=_env_kwargs(args, split))
+    return make_vec_env("BinGrasp-v1", n_envs=1, seed=seed, env_kwargs=_env_kwargs(args, split))
 
 
 def episode_successes(dataset: Any) -> np.ndarray:
-    """Per-episode success of a BinGrasp dataset (the last reward carries the +1)."""
+    """Per-episode success of a BinGrasp dataset (a success's last reward is 1; 0.99 on v0)."""
     out = []
     for episode in dataset.iterate_episodes():
         rewards = np.asarray(episode.rewards)
@@ -83,7 +83,7 @@ def evaluate(model: Any, args: argparse.Namespace, episodes: int, desc: str = "e
     The first reset is seeded and the env's RNG continues from there: the same episodes for
     every model.
     """
-    env = gym.make("BinGrasp-v0", **_env_kwargs(args, "test"))
+    env = gym.make("BinGrasp-v1", **_env_kwargs(args, "test"))
     seeds = [args.seed + 10_000] + [None] * (episodes - 1)
     return _success_rate(env, model, seeds, desc, args)
 
@@ -127,7 +127,7 @@ def build_online(args: argparse.Namespace, data_path: Path) -> tuple[Any, float]
 def build_collected(args: argparse.Namespace, data_path: Path, policy: str) -> Any:
     """A dataset of ``policy``'s episodes ("scripted" or "oracle"), recorded with ``collect``."""
     return datasets.collect(
-        "BinGrasp-v0",
+        "BinGrasp-v1",
         env_kwargs=_env_kwargs(args, "train"),
         policy=policy,
         episodes=args.episodes,
@@ -140,7 +140,7 @@ def build_collected(args: argparse.Namespace, data_path: Path, policy: str) -> A
 
 def oracle_success(args: argparse.Namespace, split: str, episodes: int) -> float:
     """Success of the env's oracle (policy seed ``args.seed``) on env seeds 0..episodes-1."""
-    env = gym.make("BinGrasp-v0", **_env_kwargs(args, split))
+    env = gym.make("BinGrasp-v1", **_env_kwargs(args, split))
     oracle = make_named_policy(env, "oracle", args.seed)
     return _success_rate(env, oracle, list(range(episodes)), f"oracle {split}", args)
 
@@ -329,7 +329,7 @@ def write_results(
     final = {k: c[-1][1] for k, c in curves.items()}
     table = results_table(args, collected, online_success, final)
     header = (
-        f"BinGrasp-v0 {args.image_size}x{args.image_size}; datasets on train objects "
+        f"BinGrasp-v1 {args.image_size}x{args.image_size}; datasets on train objects "
         f"({args.episodes} episodes each; online run {args.online_steps} env steps); "
         f"{args.gradient_steps} offline gradient steps per method, batch {args.batch_size}; "
         f"success on test objects over {args.eval_episodes} seeded episodes (deterministic CEM); "

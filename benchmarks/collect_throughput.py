@@ -6,7 +6,7 @@ recording costs and what a second worker buys. Env creation is counted (each run
 workers are spawned processes that import torch and the env); after an untimed warm-up episode
 pair. On a 2-core machine shared with others, numbers are noisy.
 
-    python benchmarks/collect_throughput.py [--env BinGrasp-v0] [--image-size 64]
+    python benchmarks/collect_throughput.py [--env BinGrasp-v1] [--image-size 64]
         [--policy scripted|random] [--episodes 12]
 """
 
@@ -20,7 +20,7 @@ import time
 import gymnasium as gym
 import numpy as np
 
-import grasp_gym  # noqa: F401  (registers BinGrasp-v0)
+import grasp_gym  # noqa: F401  (registers BinGrasp-v1)
 from sb3_q2opt import datasets
 from sb3_q2opt.protocol import make_named_policy
 from sb3_q2opt.rollout import run_episodes
@@ -44,7 +44,7 @@ def bare_loop(env_id: str, env_kwargs: dict, policy: str, seed: int, episodes: i
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="BinGrasp-v0")
+    parser.add_argument("--env", default="BinGrasp-v1")
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--policy", default="scripted")
     parser.add_argument("--episodes", type=int, default=12)

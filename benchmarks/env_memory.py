@@ -1,11 +1,12 @@
-"""Resident memory growth of BinGrasp-v0 over many resets (issue #2: <= 20 MB over 300 resets).
+"""Resident memory growth of BinGrasp-v1 over many resets (issue #2: <= 20 MB over 300 resets).
 
 PyBullet is known to leak around ``resetSimulation`` and reloading bodies; this measures the
 resident set size (``VmRSS`` from ``/proc/self/status``, Linux) of one process that resets one env
 ``--resets`` times, after ``--warmup`` untimed resets (first-use allocations: renderer context,
 object caches, the OS page cache). It prints the RSS every ``--every`` resets, the growth from the
 end of the warm-up to the last reset, and the slope over the second half (a leak keeps growing;
-a cache saturates).
+a cache saturates). The numbers in docs/env.md were measured on BinGrasp-v0: v1 simulates the
+same bodies and shapes.
 
 Usage::
 
@@ -23,7 +24,7 @@ import gymnasium as gym
 import numpy as np
 
 TARGET_MB = 20.0
-ENV_ID = "grasp_gym:BinGrasp-v0"
+ENV_ID = "grasp_gym:BinGrasp-v1"
 
 
 def rss_mb() -> float:
@@ -85,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     base = rss_mb()
     renderer = getattr(env.unwrapped, "renderer", "?")
     print(
-        f"BinGrasp-v0 {args.image_size}x{args.image_size}, {args.num_objects} objects, renderer "
+        f"BinGrasp-v1 {args.image_size}x{args.image_size}, {args.num_objects} objects, renderer "
         f"{renderer}, {args.object_split} objects, {args.steps} steps per reset; "
         f"RSS before the env {start_rss:.1f} MB, "
         f"after {args.warmup} warm-up resets {base:.1f} MB"

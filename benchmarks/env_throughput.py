@@ -1,4 +1,4 @@
-"""Env throughput: BinGrasp-v0 against PyBullet's own KukaDiverseObjectEnv, side by side.
+"""Env throughput: BinGrasp-v1 against PyBullet's own KukaDiverseObjectEnv, side by side.
 
 Issue #2 ("Speed and memory") and DESIGN.md ("Benchmarks"): same image size, 10 objects, uniform
 random actions, steps per second INCLUDING resets and each env's end-of-episode grasp check,
@@ -9,11 +9,14 @@ medians over repeated runs, printed with the ratio to the anchor and the targets
   maxSteps=20, numObjects=10, width=S, height=S)`` (see ``benchmarks/_anchor.py``), actions
   uniform in [-1, 1]^4; its episodes end at the step limit or when the gripper gets low enough for
   its scripted grasp (16-20 steps with random actions).
-- BinGrasp-v0: ``gym.make("grasp_gym:BinGrasp-v0", image_size=S, num_objects=10)``, the five
+- BinGrasp-v1: ``gym.make("grasp_gym:BinGrasp-v1", image_size=S, num_objects=10)``, the five
   motion and gripper dims uniform in [-1, 1], the terminate dim held at -1, so every episode runs
   to the 20-step limit and ends with the env's lift-and-check.
-- BinGrasp-v0 in SB3's ``SubprocVecEnv`` with 2 workers (transitions per second, auto-resets
+- BinGrasp-v1 in SB3's ``SubprocVecEnv`` with 2 workers (transitions per second, auto-resets
   included).
+
+The numbers in docs/env.md were measured on BinGrasp-v0 before v1 existed: the same physics (v1
+adds only a finger-joint read per step).
 
 Every measurement runs in a fresh Python process (the anchor uses pybullet's global client), the
 configurations interleaved within each repeat so that they share the machine's noise. Each
@@ -46,7 +49,7 @@ import numpy as np
 from _anchor import make_anchor  # benchmarks/ is the script's folder: first on sys.path
 from stable_baselines3.common.vec_env import SubprocVecEnv
 
-ENV_ID = "grasp_gym:BinGrasp-v0"
+ENV_ID = "grasp_gym:BinGrasp-v1"
 NUM_OBJECTS = 10
 MAX_STEPS = 20
 TARGET_RATIO = {64: 10.0, 472: 8.0}
@@ -235,8 +238,8 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|---|---|---|---|")
     names = {
         "anchor": "KukaDiverseObjectEnv (anchor)",
-        "bingrasp": "BinGrasp-v0",
-        "vec": f"BinGrasp-v0, SubprocVecEnv x{args.n_envs}",
+        "bingrasp": "BinGrasp-v1",
+        "vec": f"BinGrasp-v1, SubprocVecEnv x{args.n_envs}",
     }
     for size in args.sizes:
         for kind in kinds:
@@ -256,18 +259,18 @@ def main(argv: list[str] | None = None) -> int:
         if "anchor" in kinds:
             ratio = sps("bingrasp", size) / sps("anchor", size)
             ok = "" if target is None else (" [met]" if ratio >= target else " [NOT met]")
-            print(f"{size}px: BinGrasp-v0 / anchor = {ratio:.2f}x ({tgt}){ok}")
+            print(f"{size}px: BinGrasp-v1 / anchor = {ratio:.2f}x ({tgt}){ok}")
             if "vec" in kinds:
                 vratio = sps("vec", size) / sps("anchor", size)
                 print(f"{size}px: SubprocVecEnv x{args.n_envs} / anchor = {vratio:.2f}x")
         if "vec" in kinds:
             print(
-                f"{size}px: SubprocVecEnv x{args.n_envs} / BinGrasp-v0 = "
+                f"{size}px: SubprocVecEnv x{args.n_envs} / BinGrasp-v1 = "
                 f"{sps('vec', size) / sps('bingrasp', size):.2f}x"
             )
         r = reset("bingrasp", size)
         ok = " [met]" if r <= TARGET_RESET_S else " [NOT met]"
-        line = f"{size}px: median BinGrasp-v0 reset {r:.3f} s (target <= {TARGET_RESET_S} s){ok}"
+        line = f"{size}px: median BinGrasp-v1 reset {r:.3f} s (target <= {TARGET_RESET_S} s){ok}"
         if "anchor" in kinds:
             line += f"; anchor reset {reset('anchor', size):.2f} s"
         print(line)

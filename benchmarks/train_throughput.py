@@ -45,7 +45,7 @@ def prefill(model, n: int, size: int, seed: int) -> None:
     obs = rng.integers(0, 256, (n + 1, 1, 3, size, size), dtype=np.uint8)
     actions = rng.uniform(-1, 1, (n, 1, 6)).astype(np.float32)
     actions[..., 4:] = np.sign(actions[..., 4:])
-    rewards = rng.choice([-0.01, 0.99], size=(n, 1)).astype(np.float32)
+    rewards = rng.choice([-0.01, 0.0, 1.0], size=(n, 1)).astype(np.float32)  # BinGrasp-v1's
     dones = rng.random((n, 1)) < 0.1
     for i in range(n):
         model.replay_buffer.add(obs[i], obs[i + 1], actions[i], rewards[i], dones[i], [{}])

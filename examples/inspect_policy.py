@@ -1,4 +1,4 @@
-"""Roll out a trained Q2Opt model on BinGrasp-v0 and print what its critic thinks at every step.
+"""Roll out a trained Q2Opt model on BinGrasp-v1 and print what its critic thinks at every step.
 
 Usage::
 
@@ -11,8 +11,10 @@ continue, close and terminate in one step. ``Q2OptPolicy.score_actions`` compute
 the deterministic policy's own quantile levels, so the chosen action's score is the one CEM found.
 This is how a policy that stops at once, never closes or never stops shows itself.
 
-The env settings (image size, observation mode) are read from the model; pass ``--stochastic``
-to watch the sampled policy instead of the deterministic one.
+The env settings (image size, observation mode) are read from the model, and so is the env id
+where ``q2opt train`` saved it with the model; otherwise it is ``BinGrasp-v1``, or ``BinGrasp-v0``
+for a model whose ``rgb_proprio`` state has the first release's 3 numbers (``--env`` overrides
+it). Pass ``--stochastic`` to watch the sampled policy instead of the deterministic one.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-import grasp_gym  # noqa: F401 - registers BinGrasp-v0
+import grasp_gym  # noqa: F401 - registers BinGrasp-v1 (and v0)
 from grasp_gym.envs.scene import BIN_FLOOR_Z
 from sb3_q2opt import Q2Opt
 
@@ -39,6 +41,18 @@ def env_kwargs_of(model: Q2Opt) -> dict:
     return {"obs_mode": "rgb", "image_size": int(space.shape[1])}
 
 
+def env_id_of(model: Q2Opt) -> str:
+    """The env id the model was trained on: what ``q2opt train`` saved with it, else BinGrasp-v1
+    (BinGrasp-v0 for a 3-number ``rgb_proprio`` state, the first release's)."""
+    saved = getattr(model, "q2opt_env", None) or {}  # q2opt.cli.ENV_INFO_KEY
+    if saved.get("id"):
+        return str(saved["id"])
+    space = model.observation_space
+    if isinstance(space, spaces.Dict) and space["state"].shape == (3,):
+        return "BinGrasp-v0"
+    return "BinGrasp-v1"
+
+
 def alternatives(action: np.ndarray) -> np.ndarray:
     """The chosen action and three variants of it: terminate, close, close + terminate."""
     term, close, both = action.copy(), action.copy(), action.copy()
@@ -50,7 +64,8 @@ def alternatives(action: np.ndarray) -> np.ndarray:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("model", help="a Q2Opt .zip trained on BinGrasp-v0")
+    parser.add_argument("model", help="a Q2Opt .zip trained on BinGrasp")
+    parser.add_argument("--env", default=None, help="env id (default: the model's, see above)")
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--object-split", choices=("train", "test"), default="train")
     parser.add_argument("--seed", type=int, default=100, help="reset seed of the first episode")
@@ -60,7 +75,9 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
 
     model = Q2Opt.load(args.model, device="cpu")
-    env = gym.make("BinGrasp-v0", object_split=args.object_split, **env_kwargs_of(model))
+    env_id, env_kwargs = args.env or env_id_of(model), env_kwargs_of(model)
+    print(f"env {env_id}, {env_kwargs}, {args.object_split} objects")
+    env = gym.make(env_id, object_split=args.object_split, **env_kwargs)
     base = env.unwrapped
     successes = []
     for episode in range(args.episodes):

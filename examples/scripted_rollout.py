@@ -1,4 +1,4 @@
-"""Run the scripted grasping policy on BinGrasp-v0, print its success rate, save an episode strip.
+"""Run the scripted grasping policy on BinGrasp-v1, print its success rate, save an episode strip.
 
 Usage::
 
@@ -16,7 +16,7 @@ import time
 import gymnasium as gym
 import numpy as np
 
-import grasp_gym  # noqa: F401 - registers BinGrasp-v0
+import grasp_gym  # noqa: F401 - registers BinGrasp-v1
 from grasp_gym import ScriptedGraspPolicy
 from sb3_q2opt.rollout import run_episodes
 
@@ -32,7 +32,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.episodes < 1:
         parser.error("--episodes must be >= 1")
 
-    env = gym.make("BinGrasp-v0", image_size=args.image_size, object_split=args.object_split)
+    env = gym.make("BinGrasp-v1", image_size=args.image_size, object_split=args.object_split)
     policy = ScriptedGraspPolicy(env, seed=args.seed)
     start = time.perf_counter()
     # Episode 0 with its observations (for the strip), then the rest (seeds seed+1, ...) without.

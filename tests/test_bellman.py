@@ -171,13 +171,14 @@ def test_bad_arguments():
 
 
 class StepCritic(TableCritic):
-    """Action −1: a sure −0.01 (stop now). Action +1: −0.05 below τ = 0.85, 0.5 above (a 15%
-    chance of a grasp worth 0.5): mean 0.0325, the better action, but a rare upper tail."""
+    """Action −1: a sure 0 (stop now, which costs nothing). Action +1: −0.05 below τ = 0.85, 0.5
+    above (a 15% chance of a grasp worth 0.5): mean 0.0325, the better action, but a rare upper
+    tail."""
 
     def quantiles(self, state_emb, actions, taus=None):
         risky = (actions[..., :1] > 0).float()  # (B, S, 1)
         tail = th.where(taus.unsqueeze(1) >= 0.85, 0.5, -0.05)  # (B, 1, K)
-        return (1 - risky) * -0.01 + risky * tail + 0 * state_emb.unsqueeze(-1)
+        return risky * tail + 0 * state_emb.unsqueeze(-1)  # the sure action: 0
 
 
 def test_stratified_policy_taus_one_per_stratum_and_seeded():
@@ -205,8 +206,8 @@ def test_stratified_policy_taus_one_per_stratum_and_seeded():
 
 def test_stratified_taus_do_not_bias_the_argmax_towards_the_sure_action():
     # With K = 8 independent levels, no level lands in the 15% tail with probability
-    # 0.85^8 = 0.27, and then the sure −0.01 wins although its mean is lower. One level per
-    # stratum always puts one in [7/8, 1), inside the tail: ψ(+1) >= (0.5 − 7·0.05)/8 > −0.01.
+    # 0.85^8 = 0.27, and then the sure 0 wins although its mean is lower. One level per
+    # stratum always puts one in [7/8, 1), inside the tail: ψ(+1) >= (0.5 − 7·0.05)/8 > 0.
     critic = StepCritic([0.0, 0.0, 0.0])
     states = th.zeros(2000, 1)
     picks = {}

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-import grasp_gym  # noqa: F401 - registers BinGrasp-v0
+import grasp_gym  # noqa: F401 - registers BinGrasp-v1
 from grasp_gym import ScriptedGraspPolicy
 from q2opt import cli
 from q2opt.evaluation import (
@@ -27,9 +27,10 @@ from sb3_q2opt.rollout import Episode
 
 #: A training run of a few seconds.
 TINY_TRAIN = [
-    "train", "--image-size", "48", "--timesteps", "40", "--exploration-steps", "20",
-    "--learning-starts", "10", "--batch-size", "8", "--buffer-size", "200",
-    "--eval-freq", "20", "--eval-episodes", "1", "--final-episodes", "2", "--seed", "3",
+    "train", "--env", "BinGrasp-v1", "--image-size", "48", "--timesteps", "40",
+    "--exploration-steps", "20", "--learning-starts", "10", "--batch-size", "8",
+    "--buffer-size", "200", "--eval-freq", "20", "--eval-episodes", "1", "--final-episodes", "2",
+    "--seed", "3",
 ]  # fmt: skip
 
 
@@ -74,7 +75,7 @@ def test_train_writes_model_csv_plot_and_summary(trained):
 def test_train_header_and_progress_lines_off_a_terminal(trained):
     _, _, printed = trained
     lines = printed.splitlines()
-    assert lines[0].startswith("q2opt train: env BinGrasp-v0") and "threads 1" in lines[0]
+    assert lines[0].startswith("q2opt train: env BinGrasp-v1") and "threads 1" in lines[0]
     progress = [ln for ln in lines if ln.startswith("q2opt train: ") and "env steps/s" in ln]
     assert progress, printed  # at least the closing line
     assert "40/40 env steps (100%)" in progress[-1] and "episodes" in progress[-1]
@@ -174,7 +175,7 @@ def test_success_rate():
 
 
 def test_evaluate_and_scripted_success_run_the_same_seeded_episodes():
-    env = gym.make("BinGrasp-v0", image_size=32, num_objects=3)
+    env = gym.make("BinGrasp-v1", image_size=32, num_objects=3)
     try:
         a = evaluate(ScriptedGraspPolicy(env, seed=4), env, 3, seed=4)
         b = evaluate(ScriptedGraspPolicy(env, seed=4), env, 3, seed=4)

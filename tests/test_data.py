@@ -61,10 +61,12 @@ def _refuse(env, seed=None):
 
 
 class TinyImageEnv(gym.Env):
-    """uint8 (16, 16, 3) images, BinGrasp-like actions, infos and episode end.
+    """uint8 (16, 16, 3) images, BinGrasp-like actions, rewards, infos and episode end.
 
     The episode ends (terminated) when ``action[5] > 0`` or after ``max_steps`` steps, or is
     truncated after ``truncate_at`` steps; success when the summed ``action[0]`` is positive.
+    Rewards as BinGrasp-v1's: −0.01 on every step that does not end the episode, then 1 on a
+    success and 0 on a failure.
     """
 
     metadata = {"render_modes": []}
@@ -113,7 +115,7 @@ class TinyImageEnv(gym.Env):
         end = bool(action[5] > 0) or self._t >= self.max_steps
         truncated = self.truncate_at is not None and self._t >= self.truncate_at and not end
         success = end and self._x > 0
-        reward = -0.01 + (1.0 if success else 0.0)
+        reward = float(success) if end else -0.01
         info = {"max_contact_force": force, "high_force_contacts": int(force > 9.0)}
         if end:
             info["is_success"] = success

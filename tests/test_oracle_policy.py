@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-import grasp_gym  # noqa: F401  (registers BinGrasp-v0)
+import grasp_gym  # noqa: F401  (registers BinGrasp-v1)
 from grasp_gym.policies import OracleGraspPolicy, ScriptedGraspPolicy
 from sb3_q2opt import data
 
@@ -32,7 +32,7 @@ def _success_rate(env: gym.Env, policy, episodes: int, seed0: int = 0) -> tuple[
 
 @pytest.fixture(scope="module")
 def env():
-    e = gym.make("BinGrasp-v0", image_size=32, num_objects=(8, 12))
+    e = gym.make("BinGrasp-v1", image_size=32, num_objects=(8, 12))
     yield e
     e.close()
 
@@ -75,7 +75,7 @@ def test_batched_observation_and_state_reset(env):
 
 def test_drives_a_one_env_dummy_vec_env_only():
     def make():
-        return gym.make("BinGrasp-v0", image_size=32, num_objects=1)
+        return gym.make("BinGrasp-v1", image_size=32, num_objects=1)
 
     one, two = DummyVecEnv([make]), DummyVecEnv([make, make])
     try:
@@ -99,7 +99,7 @@ def test_collect_with_the_oracle_records_successful_episodes(tmp_path, monkeypat
     """``collect(policy="oracle")`` binds the privileged policy to collect's own env."""
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
     ds = data.collect(
-        "BinGrasp-v0",
+        "BinGrasp-v1",
         env_kwargs={"image_size": 48},
         policy="oracle",
         episodes=3,

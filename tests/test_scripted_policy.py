@@ -8,7 +8,7 @@ import pytest
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-import grasp_gym  # noqa: F401 - registers BinGrasp-v0
+import grasp_gym  # noqa: F401 - registers BinGrasp-v1
 from grasp_gym import ScriptedGraspPolicy
 from grasp_gym.envs.bin_grasp import BinGraspEnv
 
@@ -78,7 +78,7 @@ def test_reseeded_policy_is_reproducible(env):
 
 def test_batched_vec_env_and_episode_start():
     venv = DummyVecEnv(
-        [lambda: gym.make("BinGrasp-v0", image_size=32, num_objects=3) for _ in range(2)]
+        [lambda: gym.make("BinGrasp-v1", image_size=32, num_objects=3) for _ in range(2)]
     )
     try:
         policy = ScriptedGraspPolicy(venv, seed=0)
@@ -96,7 +96,7 @@ def test_batched_vec_env_and_episode_start():
 
 
 def test_wrapped_env_accepted_and_others_rejected():
-    env = gym.make("BinGrasp-v0", image_size=32, num_objects=1)
+    env = gym.make("BinGrasp-v1", image_size=32, num_objects=1)
     try:
         ScriptedGraspPolicy(env)  # a wrapper of a BinGraspEnv
     finally:
