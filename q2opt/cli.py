@@ -1,15 +1,15 @@
 """The ``q2opt`` command: train, evaluate and collect datasets from the shell.
 
 ``q2opt`` with no arguments runs the README's main job: a short CPU training run of Q2F-Opt on
-BinGrasp-v0 at 64x64 that ends with a success rate, a saved model and a learning-curve plot.
+BinGrasp-v1 at 64x64 that ends with a success rate, a saved model and a learning-curve plot.
 
 Subcommands::
 
-    q2opt train --env BinGrasp-v0 --variant q2f --risk "wang(-0.75)" --timesteps N \\
+    q2opt train --env BinGrasp-v1 --variant q2f --risk "wang(-0.75)" --timesteps N \\
                 --image-size 64 --seed 0 --out DIR
     q2opt train --dataset ID --variant q2f --gradient-steps N --out DIR
     q2opt eval MODEL.zip --episodes N [--protocol without-replacement] [--object-split test]
-    q2opt collect --env BinGrasp-v0 --image-size 64 --policy scripted|oracle|random|MODEL.zip \\
+    q2opt collect --env BinGrasp-v1 --image-size 64 --policy scripted|oracle|random|MODEL.zip \\
                   [--epsilon 0.2] --episodes N --dataset-id bingrasp/NAME-v0 [--workers K]
 
 Each command first prints a header line with its settings (``threads N`` among them). Progress:
@@ -41,7 +41,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.preprocessing import is_image_space
 
-import grasp_gym  # registers BinGrasp-v0; its evaluate_without_replacement
+import grasp_gym  # registers BinGrasp-v1; its evaluate_without_replacement
 from q2opt.evaluation import (
     EvalCsvCallback,
     evaluate,
@@ -57,7 +57,7 @@ __all__ = ["CliError", "ENV_INFO_KEY", "MAIN_JOB", "build_parser", "default_thre
 
 # Defaults of the README's main job: small enough for a 2-core CPU in a few minutes.
 MAIN_JOB = {
-    "env": "BinGrasp-v0",
+    "env": "BinGrasp-v1",
     "variant": "q2f",
     "timesteps": 3000,
     "exploration_steps": 1500,
@@ -384,7 +384,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     except Exception as exc:  # noqa: BLE001 - a damaged or foreign zip: say so in one line
         raise CliError(f"cannot load model {path}: {exc}") from exc
     info = getattr(model, ENV_INFO_KEY, None) or {}
-    env_id = args.env or info.get("id", "BinGrasp-v0")
+    env_id = args.env or info.get("id", "BinGrasp-v1")
     env_kwargs = dict(info.get("kwargs", {}))
     if "image_size" not in env_kwargs:
         shape = getattr(model.observation_space, "shape", None)
@@ -472,11 +472,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="q2opt",
         description="Quantile QT-Opt on Gymnasium / Stable-Baselines3. With no arguments: the "
-        "README's main job (a short CPU training run on BinGrasp-v0 at 64x64).",
+        "README's main job (a short CPU training run on BinGrasp-v1 at 64x64).",
     )
     sub = parser.add_subparsers(dest="command")
 
-    def env_args(p: argparse.ArgumentParser, default_env: str | None = "BinGrasp-v0") -> None:
+    def env_args(p: argparse.ArgumentParser, default_env: str | None = "BinGrasp-v1") -> None:
         p.add_argument("--env", default=default_env, help="Gymnasium env id (default %(default)s)")
         p.add_argument("--image-size", type=_positive_int, default=None, help="square image size")
         p.add_argument("--object-split", choices=["train", "test"], default=None)

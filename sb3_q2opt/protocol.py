@@ -13,7 +13,7 @@ attributes, read through ``env.get_wrapper_attr`` (or ``VecEnv.get_attr`` on the
     Controllers that the env package knows for itself, by name: each value is called as
     ``factory(env, seed)`` with the user's env (the env, a wrapper or a VecEnv) and returns an
     object with SB3's ``predict``. ``Q2Opt(exploration_policy="scripted")`` (the default) and
-    ``collect(policy="scripted" | "oracle")`` look names up here. BinGrasp-v0 offers
+    ``collect(policy="scripted" | "oracle")`` look names up here. BinGrasp-v1 offers
     ``"scripted"`` (the paper's exploration policy) and ``"oracle"`` (a privileged near-optimal
     controller).
 """

@@ -120,8 +120,9 @@ class Q2OptCombinedExtractor(BaseFeaturesExtractor):
     """
     MultiInputPolicy's default features extractor (like SB3's ``CombinedExtractor``): image keys
     through :class:`AutoCNN` (so 472×472 images get :class:`QTOptCNN`), other keys flattened;
-    everything concatenated. For ``BinGrasp-v0``'s ``obs_mode="rgb_proprio"`` this merges QT-Opt's
-    low-dimensional state (gripper closed, height, steps left) with the image features.
+    everything concatenated. For BinGrasp's ``obs_mode="rgb_proprio"`` this merges QT-Opt's
+    low-dimensional state (gripper command and measured closure, height, steps left) with the
+    image features.
 
     Unlike SB3's ``CombinedExtractor``, a non-image ``Box`` key with finite bounds is rescaled
     from [low, high] to [−1, 1] (dimensions with low == high pass through unchanged; unbounded

@@ -14,7 +14,7 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-import grasp_gym  # noqa: F401 - registers BinGrasp-v0
+import grasp_gym  # noqa: F401 - registers BinGrasp-v0 / -v1
 from grasp_gym.envs.bin_grasp import BinGraspEnv
 from grasp_gym.policies import OracleGraspPolicy, ScriptedGraspPolicy
 from grasp_gym.sim import Sim
@@ -60,7 +60,7 @@ def _rollout(env: gym.Env, seed: int, steps: int) -> list[np.ndarray]:
 
 
 def test_gymnasium_check_env():
-    env = gym.make("BinGrasp-v0", image_size=SIZE, num_objects=3, render_mode="rgb_array")
+    env = gym.make("BinGrasp-v1", image_size=SIZE, num_objects=3, render_mode="rgb_array")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         gym_check_env(env.unwrapped, skip_render_check=False)
@@ -187,7 +187,7 @@ def test_pickle_round_trip(env):
 
 def test_subproc_vec_env_smoke():
     venv = make_vec_env(
-        "grasp_gym:BinGrasp-v0",  # the worker processes import grasp_gym themselves
+        "grasp_gym:BinGrasp-v1",  # the worker processes import grasp_gym themselves
         n_envs=2,
         seed=0,
         vec_env_cls=SubprocVecEnv,
@@ -220,8 +220,8 @@ def test_named_policies_table():
 
 @pytest.mark.parametrize("name", ["scripted", "oracle"])
 def test_named_policies_drive_a_wrapper_and_a_dummy_vec_env(name):
-    env = gym.make("BinGrasp-v0", image_size=32, num_objects=2)
-    vec = DummyVecEnv([lambda: gym.make("BinGrasp-v0", image_size=32, num_objects=2)])
+    env = gym.make("BinGrasp-v1", image_size=32, num_objects=2)
+    vec = DummyVecEnv([lambda: gym.make("BinGrasp-v1", image_size=32, num_objects=2)])
     try:
         factory = env.get_wrapper_attr("named_policies")[name]
         policy = factory(env, 0)

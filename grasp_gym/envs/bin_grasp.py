@@ -1,4 +1,4 @@
-"""BinGrasp-v0: vision-based grasping from a bin of objects (Q2-Opt's simulated MDP)."""
+"""BinGrasp-v1: vision-based grasping from a bin of objects (Q2-Opt's simulated MDP)."""
 
 from __future__ import annotations
 
@@ -139,7 +139,7 @@ class BinGraspEnv(gym.Env, EzPickle):
     ## Arguments
 
     ```python
-    gym.make("BinGrasp-v0", image_size=472, num_objects=(8, 12), obs_mode="rgb", renderer="auto",
+    gym.make("BinGrasp-v1", image_size=472, num_objects=(8, 12), obs_mode="rgb", renderer="auto",
              object_set="procedural", object_split="train", object_seed=0, max_steps=20,
              max_translation=0.05, max_rotation=0.25, finger_force=20.0,
              high_force_threshold=50.0, time_step=1/240, solver_iterations=20, max_substeps=48,

@@ -226,8 +226,8 @@ def collect(
     Every finished episode is on disk and the dataset loadable at any time; on Ctrl-C the
     collection stops, keeps what finished and raises :class:`CollectionInterrupted`.
 
-    :param env_id: a registered Gymnasium id, e.g. ``"BinGrasp-v0"`` (after ``import grasp_gym``)
-        or ``"grasp_gym:BinGrasp-v0"``
+    :param env_id: a registered Gymnasium id, e.g. ``"BinGrasp-v1"`` (after ``import grasp_gym``)
+        or ``"grasp_gym:BinGrasp-v1"``
     :param env_kwargs: keyword arguments for ``gym.make`` (e.g. ``{"image_size": 64}``)
     :param policy: ``"random"`` (uniform actions), the name of one of the env's own controllers
         (its ``named_policies``, see :mod:`sb3_q2opt.protocol`: BinGrasp offers ``"scripted"``,

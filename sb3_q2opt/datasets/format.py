@@ -41,13 +41,19 @@ __all__ = [
     "FORMAT_VERSION",
 ]
 
-#: Per-step infos kept by :func:`~sb3_q2opt.datasets.collect` by default (BinGrasp-v0's; an env
+#: Per-step infos kept by :func:`~sb3_q2opt.datasets.collect` by default (BinGrasp's; an env
 #: that never reports one simply has it not recorded; other keys can be asked for).
-INFO_KEYS: tuple[str, ...] = ("is_success", "max_contact_force", "high_force_contacts")
+INFO_KEYS: tuple[str, ...] = (
+    "is_success",
+    "max_contact_force",
+    "high_force_contacts",
+    "finger_closure",
+)
 #: Values recorded where an info lacks a key (e.g. the reset info, or is_success before the end).
 _INFO_DEFAULTS: dict[str, Any] = {
     "is_success": False,
     "max_contact_force": 0.0,
+    "finger_closure": 0.0,
     "high_force_contacts": 0,
 }
 FORMAT_VERSION = 1
