@@ -96,12 +96,13 @@ class Q2Opt(OffPolicyAlgorithm):
     :param variant: "qtopt", "q2r" or "q2f"
     :param risk: q2f: a distortion ("cpw(0.71)", "wang(-0.75)", "cvar(0.4)", "norm(3)", "pow(-2)")
         or callable β(τ); q2r: a spec turned into quantile weights, or N weights; qtopt: None
-    :param learning_rate: Adam learning rate (paper: 1e-4)
+    :param learning_rate: Adam learning rate (paper: 1e-4; 1e-3 learns the success signal at
+        batch 64 in a quarter of the steps, docs/results.md)
     :param buffer_size: replay capacity (about 0.67 MB a transition at 472×472, 12 kB at 64×64)
     :param learning_starts: env steps before the first gradient step
     :param batch_size: minibatch size (64 for a CPU; the paper: 4096)
     :param tau: Polyak coefficient of θ̄1
-    :param target_lag: gradient steps between copies θ̄2 ← θ̄1
+    :param target_lag: gradient steps between copies θ̄2 ← θ̄1 (the first release: 1000)
     :param gamma: discount (paper: 0.9)
     :param train_freq: update every ``train_freq`` steps (or ``(n, "episode")``)
     :param gradient_steps: gradient steps per update (−1: as many as env steps)
@@ -111,7 +112,9 @@ class Q2Opt(OffPolicyAlgorithm):
     :param policy_tau_sampling: q2f: "stratified" (default) or "uniform" τ''
     :param deterministic_seeding: "observation" (default) or "fixed": how deterministic CEM is
         seeded
-    :param kappa: Huber threshold κ (paper: 0.002)
+    :param kappa: Huber threshold κ. Default 1 (Dopamine's IQN): at batch 64 the paper's 0.002
+        turns the loss into a pinball loss that barely learns the success signal
+        (docs/results.md); ``sb3_q2opt.presets.PAPER`` has the paper's settings
     :param cem_iterations: CEM iterations (paper: 2)
     :param cem_samples: CEM samples per iteration (paper: 64)
     :param cem_elites: CEM elites (QT-Opt: 6); these six form :attr:`cem`, a
@@ -150,12 +153,12 @@ class Q2Opt(OffPolicyAlgorithm):
         env: GymEnv | str,
         variant: str = "q2f",
         risk: Any = None,
-        learning_rate: float | Schedule = 1e-4,
+        learning_rate: float | Schedule = 1e-3,
         buffer_size: int = 100_000,
         learning_starts: int = 1000,
         batch_size: int = 64,
         tau: float = 0.005,
-        target_lag: int = 1000,
+        target_lag: int = 100,
         gamma: float = 0.9,
         train_freq: int | tuple[int, str] = 1,
         gradient_steps: int = 1,
@@ -164,7 +167,7 @@ class Q2Opt(OffPolicyAlgorithm):
         n_policy_quantiles: int = 8,
         policy_tau_sampling: str = "stratified",
         deterministic_seeding: str = "observation",
-        kappa: float = 0.002,
+        kappa: float = 1.0,
         cem_iterations: int = 2,
         cem_samples: int = 64,
         cem_elites: int = 6,

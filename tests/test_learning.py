@@ -42,21 +42,16 @@ def test_variant_beats_random(variant, reach_env):
     # Reach the 2-D target shown in the observation within ±0.4 and press terminate, in at most
     # 2 steps: random acting succeeds ~16% of the time (0.5·0.16 at step 1 + 0.5·0.16 at step 2).
     env = reach_env(max_steps=2)
+    # Q2Opt's defaults (the CPU recipe: κ = 1, Adam 1e-3, θ̄2 lag 100, ε = 0.2, ...); only the
+    # budget is this task's: 100 random steps, then learning, 500 steps in all
     model = Q2Opt(
         "MlpPolicy",
         env,
         variant=variant,
-        learning_rate=3e-3,
-        batch_size=64,
         buffer_size=5000,
         learning_starts=100,
         exploration_steps=100,
         exploration_policy="random",
-        epsilon=0.1,
-        tau=0.05,
-        target_lag=50,
-        n_policy_quantiles=8,
-        policy_kwargs=dict(net_arch=[64, 64], hidden_dim=64),
         seed=0,
     )
     model.learn(500)

@@ -19,12 +19,18 @@ from sb3_q2opt import Q2Opt
 from sb3_q2opt.policies import QuantileCritic
 
 
-def test_defaults_follow_the_paper(reach_env):
+def test_defaults_are_the_cpu_recipe_and_the_paper_is_a_preset(reach_env):
+    from sb3_q2opt.presets import CPU, PAPER
+
     model = Q2Opt("MlpPolicy", reach_env(), seed=0)
-    assert model.variant == "q2f" and model.gamma == 0.9 and model.kappa == 0.002
+    assert model.variant == "q2f" and model.gamma == 0.9 and model.kappa == 1.0
     assert (model.cem_iterations, model.cem_samples, model.cem_elites) == (2, 64, 6)
     assert model.exploration_steps == 5000 and model.epsilon == 0.2
-    assert model.learning_rate == 1e-4 and model.batch_size == 64
+    assert model.learning_rate == 1e-3 and model.batch_size == 64 and model.target_lag == 100
+    assert all(getattr(model, k) == v for k, v in CPU.items())
+    paper = Q2Opt("MlpPolicy", reach_env(), seed=0, **{**PAPER, "batch_size": 8})
+    assert (paper.kappa, paper.learning_rate, paper.target_lag) == (0.002, 1e-4, 1000)
+    assert PAPER["batch_size"] == 4096
     assert (model.n_quantiles, model.n_target_quantiles) == (32, 32)
     assert Q2Opt("MlpPolicy", reach_env(), variant="q2r").n_quantiles == 100
     assert isinstance(model.policy.optimizer, th.optim.Adam)
