@@ -46,11 +46,14 @@ from q2opt.evaluation import (
     EvalCsvCallback,
     evaluate,
     plot_learning_curve,
+    regrasp_after_empty_close,
     scripted_success,
     success_rate,
 )
 from q2opt.progress import ProgressLine, ProgressLogCallback
+from q2opt.recipe import env_recipe
 from sb3_q2opt import Q2Opt, datasets
+from sb3_q2opt.presets import PRESETS
 from sb3_q2opt.rollout import Episode
 
 __all__ = ["CliError", "ENV_INFO_KEY", "MAIN_JOB", "build_parser", "default_threads", "main"]
@@ -217,12 +220,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.dataset:
         return _train_offline(args, out)
 
-    env_kwargs = _env_kwargs(args)
+    recipe_env, recipe_model = env_recipe(args.env)
+    env_kwargs = {**recipe_env, **_env_kwargs(args)}
     eval_env = _make_env(args.env, env_kwargs)  # validates the env arguments before anything else
-    names = ("env", "variant", "risk", "timesteps", "n_envs", "device", "out")
+    names = ("env", "variant", "risk", "timesteps", "preset", "n_envs", "device", "out")
     _header("train", args, *names, env_kwargs=env_kwargs)
     env = make_vec_env(args.env, n_envs=args.n_envs, seed=args.seed, env_kwargs=env_kwargs)
     model_kwargs: dict[str, Any] = {
+        **(recipe_model if args.preset == "cpu" else {}),
+        **PRESETS[args.preset],
         "variant": args.variant,
         "risk": args.risk,
         "seed": args.seed,
@@ -304,10 +310,20 @@ def cmd_train(args: argparse.Namespace) -> int:
         f"success rate {final:.3f} over {args.final_episodes} episodes after "
         f"{model.num_timesteps} steps ({time.time() - t0:.0f} s)"
     )
+    _print_regrasp(episodes)
     if scripted is not None:
         print(f"scripted exploration policy on the same episodes: {scripted:.3f}")
     print(f"model: {model_path}\neval csv: {out / 'eval.csv'}\nplot: {out / 'learning_curve.png'}")
     return 0
+
+
+def _print_regrasp(episodes: list[Episode]) -> None:
+    """The re-grasp line of a BinGrasp evaluation (nothing for envs without finger readings)."""
+    if not any("finger_closure" in info for ep in episodes for info in ep.infos):
+        return
+    empty, regrasp = regrasp_after_empty_close(episodes)
+    again = "" if regrasp != regrasp else f", re-opened and tried again in {regrasp:.2f} of those"
+    print(f"closed on nothing in {empty:.2f} of the episodes{again}")
 
 
 def _train_offline(args: argparse.Namespace, out: Path) -> int:
@@ -341,7 +357,10 @@ def _train_offline(args: argparse.Namespace, out: Path) -> int:
             risk=args.risk,
             seed=args.seed,
             device=args.device,
-            **({"batch_size": args.batch_size} if args.batch_size else {}),
+            **{
+                **PRESETS[args.preset],
+                **({"batch_size": args.batch_size} if args.batch_size else {}),
+            },
         )
         setattr(model, ENV_INFO_KEY, {"id": args.env, "kwargs": env_kwargs})
         model.learn_offline(
@@ -418,6 +437,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     finally:
         env.close()
     print(f"success rate {success_rate(episodes):.3f} over {len(episodes)} episodes")
+    _print_regrasp(episodes)
     return 0
 
 
@@ -481,6 +501,12 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--image-size", type=_positive_int, default=None, help="square image size")
         p.add_argument("--object-split", choices=["train", "test"], default=None)
         p.add_argument("--object-set", choices=["procedural", "random_urdfs"], default=None)
+        p.add_argument(
+            "--obs-mode",
+            choices=["rgb", "rgb_proprio"],
+            default=None,
+            help="BinGrasp's observation (train: the recipe's rgb_proprio; eval: the model's)",
+        )
         p.add_argument("--seed", type=int, default=0)
         p.add_argument("--device", default="auto")
         p.add_argument(
@@ -499,6 +525,14 @@ def build_parser() -> argparse.ArgumentParser:
     env_args(t)
     t.add_argument("--variant", choices=["qtopt", "q2r", "q2f"], default=MAIN_JOB["variant"])
     t.add_argument("--risk", default=None, help='risk distortion, e.g. "wang(-0.75)", "cvar(0.4)"')
+    t.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default="cpu",
+        help="cpu: the recipe measured for a CPU (Q2Opt's defaults; for BinGrasp also the "
+        "rgb_proprio observation); paper: the paper's settings (batch 4096, kappa 0.002, "
+        "Adam 1e-4)",
+    )
     t.add_argument("--timesteps", type=_positive_int, default=MAIN_JOB["timesteps"])
     t.add_argument(
         "--exploration-steps",

@@ -92,7 +92,8 @@ def test_eval_command_threads_and_progress(trained, capsys):
     assert lines[0].startswith("q2opt eval: model ") and lines[0].endswith("threads 2")
     assert "image_size 48" in lines[0].replace("'image_size': ", "image_size ")
     assert any(ln.startswith("q2opt eval: 2/2 episodes") for ln in lines)
-    assert lines[-1].startswith("success rate ") and lines[-1].endswith("over 2 episodes")
+    result = [ln for ln in lines if ln.startswith("success rate ")]
+    assert len(result) == 1 and result[0].endswith("over 2 episodes")
 
 
 def test_no_progress_prints_no_progress_lines(trained, capsys):
@@ -100,7 +101,8 @@ def test_no_progress_prints_no_progress_lines(trained, capsys):
     rc = cli.main(["eval", str(out / "model.zip"), "--episodes", "2", "--no-progress"])
     assert rc == 0
     lines = capsys.readouterr().out.splitlines()
-    assert len(lines) == 2  # the header and the result
+    assert len(lines) == 3  # the header, the result and BinGrasp's re-grasp count
+    assert lines[2].startswith("closed on nothing in")
     assert "threads " + str(cli.default_threads()) in lines[0]
 
 
@@ -224,3 +226,42 @@ def test_progress_callback_counts_episodes_and_recent_success():
     assert "3 episodes, success 0.00" in lines[0]
     with pytest.raises(ValueError, match="count"):
         ProgressLogCallback(10, count="episodes")
+
+
+def test_train_uses_the_recipe_and_eval_reads_the_model(trained, capsys):
+    rc, out, printed = trained
+    from sb3_q2opt import Q2Opt
+
+    model = Q2Opt.load(out / "model.zip")
+    # the recipe: BinGrasp's rgb_proprio observation and Q2Opt's CPU defaults
+    assert set(model.observation_space.spaces) == {"image", "state"}
+    assert model.observation_space["state"].shape == (4,)
+    assert (model.kappa, model.learning_rate, model.target_lag) == (1.0, 1e-3, 100)
+    assert "closed on nothing in" in printed  # the re-grasp count of the final evaluation
+    assert cli.main(["eval", str(out / "model.zip"), "--episodes", "2", "--threads", "1"]) == 0
+    shown = capsys.readouterr().out
+    assert "success rate" in shown and "closed on nothing in" in shown
+
+
+def test_paper_preset(tmp_path, capsys):
+    argv = [*TINY_TRAIN, "--preset", "paper", "--out", str(tmp_path), "--threads", "1"]
+    argv[argv.index("--batch-size") + 1] = "4"  # the preset's 4096, overridden for a tiny run
+    assert cli.main(argv) == 0
+    from sb3_q2opt import Q2Opt
+
+    model = Q2Opt.load(tmp_path / "model.zip")
+    assert (model.kappa, model.learning_rate, model.target_lag, model.batch_size) == (
+        0.002,
+        1e-4,
+        1000,
+        4,
+    )
+    assert "preset paper" in capsys.readouterr().out
+
+
+def test_collect_prints_progress_lines_off_a_terminal(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    argv = ["collect", "--image-size", "32", "--episodes", "11", "--dataset-id", "test/scripted-v0"]
+    assert cli.main([*argv, "--threads", "1"]) == 0
+    shown = capsys.readouterr().out
+    assert "q2opt collect: 10/11 episodes" in shown and "q2opt collect: 11/11 episodes" in shown

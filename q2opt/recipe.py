@@ -1,0 +1,28 @@
+"""What ``q2opt train`` uses when no flag says otherwise: the CPU recipe, per env.
+
+``Q2Opt``'s own defaults are the recipe's generic part (:mod:`sb3_q2opt.presets`). What depends on
+the env lives here, in the app layer that knows both packages: for BinGrasp, QT-Opt's
+low-dimensional state with the image (``obs_mode="rgb_proprio"``, whose measured finger closure
+tells a held object from an empty close). docs/results.md has the measurements behind each item.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = ["env_recipe"]
+
+#: By env family (the id without its version): env kwargs, then Q2Opt settings.
+_RECIPES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
+    "BinGrasp": ({"obs_mode": "rgb_proprio"}, {}),
+}
+
+
+def env_recipe(env_id: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(env kwargs, ``Q2Opt`` settings) of the recipe for ``env_id``; empty for other envs.
+
+    :param env_id: a Gymnasium id, e.g. ``"BinGrasp-v1"`` or ``"grasp_gym:BinGrasp-v1"``
+    """
+    family = env_id.split(":")[-1].rsplit("-v", 1)[0]
+    env_kwargs, settings = _RECIPES.get(family, ({}, {}))
+    return dict(env_kwargs), dict(settings)
