@@ -13,6 +13,10 @@ CEM targets on θ̄2, θ̄1's values, the variant's loss) for ``--steps`` gradie
 - **close**: one step earlier (the close command), where only the image and the state before the
   close tell whether it will hold.
 
+With ``--rollouts N`` it also lets the greedy (deterministic CEM) policy of each scored critic act
+for N episodes on the train objects: what the policy would do if exploration handed over to it
+then (success, episode length, how often it closes on nothing and then re-opens).
+
     python benchmarks/critic_probe.py --variants qtopt q2r q2f --steps 1000
     python benchmarks/critic_probe.py --variants q2r --set kappa=1 learning_rate=1e-3
 
@@ -35,6 +39,7 @@ from scipy.stats import rankdata
 from stable_baselines3.common.logger import configure
 
 import grasp_gym  # noqa: F401  (registers BinGrasp-v0 / -v1)
+from q2opt.evaluation import evaluate, regrasp_after_empty_close, success_rate
 from sb3_q2opt import Q2Opt, datasets
 
 
@@ -49,7 +54,8 @@ def roc_auc(positive: np.ndarray, negative: np.ndarray) -> float:
 
 def _dataset(args: argparse.Namespace, env_kwargs: dict[str, Any]):
     name = f"{args.env.lower().replace('-', '_')}_{args.obs_mode}_{args.image_size}px"
-    dataset_id = f"probe/{name}_scripted{args.episodes}_s{args.seed}-v0"
+    eps = f"_eps{round(100 * args.epsilon)}" if args.epsilon else ""
+    dataset_id = f"probe/{name}_scripted{args.episodes}{eps}_s{args.seed}-v0"
     try:
         return datasets.load(dataset_id, data_path=args.cache)
     except datasets.DatasetError:
@@ -58,6 +64,7 @@ def _dataset(args: argparse.Namespace, env_kwargs: dict[str, Any]):
         args.env,
         env_kwargs=env_kwargs,
         policy="scripted",
+        epsilon=args.epsilon,
         episodes=args.episodes,
         dataset_id=dataset_id,
         workers=args.workers,
@@ -142,6 +149,7 @@ def run_probe(
     steps: int,
     eval_every: int,
     seed: int,
+    rollouts: int = 0,
 ) -> list[dict[str, Any]]:
     """Train one critic on ``train`` and score it on ``test`` every ``eval_every`` steps."""
     policy = (
@@ -174,12 +182,27 @@ def run_probe(
             }
         )
         r = rows[-1]
+        if rollouts:
+            episodes = evaluate(model, env, rollouts, seed=10_000 + seed)
+            empty, regrasp = regrasp_after_empty_close(episodes)
+            r.update(
+                greedy_success=success_rate(episodes),
+                greedy_length=float(np.mean([len(ep) for ep in episodes])),
+                greedy_empty_close=empty,
+                greedy_regrasp=regrasp,
+            )
         final_txt = f"AUC {r['final_auc']:.3f} ψ {r['final_psi_success']:.3f} vs "
         final_txt += f"{r['final_psi_failure']:.3f}"
         close_txt = f"AUC {r['close_auc']:.3f} ψ {r['close_psi_success']:.3f} vs "
         close_txt += f"{r['close_psi_failure']:.3f}"
+        greedy = ""
+        if rollouts:
+            greedy = (
+                f" | greedy success {r['greedy_success']:.2f}, length {r['greedy_length']:.1f}, "
+                f"empty close {r['greedy_empty_close']:.2f} / re-open {r['greedy_regrasp']:.2f}"
+            )
         print(
-            f"{variant:6s} {done:6d} steps | final {final_txt} | close {close_txt} | "
+            f"{variant:6s} {done:6d} steps | final {final_txt} | close {close_txt}{greedy} | "
             f"{r['train_s']:.0f} s",
             flush=True,
         )
@@ -206,6 +229,9 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=1000, help="gradient steps per critic")
     p.add_argument("--eval-every", type=int, default=250)
     p.add_argument("--episodes", type=int, default=500, help="scripted episodes recorded")
+    p.add_argument(
+        "--epsilon", type=float, default=0.0, help="scripted policy's share of random actions"
+    )
     p.add_argument("--held-out", type=float, default=0.25)
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--obs-mode", default="rgb_proprio")
@@ -214,6 +240,7 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=2, help="processes recording the dataset")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--cache", default="runs/probe_cache", help="where the dataset is kept")
+    p.add_argument("--rollouts", type=int, default=0, help="greedy episodes per evaluation")
     p.add_argument("--out", default=None, help="write the rows as json here")
     args = p.parse_args()
     th.set_num_threads(args.threads)
@@ -224,13 +251,22 @@ def main() -> None:
     settings = _settings(args.set)
     print(
         f"{args.env} {args.obs_mode} {args.image_size}px: {len(episodes)} scripted episodes "
+        f"(epsilon {args.epsilon:g}) "
         f"(success {rate:.2f}), {len(train)} train / {len(test)} held out; settings {settings}"
     )
     env = gym.make(args.env, **env_kwargs)
     rows = []
     for variant in args.variants:
         rows += run_probe(
-            variant, settings, env, train, test, args.steps, args.eval_every, args.seed
+            variant,
+            settings,
+            env,
+            train,
+            test,
+            args.steps,
+            args.eval_every,
+            args.seed,
+            args.rollouts,
         )
     env.close()
     if args.out:
