@@ -26,7 +26,6 @@ A few minutes per variant on one CPU core at 64×64 (500 episodes, 1000 steps).
 from __future__ import annotations
 
 import argparse
-import ast
 import json
 import time
 from pathlib import Path
@@ -40,6 +39,7 @@ from stable_baselines3.common.logger import configure
 
 import grasp_gym  # noqa: F401  (registers BinGrasp-v0 / -v1)
 from q2opt.evaluation import evaluate, regrasp_after_empty_close, success_rate
+from q2opt.recipe import parse_settings
 from sb3_q2opt import Q2Opt, datasets
 
 
@@ -209,19 +209,6 @@ def run_probe(
     return rows
 
 
-def _settings(pairs: list[str]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep:
-            raise SystemExit(f"critic_probe: --set takes key=value, got {pair!r}")
-        try:
-            out[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            out[key] = value
-    return out
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="BinGrasp-v1")
@@ -248,7 +235,7 @@ def main() -> None:
     episodes = list(_dataset(args, env_kwargs).iterate_episodes())
     train, test = split_episodes(episodes, args.held_out, args.seed)
     rate = np.mean([ep.rewards[-1] > 0.5 for ep in episodes])
-    settings = _settings(args.set)
+    settings = parse_settings(args.set)
     print(
         f"{args.env} {args.obs_mode} {args.image_size}px: {len(episodes)} scripted episodes "
         f"(epsilon {args.epsilon:g}) "

@@ -28,7 +28,6 @@ with ``--combine``:
 from __future__ import annotations
 
 import argparse
-import ast
 import csv
 import json
 import math
@@ -51,6 +50,7 @@ from q2opt.evaluation import (
     scripted_success,
     success_rate,
 )
+from q2opt.recipe import parse_settings
 from sb3_q2opt import Q2Opt
 
 
@@ -138,19 +138,6 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
     }
 
 
-def _settings(pairs: list[str]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep:
-            raise SystemExit(f"learn_bingrasp: --set takes KEY=VALUE, got {pair!r}")
-        try:
-            out[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            out[key] = value
-    return out
-
-
 def model_settings(args: argparse.Namespace) -> dict[str, Any]:
     """``Q2Opt`` keyword arguments: the shorthand flags that were given, then ``--set``."""
     flags = {
@@ -161,7 +148,7 @@ def model_settings(args: argparse.Namespace) -> dict[str, Any]:
         "learning_rate": args.learning_rate,
         "policy_tau_sampling": args.policy_tau_sampling,
     }
-    return {**{k: v for k, v in flags.items() if v is not None}, **_settings(args.set)}
+    return {**{k: v for k, v in flags.items() if v is not None}, **parse_settings(args.set)}
 
 
 def read_results(run_out: Path) -> tuple[str, float, list[dict]]:

@@ -51,7 +51,7 @@ from q2opt.evaluation import (
     success_rate,
 )
 from q2opt.progress import ProgressLine, ProgressLogCallback
-from q2opt.recipe import env_recipe
+from q2opt.recipe import env_recipe, parse_settings
 from sb3_q2opt import Q2Opt, datasets
 from sb3_q2opt.presets import PRESETS
 from sb3_q2opt.rollout import Episode
@@ -239,8 +239,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         if getattr(args, name) is not None:
             model_kwargs[name] = getattr(args, name)
     try:
-        model = Q2Opt(_policy_name(env.observation_space), env, **model_kwargs)
+        model_kwargs.update(parse_settings(args.set))
     except ValueError as exc:
+        raise CliError(f"--set: {exc}") from exc
+    try:
+        model = Q2Opt(_policy_name(env.observation_space), env, **model_kwargs)
+    except (ValueError, TypeError) as exc:  # a bad value, or an unknown --set name
         env.close()
         eval_env.close()
         raise CliError(str(exc)) from exc
@@ -547,6 +551,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         help="env steps before the first gradient step (algorithm default: 1000)",
+    )
+    t.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any other Q2Opt setting, e.g. --set kappa=0.002 'random_binary_probs=(0.5, 0.05)'",
     )
     t.add_argument("--n-envs", type=_positive_int, default=1)
     t.add_argument("--eval-freq", type=_positive_int, default=MAIN_JOB["eval_freq"])

@@ -8,9 +8,11 @@ tells a held object from an empty close). docs/results.md has the measurements b
 
 from __future__ import annotations
 
+import ast
+from collections.abc import Iterable
 from typing import Any
 
-__all__ = ["env_recipe"]
+__all__ = ["env_recipe", "parse_settings"]
 
 #: By env family (the id without its version): env kwargs, then Q2Opt settings.
 _RECIPES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
@@ -26,3 +28,22 @@ def env_recipe(env_id: str) -> tuple[dict[str, Any], dict[str, Any]]:
     family = env_id.split(":")[-1].rsplit("-v", 1)[0]
     env_kwargs, settings = _RECIPES.get(family, ({}, {}))
     return dict(env_kwargs), dict(settings)
+
+
+def parse_settings(pairs: Iterable[str]) -> dict[str, Any]:
+    """``["kappa=1.0", "random_binary_probs=(0.5, 0.05)", "policy_tau_sampling=uniform"]`` as a
+    dict of ``Q2Opt`` settings: each value a Python literal, else the text itself.
+
+    :param pairs: ``KEY=VALUE`` strings
+    :raises ValueError: a pair without ``=``
+    """
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"settings are KEY=VALUE, got {pair!r}")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
