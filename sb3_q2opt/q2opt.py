@@ -59,6 +59,28 @@ def _record(
         stats.setdefault(key, []).append(value.detach().mean().item())
 
 
+def _settle_policy_kwargs(model: Q2Opt) -> None:
+    """Put the algorithm's own settings into ``model.policy_kwargs`` for the policy it builds.
+
+    Models saved before :class:`CEMConfig` existed hold the CEM settings as plain attributes
+    (and in their ``policy_kwargs``) and acted deterministically from a fixed seed.
+    """
+    legacy = {k: model.__dict__.pop(k) for k in CEMConfig.KEYWORDS if k in model.__dict__}
+    if legacy:
+        legacy.setdefault("deterministic_seeding", "fixed")
+    model.cem = CEMConfig.from_keywords({**model.cem.keywords(), **legacy})
+    for key in _POLICY_SETTINGS + tuple(CEMConfig.KEYWORDS):
+        model.policy_kwargs.pop(key, None)
+    model.policy_kwargs.update(
+        variant=model.variant,
+        n_quantiles=model.n_quantiles,
+        risk=model.risk,
+        binary_action_dims=model.binary_action_dims,
+        cem=model.cem,
+        cem_seed=0 if model.seed is None else int(model.seed),
+    )
+
+
 def _replay_settings(
     env: GymEnv | None,
     optimize_memory_usage: bool | None,
@@ -96,8 +118,7 @@ class Q2Opt(OffPolicyAlgorithm):
     :param variant: "qtopt", "q2r" or "q2f"
     :param risk: q2f: a distortion ("cpw(0.71)", "wang(-0.75)", "cvar(0.4)", "norm(3)", "pow(-2)")
         or callable β(τ); q2r: a spec turned into quantile weights, or N weights; qtopt: None
-    :param learning_rate: Adam learning rate (paper: 1e-4; 1e-3 learns the success signal at
-        batch 64 in a quarter of the steps, docs/results.md)
+    :param learning_rate: Adam learning rate (paper: 1e-4; see docs/results.md for 1e-3)
     :param buffer_size: replay capacity (about 0.67 MB a transition at 472×472, 12 kB at 64×64)
     :param learning_starts: env steps before the first gradient step
     :param batch_size: minibatch size (64 for a CPU; the paper: 4096)
@@ -112,9 +133,8 @@ class Q2Opt(OffPolicyAlgorithm):
     :param policy_tau_sampling: q2f: "stratified" (default) or "uniform" τ''
     :param deterministic_seeding: "observation" (default) or "fixed": how deterministic CEM is
         seeded
-    :param kappa: Huber threshold κ. Default 1 (Dopamine's IQN): at batch 64 the paper's 0.002
-        turns the loss into a pinball loss that barely learns the success signal
-        (docs/results.md); ``sb3_q2opt.presets.PAPER`` has the paper's settings
+    :param kappa: Huber threshold κ: 1 (Dopamine's IQN); the paper's 0.002 barely learns at batch
+        64 (docs/results.md). ``sb3_q2opt.presets.PAPER`` holds the paper's settings
     :param cem_iterations: CEM iterations (paper: 2)
     :param cem_samples: CEM samples per iteration (paper: 64)
     :param cem_elites: CEM elites (QT-Opt: 6); these six form :attr:`cem`, a
@@ -259,22 +279,7 @@ class Q2Opt(OffPolicyAlgorithm):
         raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     def _setup_model(self) -> None:
-        # models saved before CEMConfig existed hold the CEM settings as plain attributes, and
-        # acted deterministically from a fixed seed
-        legacy = {k: self.__dict__.pop(k) for k in CEMConfig.KEYWORDS if k in self.__dict__}
-        if legacy:
-            legacy.setdefault("deterministic_seeding", "fixed")
-        self.cem = CEMConfig.from_keywords({**self.cem.keywords(), **legacy})
-        for key in _POLICY_SETTINGS + tuple(CEMConfig.KEYWORDS):
-            self.policy_kwargs.pop(key, None)
-        self.policy_kwargs.update(
-            variant=self.variant,
-            n_quantiles=self.n_quantiles,
-            risk=self.risk,
-            binary_action_dims=self.binary_action_dims,
-            cem=self.cem,
-            cem_seed=0 if self.seed is None else int(self.seed),
-        )
+        _settle_policy_kwargs(self)
         super()._setup_model()
         self.bellman = BellmanUpdater(
             gamma=self.gamma,
@@ -288,8 +293,8 @@ class Q2Opt(OffPolicyAlgorithm):
             self.__dict__.get("_exploration"),
             steps=self.exploration_steps,
             epsilon=self.epsilon,
-            binary_probs=getattr(self, "random_binary_probs", 0.5),  # older models: uniform
-            mix=getattr(self, "exploration_mix", 0.0),
+            binary_probs=self.random_binary_probs,
+            mix=self.exploration_mix,
         )
 
     def _excluded_save_params(self) -> list[str]:
@@ -392,15 +397,7 @@ class Q2Opt(OffPolicyAlgorithm):
         callback: MaybeCallback = None,
         progress_bar: bool = False,
     ) -> SelfQ2Opt:
-        """
-        Batch RL from a stored dataset: the same targets and losses, no env step
-        (:func:`sb3_q2opt.offline.learn_offline`).
-
-        :param dataset: a ``minari.MinariDataset`` or a dataset id
-        :param gradient_steps: number of gradient steps
-        :param callback: SB3 callback(s), e.g. EvalCallback
-        :param progress_bar: show a progress bar
-        :return: this model
-        """
+        """Batch RL from a dataset (a ``minari.MinariDataset`` or its id): the same targets and
+        losses, no env step; see :func:`sb3_q2opt.offline.learn_offline`. Returns this model."""
         learn_offline(self, dataset, gradient_steps, callback=callback, progress_bar=progress_bar)
         return self
