@@ -51,6 +51,9 @@ class Exploration:
     :param binary_probs: probability that each binary dimension is on in a random action: one
         number for all, or one per binary dimension
     :param mix: share of the episodes after the hand-over that the exploration policy drives
+    :param policy_epsilon: probability that a step of the exploration policy is replaced by a
+        random action (a stochastic scripted policy: its data then shows what early terminations
+        and other actions it never takes are worth)
     :raises ValueError: a negative ``steps``; ``epsilon``, ``mix`` or a probability outside
         [0, 1]; or a ``policy`` that is neither a name, a predictor nor a factory
     """
@@ -62,11 +65,13 @@ class Exploration:
         epsilon: float = 0.2,
         binary_probs: float | Sequence[float] = 0.5,
         mix: float = 0.0,
+        policy_epsilon: float = 0.0,
     ) -> None:
         if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 0:
             raise ValueError(f"exploration_steps must be an int >= 0, got {steps!r}")
         _check_unit("epsilon", epsilon)
         _check_unit("exploration_mix", mix)
+        _check_unit("exploration_epsilon", policy_epsilon)
         probs = np.atleast_1d(np.asarray(binary_probs, dtype=np.float64))
         if probs.ndim != 1 or not all(0.0 <= p <= 1.0 for p in probs):
             raise ValueError(f"random_binary_probs must be numbers in [0, 1], got {binary_probs!r}")
@@ -89,6 +94,7 @@ class Exploration:
         self.epsilon = float(epsilon)
         self.binary_probs = probs
         self.mix = float(mix)
+        self.policy_epsilon = float(policy_epsilon)
         self._bound = self.predictor is not None
         self._state: Any = None
         self._starts: np.ndarray | None = None
@@ -181,6 +187,9 @@ class Exploration:
                 obs, state=self._state, episode_start=starts, deterministic=False
             )
             teacher = scaled(teacher)
+            noisy = np.random.rand(n_envs) < self.policy_epsilon if self.policy_epsilon else None
+            if noisy is not None and noisy.any():
+                teacher[noisy] = self.random_actions(int(noisy.sum()), policy)
         if before:
             return self.random_actions(n_envs, policy) if teacher is None else teacher
         actions = scaled(policy.predict(obs, deterministic=False)[0])

@@ -147,6 +147,8 @@ class Q2Opt(OffPolicyAlgorithm):
         action (one number, or one per ``binary_action_dims``; 0.5: uniform)
     :param exploration_mix: share of the episodes after ``exploration_steps`` that
         ``exploration_policy`` still drives
+    :param exploration_epsilon: probability that a step of ``exploration_policy`` is replaced by
+        a random action
     :param max_grad_norm: gradient-norm clip (None: no clipping)
     :param replay_buffer_class: replay buffer class (None: ReplayBuffer / DictReplayBuffer)
     :param replay_buffer_kwargs: its kwargs
@@ -196,6 +198,7 @@ class Q2Opt(OffPolicyAlgorithm):
         epsilon: float = 0.2,
         random_binary_probs: float | tuple[float, ...] = 0.5,
         exploration_mix: float = 0.0,
+        exploration_epsilon: float = 0.0,
         max_grad_norm: float | None = 10.0,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
@@ -212,7 +215,12 @@ class Q2Opt(OffPolicyAlgorithm):
         kappa = check_kappa(kappa)
         kind.resolve_risk(risk, kind.n_quantiles(n_quantiles))  # a bad risk fails before set-up
         exploration = Exploration(
-            exploration_steps, exploration_policy, epsilon, random_binary_probs, exploration_mix
+            exploration_steps,
+            exploration_policy,
+            epsilon,
+            random_binary_probs,
+            exploration_mix,
+            exploration_epsilon,
         )
         self.cem = CEMConfig(
             iterations=cem_iterations,
@@ -264,6 +272,7 @@ class Q2Opt(OffPolicyAlgorithm):
         self.exploration_policy = exploration.name
         self.random_binary_probs = tuple(float(p) for p in exploration.binary_probs)
         self.exploration_mix = exploration.mix
+        self.exploration_epsilon = exploration.policy_epsilon
         self._exploration = exploration  # holds a custom policy object (not saved)
         self.max_grad_norm = max_grad_norm
         self.binary_action_dims = binary_action_dims(self.env) if self.env is not None else ()
@@ -295,6 +304,7 @@ class Q2Opt(OffPolicyAlgorithm):
             epsilon=self.epsilon,
             binary_probs=self.random_binary_probs,
             mix=self.exploration_mix,
+            policy_epsilon=self.exploration_epsilon,
         )
 
     def _excluded_save_params(self) -> list[str]:

@@ -351,3 +351,16 @@ def test_protocol_reads_a_subproc_vec_env_without_the_attributes(reach_env):
         assert vec.get_attr("binary_action_dims", indices=[1]) == [(2,)]  # workers still alive
     finally:
         vec.close()
+
+
+def test_exploration_epsilon_makes_the_exploration_policy_stochastic(reach_env, fast):
+    explorer = RecordingExplorer()  # always [0.5, -0.5, press]
+    kwargs = {**fast, "exploration_policy": explorer, "exploration_steps": 400}
+    kwargs.update(learning_starts=1000, buffer_size=500, exploration_epsilon=0.25)
+    model = Q2Opt("MlpPolicy", reach_env(max_steps=3, tol=0.0), **kwargs)
+    model.learn(400)
+    actions = model.replay_buffer.actions[:400, 0]
+    scripted = np.all(actions == np.array([0.5, -0.5, 1.0], np.float32), axis=1)
+    assert 0.65 < scripted.mean() < 0.85  # a quarter of the steps are random
+    with pytest.raises(ValueError, match="exploration_epsilon"):
+        Q2Opt("MlpPolicy", reach_env(), exploration_epsilon=2.0)
