@@ -4,9 +4,9 @@ Usage::
 
     python examples/inspect_policy.py runs/q2opt-main/model.zip --episodes 3 --object-split test
 
-For each step it prints the gripper's height above the bin floor and whether it is closed, the
-action the policy takes, the critic's score ψ of that action, and the scores of three
-alternatives in the same state: terminate now (the gripper as it is), close the gripper and
+For each step it prints the gripper's height above the bin floor, whether it is closed and its
+measured finger closure (1: closed on nothing), the action the policy takes, the critic's score ψ
+of that action, and the scores of three alternatives in the same state: terminate now (the gripper as it is), close the gripper and
 continue, close and terminate in one step. ``Q2OptPolicy.score_actions`` computes the scores with
 the deterministic policy's own quantile levels, so the chosen action's score is the one CEM found.
 This is how a policy that stops at once, never closes or never stops shows itself.
@@ -83,7 +83,10 @@ def main(argv: list[str] | None = None) -> None:
     for episode in range(args.episodes):
         obs, _ = env.reset(seed=args.seed + episode)
         print(f"episode {episode} (reset seed {args.seed + episode})")
-        print(f"  {'step':>4}  {'height':>6} {'closed':>6}   {'action':<31}  {SCORE_COLUMNS}")
+        print(
+            f"  {'step':>4}  {'height':>6} {'closed':>6} {'closure':>7}   {'action':<31}  "
+            f"{SCORE_COLUMNS}"
+        )
         done, step = False, 0
         while not done:
             action, _ = model.predict(obs, deterministic=not args.stochastic)
@@ -91,7 +94,8 @@ def main(argv: list[str] | None = None) -> None:
             height = float(base.robot.tcp()[2]) - BIN_FLOOR_Z
             shown = " ".join(f"{x:+.1f}" for x in action)
             print(
-                f"  {step:4d}  {height:6.3f} {int(base.robot.closed):6d}   [{shown}]  "
+                f"  {step:4d}  {height:6.3f} {int(base.robot.closed):6d} "
+                f"{base.robot.finger_closure():7.2f}   [{shown}]  "
                 + " ".join(f"{s:6.3f}" for s in scores)
             )
             obs, reward, done, _, info = env.step(action)
