@@ -9,7 +9,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 import grasp_gym  # noqa: F401  (registers BinGrasp-v1)
 from grasp_gym.policies import OracleGraspPolicy, ScriptedGraspPolicy
-from sb3_q2opt import data
+from sb3_q2opt import datasets
 
 EPISODES = 12
 
@@ -98,7 +98,7 @@ def test_rejects_other_envs():
 def test_collect_with_the_oracle_records_successful_episodes(tmp_path, monkeypatch):
     """``collect(policy="oracle")`` binds the privileged policy to collect's own env."""
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
-    ds = data.collect(
+    ds = datasets.collect(
         "BinGrasp-v1",
         env_kwargs={"image_size": 48},
         policy="oracle",
