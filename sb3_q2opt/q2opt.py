@@ -323,7 +323,7 @@ class Q2Opt(OffPolicyAlgorithm):
         scaled = self._exploration.scaled_actions(
             self.num_timesteps, self._last_obs, n_envs, self.policy
         )
-        self.logger.record("rollout/exploring", float(self.current_epsilon == 1.0))
+        self.logger.record("rollout/exploring", float(self.num_timesteps < self.exploration_steps))
         self.logger.record("rollout/epsilon", self.current_epsilon)
         return self.policy.unscale_action(scaled), scaled
 
