@@ -364,3 +364,32 @@ def test_exploration_epsilon_makes_the_exploration_policy_stochastic(reach_env, 
     assert 0.65 < scripted.mean() < 0.85  # a quarter of the steps are random
     with pytest.raises(ValueError, match="exploration_epsilon"):
         Q2Opt("MlpPolicy", reach_env(), exploration_epsilon=2.0)
+
+
+class _TowardsTarget:
+    """A named policy of the env below: heads for the target shown in the observation."""
+
+    def __init__(self, env, seed=None):
+        self.env, self.seed = env, seed
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=False):
+        obs = np.asarray(obs, dtype=np.float32).reshape(-1, 3)
+        return np.c_[obs[:, :2], np.ones(len(obs), np.float32)], state
+
+
+def test_any_env_can_offer_its_own_exploration_policy(reach_env, fast):
+    # the env-to-algorithm protocol (sb3_q2opt.protocol) is not BinGrasp's alone
+    class OwnPolicyEnv(reach_env):
+        named_policies = {"scripted": _TowardsTarget}
+
+    kwargs = {**fast, "exploration_policy": "scripted", "exploration_steps": 30}
+    kwargs["learning_starts"] = 100
+    model = Q2Opt("MlpPolicy", OwnPolicyEnv(), **kwargs)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "offers no such policy" fallback warning
+        model.learn(30)
+    assert isinstance(model._exploration.predictor, _TowardsTarget)
+    assert model._exploration.predictor.seed == model.seed
+    assert model.ep_success_buffer and all(model.ep_success_buffer)  # it always reaches
+    with pytest.raises(ValueError, match="offers no such policy.*scripted"):
+        Q2Opt("MlpPolicy", OwnPolicyEnv(), exploration_policy="oracle")
