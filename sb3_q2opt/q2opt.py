@@ -8,15 +8,17 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.base_class import maybe_make_env
-from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import polyak_update
 
+from sb3_q2opt.augment import shift_observations
 from sb3_q2opt.bellman import BellmanUpdater
 from sb3_q2opt.exploration import Exploration
 from sb3_q2opt.losses import check_kappa
+from sb3_q2opt.nstep import NStepDictReplayBuffer
 from sb3_q2opt.offline import learn_offline
 from sb3_q2opt.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, Q2OptPolicy
 from sb3_q2opt.protocol import binary_action_dims
@@ -86,11 +88,15 @@ def _replay_settings(
     optimize_memory_usage: bool | None,
     replay_buffer_class: type[ReplayBuffer] | None,
     replay_buffer_kwargs: dict[str, Any] | None,
+    n_steps: int = 1,
 ) -> tuple[bool, dict[str, Any]]:
-    """Each frame stored once for Box observations (SB3 cannot do it for Dict ones)."""
+    """Each frame stored once for Box observations (SB3 cannot do it for Dict ones, nor for
+    n-step returns)."""
+    if isinstance(n_steps, bool) or not isinstance(n_steps, int | np.integer) or n_steps < 1:
+        raise ValueError(f"n_steps must be an int >= 1, got {n_steps!r}")
     if optimize_memory_usage is None:
-        optimize_memory_usage = env is not None and not isinstance(
-            env.observation_space, spaces.Dict
+        optimize_memory_usage = (
+            n_steps == 1 and env is not None and not isinstance(env.observation_space, spaces.Dict)
         )
     kwargs = dict(replay_buffer_kwargs or {})
     if optimize_memory_usage and replay_buffer_class is None:
@@ -112,6 +118,8 @@ class Q2Opt(OffPolicyAlgorithm):
     stored once) and ``handle_timeout_termination=False``: every done counts as a termination,
     exact for BinGrasp (its step limit ends with the lift-and-check). For envs with time-limit
     truncations pass ``optimize_memory_usage=False``. Dict observations use DictReplayBuffer.
+    With ``n_steps > 1``: SB3's NStepReplayBuffer (Box) or
+    :class:`~sb3_q2opt.nstep.NStepDictReplayBuffer` (Dict), frames stored per transition.
 
     :param policy: "CnnPolicy", "MlpPolicy", "MultiInputPolicy" or a Q2OptPolicy class
     :param env: the environment (or its registered id)
@@ -127,6 +135,8 @@ class Q2Opt(OffPolicyAlgorithm):
     :param gamma: discount (paper: 0.9)
     :param train_freq: update every ``train_freq`` steps (or ``(n, "episode")``)
     :param gradient_steps: gradient steps per update (−1: as many as env steps)
+    :param n_steps: n of n-step returns (1: the paper's one-step targets)
+    :param image_shift: DrQ's random shift of the train batch's images, in pixels (0: none)
     :param n_quantiles: N: q2r outputs (default 100), q2f online τ samples (default 32)
     :param n_target_quantiles: N' of q2f (default 32)
     :param n_policy_quantiles: K, q2f's levels τ'' when acting and in the targets (default 8)
@@ -184,6 +194,8 @@ class Q2Opt(OffPolicyAlgorithm):
         gamma: float = 0.9,
         train_freq: int | tuple[int, str] = 1,
         gradient_steps: int = 1,
+        n_steps: int = 1,
+        image_shift: int = 0,
         n_quantiles: int | None = None,
         n_target_quantiles: int = 32,
         n_policy_quantiles: int = 8,
@@ -236,7 +248,7 @@ class Q2Opt(OffPolicyAlgorithm):
             _check_action_space(env.action_space)
             exploration.check_env(env)
         optimize_memory_usage, replay_buffer_kwargs = _replay_settings(
-            env, optimize_memory_usage, replay_buffer_class, replay_buffer_kwargs
+            env, optimize_memory_usage, replay_buffer_class, replay_buffer_kwargs, n_steps
         )
         super().__init__(
             policy=policy,
@@ -249,6 +261,7 @@ class Q2Opt(OffPolicyAlgorithm):
             gamma=gamma,
             train_freq=train_freq,
             gradient_steps=gradient_steps,
+            n_steps=int(n_steps),
             action_noise=None,
             replay_buffer_class=replay_buffer_class,
             replay_buffer_kwargs=replay_buffer_kwargs,
@@ -275,6 +288,9 @@ class Q2Opt(OffPolicyAlgorithm):
         self.exploration_epsilon = exploration.policy_epsilon
         self._exploration = exploration  # holds a custom policy object (not saved)
         self.max_grad_norm = max_grad_norm
+        if isinstance(image_shift, bool) or not isinstance(image_shift, int) or image_shift < 0:
+            raise ValueError(f"image_shift must be an int >= 0 (pixels), got {image_shift!r}")
+        self.image_shift = image_shift
         self.binary_action_dims = binary_action_dims(self.env) if self.env is not None else ()
         self._warned_reward_range = False
         if _init_setup_model:
@@ -289,7 +305,18 @@ class Q2Opt(OffPolicyAlgorithm):
 
     def _setup_model(self) -> None:
         _settle_policy_kwargs(self)
-        super()._setup_model()
+        n_steps = self.n_steps
+        if n_steps > 1 and self.replay_buffer_class is None:
+            # SB3 sets up n-step returns for Box observations only: both chosen here
+            dict_obs = isinstance(self.observation_space, spaces.Dict)
+            self.replay_buffer_class = NStepDictReplayBuffer if dict_obs else NStepReplayBuffer
+            self.replay_buffer_kwargs.update({"n_steps": n_steps, "gamma": self.gamma})
+        if self.replay_buffer_class in (NStepDictReplayBuffer, NStepReplayBuffer):
+            self.n_steps = 1  # the buffer holds n (SB3 would warn that n_steps is ignored)
+        try:
+            super()._setup_model()
+        finally:
+            self.n_steps = n_steps
         self.bellman = BellmanUpdater(
             gamma=self.gamma,
             variant=self.variant,
@@ -349,10 +376,14 @@ class Q2Opt(OffPolicyAlgorithm):
             if not self._warned_reward_range:  # once: rewards outside what the critic can hold
                 self._warned_reward_range = kind.warn_on_rewards(data.rewards)
             # q̂ = r·1 + γ(1 − done)·q_θ̄1(s', π_θ̄2(s', τ''), τ')  (paper, Quantile QT-Opt)
+            obs, next_obs = data.observations, data.next_observations
+            if self.image_shift:  # DrQ: s and s' shifted independently
+                obs = shift_observations(obs, self.observation_space, self.image_shift)
+                next_obs = shift_observations(next_obs, self.observation_space, self.image_shift)
             target = self.bellman.targets(
                 data.rewards,
                 data.dones,
-                data.next_observations,
+                next_obs,
                 self.policy.critic_target1,
                 self.policy.critic_target2,
                 gamma=getattr(data, "discounts", None),
@@ -360,7 +391,7 @@ class Q2Opt(OffPolicyAlgorithm):
             # τ of the online quantiles: N ~ U[0, 1] (q2f), the N midpoints (q2r), none (qtopt)
             taus = kind.train_taus(target.shape[0], self.n_quantiles, self.device)
             actions = data.actions.float().unsqueeze(1)  # (B, 1, A), scaled as stored
-            raw = critic.quantiles(critic.embed_state(data.observations), actions, taus)
+            raw = critic.quantiles(critic.embed_state(obs), actions, taus)
             raw = raw.squeeze(1)  # (B, N)
             # Σ_i E_j ρ^κ_τi(q̂_j − q_i) (paper, eq. qh_loss), or QT-Opt's cross-entropy
             loss = kind.loss(raw, target, taus, self.kappa)

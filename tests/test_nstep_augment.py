@@ -1,0 +1,126 @@
+"""n-step returns for Dict observations and DrQ's random shift: exact values, agreement with SB3's
+Box n-step buffer, and the Q2Opt switches."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from conftest import FAST, ReachEnv
+from gymnasium import spaces
+from stable_baselines3.common.buffers import NStepReplayBuffer
+
+from sb3_q2opt import Q2Opt
+from sb3_q2opt.augment import random_shift, shift_observations
+from sb3_q2opt.nstep import NStepDictReplayBuffer, nstep_window
+
+
+def _fill(buffers, steps, n_envs, seed, dones_p=0.3, timeouts_p=0.1):
+    rng = np.random.default_rng(seed)
+    for _ in range(steps):
+        x = rng.normal(size=(n_envs, 2)).astype(np.float32)
+        nx = x + 1.0
+        a = rng.uniform(-1, 1, (n_envs, 1)).astype(np.float32)
+        r = rng.normal(size=n_envs).astype(np.float32)
+        d = rng.random(n_envs) < dones_p
+        trunc = d & (rng.random(n_envs) < timeouts_p / dones_p)
+        infos = [{"TimeLimit.truncated": bool(v)} for v in trunc]
+        for buf in buffers:
+            if isinstance(buf, NStepDictReplayBuffer):
+                buf.add({"x": x}, {"x": nx}, a, r, d, infos)
+            else:
+                buf.add(x, nx, a, r, d, infos)
+
+
+@pytest.mark.parametrize("steps", [3, 7, 23])  # not full / wrapped once / many times
+def test_dict_nstep_buffer_agrees_with_sb3s_box_nstep_buffer(steps):
+    box = spaces.Box(-10, 10, (2,), np.float32)
+    act = spaces.Box(-1, 1, (1,), np.float32)
+    kw = dict(n_envs=2, n_steps=3, gamma=0.9, handle_timeout_termination=True)
+    ours = NStepDictReplayBuffer(10, spaces.Dict(x=box), act, **kw)
+    theirs = NStepReplayBuffer(10, box, act, **kw)
+    _fill([ours, theirs], steps, 2, seed=steps)
+    inds = np.arange(ours.buffer_size if ours.full else ours.pos)  # 10 // n_envs rows
+    np.random.seed(1)
+    a = ours._get_samples(inds)
+    np.random.seed(1)
+    b = theirs._get_samples(inds)
+    for name in ("rewards", "dones", "discounts", "actions"):
+        np.testing.assert_allclose(getattr(a, name).numpy(), getattr(b, name).numpy(), rtol=1e-6)
+    np.testing.assert_allclose(a.next_observations["x"].numpy(), b.next_observations.numpy())
+    np.testing.assert_allclose(a.observations["x"].numpy(), b.observations.numpy())
+
+
+def test_nstep_window_exact_values():
+    # one env, rows 0..5: an episode of 3 steps (rewards 0, 0, 1, ends at row 2), then 3 more
+    rewards = np.array([[0.0], [0.0], [1.0], [0.5], [0.25], [0.0]], np.float32)
+    ends = np.array([[False], [False], [True], [False], [False], [False]])
+    start = np.array([0, 1, 2, 3, 4])
+    env = np.zeros(5, dtype=int)
+    returns, last, disc = nstep_window(rewards, ends, start, env, 2, 0.9, newest=4, size=6)
+    np.testing.assert_allclose(returns, [0.0, 0.9, 1.0, 0.5 + 0.9 * 0.25, 0.25], rtol=1e-6)
+    np.testing.assert_array_equal(last, [1, 2, 2, 4, 4])  # stops at the end and at the newest
+    np.testing.assert_allclose(disc, [0.81, 0.81, 0.9, 0.81, 0.9], rtol=1e-6)
+
+
+def test_nstep_buffer_rejects_bad_settings():
+    box = spaces.Dict(x=spaces.Box(-1, 1, (2,), np.float32))
+    act = spaces.Box(-1, 1, (1,), np.float32)
+    with pytest.raises(ValueError, match="n_steps must be an int >= 1"):
+        NStepDictReplayBuffer(10, box, act, n_steps=0)
+    with pytest.raises(ValueError, match="gamma must be in"):
+        NStepDictReplayBuffer(10, box, act, gamma=1.5)
+    with pytest.raises(ValueError, match="n_steps must be an int >= 1"):
+        Q2Opt("MlpPolicy", ReachEnv(), n_steps=0, **FAST)
+    with pytest.raises(ValueError, match="image_shift must be an int >= 0"):
+        Q2Opt("MlpPolicy", ReachEnv(), image_shift=-1, **FAST)
+
+
+@pytest.mark.parametrize("dict_obs", [False, True])
+def test_q2opt_n_steps_picks_an_nstep_buffer_and_survives_save_load(dict_obs, tmp_path):
+    env = ReachEnv(max_steps=3, image=40, dict_obs=dict_obs)
+    policy = "MultiInputPolicy" if dict_obs else "CnnPolicy"
+    model = Q2Opt(policy, env, variant="q2f", n_steps=3, image_shift=2, **FAST)
+    cls = NStepDictReplayBuffer if dict_obs else NStepReplayBuffer
+    assert type(model.replay_buffer) is cls
+    model.learn(40)
+    batch = model.replay_buffer.sample(16)
+    assert batch.discounts is not None
+    # every discount is γ^k for a window of k = 1..3 steps
+    k = np.log(batch.discounts.numpy().ravel()) / np.log(model.gamma)
+    np.testing.assert_allclose(k, np.round(k), atol=1e-4)
+    assert set(np.round(k).astype(int)) <= {1, 2, 3}
+    model.save(tmp_path / "m")
+    loaded = Q2Opt.load(tmp_path / "m", env=env)
+    assert loaded.n_steps == 3 and loaded.image_shift == 2
+    assert type(loaded.replay_buffer) is cls
+
+
+def test_random_shift_is_a_crop_of_the_edge_padded_image():
+    x = th.arange(2 * 3 * 6 * 6, dtype=th.float32).reshape(2, 3, 6, 6)
+    assert random_shift(x, 0) is x
+    g = th.Generator().manual_seed(0)
+    y = random_shift(x.to(th.uint8), 2, g)
+    assert y.dtype == th.uint8 and y.shape == x.shape
+    padded = th.nn.functional.pad(x, (2, 2, 2, 2), mode="replicate").to(th.uint8)
+    for i in range(2):
+        # the output is some 6×6 window of the padded image
+        hits = [
+            (dy, dx)
+            for dy in range(5)
+            for dx in range(5)
+            if th.equal(padded[i, :, dy : dy + 6, dx : dx + 6], y[i])
+        ]
+        assert hits
+    again = random_shift(x.to(th.uint8), 2, th.Generator().manual_seed(0))
+    assert th.equal(again, y)  # reproducible from the generator
+
+
+def test_shift_observations_touches_images_only():
+    space = spaces.Dict(
+        rgb=spaces.Box(0, 255, (3, 8, 8), np.uint8), state=spaces.Box(-1, 1, (4,), np.float32)
+    )
+    obs = {"rgb": th.randint(0, 255, (5, 3, 8, 8), dtype=th.uint8), "state": th.rand(5, 4)}
+    out = shift_observations(obs, space, 2, th.Generator().manual_seed(3))
+    assert out["state"] is obs["state"]
+    assert out["rgb"].shape == obs["rgb"].shape and not th.equal(out["rgb"], obs["rgb"])
