@@ -324,7 +324,12 @@ class Q2Opt(OffPolicyAlgorithm):
             n_quantiles=self.n_quantiles,
             selector=self.policy.selector,
         )
-        self._exploration = Exploration.restore(
+        self._exploration = self.make_exploration()
+
+    def make_exploration(self) -> Exploration:
+        """A new :class:`Exploration` from this model's settings (bound to its env on first
+        use); a custom policy object is carried over from the current one."""
+        return Exploration.restore(
             self.exploration_policy,
             self.__dict__.get("_exploration"),
             steps=self.exploration_steps,
@@ -368,44 +373,78 @@ class Q2Opt(OffPolicyAlgorithm):
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
-        critic, kind = self.policy.critic, get_variant(self.variant)
         stats: dict[str, list[float]] = {}
         for _ in range(gradient_steps):
             # the only access to the data: anything with SB3's sample() can stand in (batch RL)
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
-            if not self._warned_reward_range:  # once: rewards outside what the critic can hold
-                self._warned_reward_range = kind.warn_on_rewards(data.rewards)
-            # q̂ = r·1 + γ(1 − done)·q_θ̄1(s', π_θ̄2(s', τ''), τ')  (paper, Quantile QT-Opt)
-            obs, next_obs = data.observations, data.next_observations
-            if self.image_shift:  # DrQ: s and s' shifted independently
-                obs = shift_observations(obs, self.observation_space, self.image_shift)
-                next_obs = shift_observations(next_obs, self.observation_space, self.image_shift)
-            target = self.bellman.targets(
-                data.rewards,
-                data.dones,
-                next_obs,
-                self.policy.critic_target1,
-                self.policy.critic_target2,
-                gamma=getattr(data, "discounts", None),
-            )
-            # τ of the online quantiles: N ~ U[0, 1] (q2f), the N midpoints (q2r), none (qtopt)
-            taus = kind.train_taus(target.shape[0], self.n_quantiles, self.device)
-            actions = data.actions.float().unsqueeze(1)  # (B, 1, A), scaled as stored
-            raw = critic.quantiles(critic.embed_state(obs), actions, taus)
-            raw = raw.squeeze(1)  # (B, N)
-            # Σ_i E_j ρ^κ_τi(q̂_j − q_i) (paper, eq. qh_loss), or QT-Opt's cross-entropy
-            loss = kind.loss(raw, target, taus, self.kappa)
-            self.policy.optimizer.zero_grad()
-            loss.backward()
-            if self.max_grad_norm is not None:
-                th.nn.utils.clip_grad_norm_(critic.parameters(), self.max_grad_norm)
-            self.policy.optimizer.step()
-            self._update_targets()
-            _record(stats, kind.values(raw.detach()), loss, target, self.bellman.last_cem_scores)
+            target, _ = self.bellman_targets(data)
+            self.fit(data, target, stats)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         for key, values in stats.items():
             if values:
                 self.logger.record(f"train/{key}", float(np.mean(values)))
+
+    def bellman_targets(
+        self, data: Any, generator: th.Generator | None = None
+    ) -> tuple[th.Tensor, Any]:
+        """
+        The Bellman targets of a batch on this model's target networks:
+        q̂ = r·1 + γ(1 − done)·q_θ̄1(s', π_θ̄2(s', τ''), τ') (paper, "Quantile QT-Opt"). What a
+        Bellman-updater process computes (:mod:`sb3_q2opt.distributed`).
+
+        :param data: a batch with SB3's replay fields (``rewards``, ``dones``,
+            ``next_observations`` and optionally ``discounts``)
+        :param generator: random source of τ', τ'' and CEM (None: torch's global RNG)
+        :return: the targets (B, N') and the next observations they were computed on (shifted
+            when ``image_shift`` is on)
+        """
+        if not self._warned_reward_range:  # once: rewards outside what the critic can hold
+            self._warned_reward_range = get_variant(self.variant).warn_on_rewards(data.rewards)
+        next_obs = data.next_observations
+        if self.image_shift:  # DrQ: s' shifted here, s in fit(), independently
+            next_obs = shift_observations(next_obs, self.observation_space, self.image_shift)
+        target = self.bellman.targets(
+            data.rewards,
+            data.dones,
+            next_obs,
+            self.policy.critic_target1,
+            self.policy.critic_target2,
+            generator=generator,
+            gamma=getattr(data, "discounts", None),
+        )
+        return target, next_obs
+
+    def fit(
+        self, data: Any, target: th.Tensor, stats: dict[str, list[float]] | None = None
+    ) -> float:
+        """
+        One gradient step of the online critic θ towards ``target``, then θ̄1's Polyak step and
+        (every ``target_lag`` steps) θ̄2 ← θ̄1. What the learner process runs.
+
+        :param data: the batch (``observations``, ``actions``)
+        :param target: its Bellman targets (:meth:`bellman_targets`)
+        :param stats: lists that collect the step's numbers for the ``train/`` logs
+        :return: the loss
+        """
+        critic, kind = self.policy.critic, get_variant(self.variant)
+        obs = data.observations
+        if self.image_shift:
+            obs = shift_observations(obs, self.observation_space, self.image_shift)
+        # τ of the online quantiles: N ~ U[0, 1] (q2f), the N midpoints (q2r), none (qtopt)
+        taus = kind.train_taus(target.shape[0], self.n_quantiles, self.device)
+        actions = data.actions.float().unsqueeze(1)  # (B, 1, A), scaled as stored
+        raw = critic.quantiles(critic.embed_state(obs), actions, taus).squeeze(1)  # (B, N)
+        # Σ_i E_j ρ^κ_τi(q̂_j − q_i) (paper, eq. qh_loss), or QT-Opt's cross-entropy
+        loss = kind.loss(raw, target, taus, self.kappa)
+        self.policy.optimizer.zero_grad()
+        loss.backward()
+        if self.max_grad_norm is not None:
+            th.nn.utils.clip_grad_norm_(critic.parameters(), self.max_grad_norm)
+        self.policy.optimizer.step()
+        self._update_targets()
+        if stats is not None:
+            _record(stats, kind.values(raw.detach()), loss, target, self.bellman.last_cem_scores)
+        return float(loss.detach())
 
     def _update_targets(self) -> None:
         """θ̄1 ← τθ + (1 − τ)θ̄1 every gradient step; θ̄2 ← θ̄1 every ``target_lag`` steps."""

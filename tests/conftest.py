@@ -72,3 +72,9 @@ def reach_env():
 def fast():
     """A copy of :data:`FAST`."""
     return dict(FAST)
+
+
+#: ReachEnv under a registered id, for what builds envs from an id (the distributed roles)
+REACH_ID = "Q2OptTest/Reach-v0"
+if REACH_ID not in gym.registry:
+    gym.register(REACH_ID, entry_point=ReachEnv)

@@ -1,0 +1,238 @@
+"""``DistributedQ2Opt``: the driver that owns the roles, keeps the counts and returns a ``Q2Opt``.
+
+Inline mode (``inline=True``) runs one collector, one updater and the learner in this process in
+a fixed order: an episode whenever the rate limiter admits an insert, then as many labelled
+gradient steps as it admits. Same seed, same run. It is the reference the Ray mode is checked
+against, and what a machine without Ray can run.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
+from stable_baselines3.common.type_aliases import MaybeCallback
+from stable_baselines3.common.utils import configure_logger
+
+from sb3_q2opt.distributed.ratelimit import SampleToInsertRatio
+from sb3_q2opt.distributed.replay import EpisodeReplay
+from sb3_q2opt.distributed.roles import Collector, EnvSpec, Learner, Updater
+from sb3_q2opt.q2opt import Q2Opt
+
+__all__ = ["DistributedQ2Opt"]
+
+# Q2Opt's own defaults for the settings the driver reads (the rest go to the roles unchanged)
+_DEFAULTS = {"batch_size": 64, "buffer_size": 100_000, "learning_starts": 1000, "train_freq": 1}
+
+
+def _count(name: str, value: Any, low: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
+        raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
+    return int(value)
+
+
+class DistributedQ2Opt:
+    """
+    Q2-Opt / QT-Opt trained by separate collectors, Bellman updaters and a learner.
+
+    :param policy: as for :class:`~sb3_q2opt.Q2Opt` ("CnnPolicy", "MultiInputPolicy", ...)
+    :param env: a registered env id (envs are built inside each collector, never pickled)
+    :param env_kwargs: its ``gym.make`` keyword arguments
+    :param collectors: K, collectors (one env each)
+    :param bellman_updaters: M, Bellman updaters
+    :param inline: run K = M = 1 in this process, no Ray (reproducible for a seed)
+    :param samples_per_insert: transitions sampled per transition inserted (None: as
+        single-process Q2Opt, ``batch_size · gradient_steps / train_freq``)
+    :param error_buffer: the rate limiter's slack in transitions (None: see
+        :class:`~sb3_q2opt.distributed.ratelimit.SampleToInsertRatio`)
+    :param weight_sync_steps: gradient steps between weight publications; collectors and
+        updaters act on the newest published version
+    :param rebuild_env_every: a collector rebuilds its env every this many episodes (None: never)
+    :param seed: the run's seed
+    :param q2opt_kwargs: every other :class:`~sb3_q2opt.Q2Opt` setting (variant, risk, ...)
+    :raises ValueError: counts below 1, ``inline`` with K or M above 1, or an env id that does
+        not exist (found here, not in a worker later)
+    """
+
+    def __init__(
+        self,
+        policy: Any,
+        env: str,
+        env_kwargs: dict[str, Any] | None = None,
+        collectors: int = 1,
+        bellman_updaters: int = 1,
+        inline: bool = False,
+        samples_per_insert: float | None = None,
+        error_buffer: float | None = None,
+        weight_sync_steps: int = 20,
+        rebuild_env_every: int | None = None,
+        seed: int | None = None,
+        **q2opt_kwargs: Any,
+    ) -> None:
+        self.collectors = _count("collectors", collectors)
+        self.bellman_updaters = _count("bellman_updaters", bellman_updaters)
+        self.weight_sync_steps = _count("weight_sync_steps", weight_sync_steps)
+        if rebuild_env_every is not None:
+            _count("rebuild_env_every", rebuild_env_every)
+        if inline and (self.collectors > 1 or self.bellman_updaters > 1):
+            raise ValueError(
+                f"inline runs one collector and one updater; got collectors={collectors}, "
+                f"bellman_updaters={bellman_updaters} (leave inline off to use Ray)"
+            )
+        if not isinstance(env, str):
+            raise ValueError(
+                f"env must be a registered env id (each collector builds its own), got {env!r}"
+            )
+        self.policy, self.inline, self.seed = policy, bool(inline), seed
+        self.rebuild_env_every = rebuild_env_every
+        self.settings = dict(q2opt_kwargs)
+        get = {k: self.settings.get(k, v) for k, v in _DEFAULTS.items()}
+        self.batch_size = _count("batch_size", get["batch_size"])
+        self.buffer_size = _count("buffer_size", get["buffer_size"])
+        self.learning_starts = _count("learning_starts", get["learning_starts"], low=0)
+        train_freq = get["train_freq"]
+        if not isinstance(train_freq, int | np.integer):
+            raise ValueError(
+                f"the distributed run counts train_freq in env steps (an int), got {train_freq!r}"
+            )
+        gradient_steps = self.settings.get("gradient_steps", 1)
+        if samples_per_insert is None:
+            samples_per_insert = self.batch_size * max(int(gradient_steps), 1) / int(train_freq)
+        self.spec = EnvSpec(env, dict(env_kwargs or {})).probe()
+        # a Q2Opt built here checks every other setting now, with the messages Q2Opt gives
+        self._check = Learner(self.spec, policy, self.settings, seed)
+        max_steps = getattr(self.spec.make().spec, "max_episode_steps", None) or 100
+        self.limiter = SampleToInsertRatio(
+            samples_per_insert,
+            min_size_to_sample=max(self.learning_starts, 1),
+            error_buffer=error_buffer,
+            max_insert=int(max_steps),
+            max_sample=self.batch_size,
+        )
+        self.num_timesteps = 0
+        self.episodes = 0
+        self.model: Q2Opt | None = None
+
+    # ---------------------------------------------------------------- inline mode
+
+    def learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: float = 30.0,
+    ) -> Q2Opt:
+        """
+        Train for ``total_timesteps`` env steps (counted over all collectors).
+
+        :param total_timesteps: env steps
+        :param callback: SB3 callbacks, called after every inserted episode with the learner's
+            model (e.g. ``EvalCallback``)
+        :param log_interval: seconds between log lines (the learner model's SB3 logger)
+        :return: the learner's :class:`~sb3_q2opt.Q2Opt` model (``.save()``, ``Q2Opt.load``,
+            ``evaluate_policy`` as usual; its env is None: ``set_env`` one to train on)
+        """
+        total = _count("total_timesteps", total_timesteps)
+        if not self.inline:
+            raise NotImplementedError("the Ray mode is not built yet; use inline=True")
+        return self._learn_inline(total, callback, log_interval)
+
+    def _learn_inline(self, total: int, callback: MaybeCallback, log_interval: float) -> Q2Opt:
+        learner = self._check
+        model = learner.model
+        seed = self.seed
+        collector = Collector(
+            self.spec,
+            self.policy,
+            self.settings,
+            0,
+            0,
+            seed,
+            rebuild_every=self.rebuild_env_every,
+        )
+        updater = Updater(self.spec, self.policy, self.settings, None if seed is None else seed + 1)
+        replay = EpisodeReplay(self.buffer_size)
+        rng = np.random.default_rng(seed)
+        weights = learner.initial_weights()
+        collector.set_weights(weights)
+        updater.set_weights(weights)
+        model._setup_learn(total, None, True, "DistributedQ2Opt", False)
+        model.set_logger(
+            configure_logger(
+                self.settings.get("verbose", 0),
+                self.settings.get("tensorboard_log"),
+                "DistributedQ2Opt",
+                True,
+            )
+        )
+        cb = _callback(callback, model)
+        cb.on_training_start(locals(), globals())
+        start, last_log = time.time(), time.time()
+        try:
+            while self.num_timesteps < total:
+                if self.limiter.can_insert():
+                    for episode in collector.run_episodes(1, self.num_timesteps):
+                        if replay.add_episode(episode):
+                            self.limiter.insert(len(episode))
+                            self.num_timesteps += len(episode)
+                            self.episodes += 1
+                    model.num_timesteps = self.num_timesteps
+                    if not cb.on_step():
+                        break
+                while self.limiter.can_sample(self.batch_size):
+                    labelled = updater.label(replay.sample(self.batch_size, rng))
+                    self.limiter.sample(self.batch_size)
+                    learner.fit(labelled)
+                    if learner.gradient_steps % self.weight_sync_steps == 0:
+                        weights = learner.weights(self.num_timesteps)
+                        collector.set_weights(weights)
+                        updater.set_weights(weights)
+                if time.time() - last_log >= log_interval:
+                    self._log(model, learner, start)
+                    last_log = time.time()
+        finally:
+            collector.close()
+            cb.on_training_end()
+        self._log(model, learner, start)
+        self.model = self._result(learner)
+        return self.model
+
+    def _log(self, model: Q2Opt, learner: Learner, start: float) -> None:
+        elapsed = max(time.time() - start, 1e-9)
+        log = model.logger
+        log.record("time/total_timesteps", self.num_timesteps)
+        log.record("distributed/env_steps_per_s", self.num_timesteps / elapsed)
+        log.record("distributed/gradient_steps", learner.gradient_steps)
+        log.record("distributed/gradient_steps_per_s", learner.gradient_steps / elapsed)
+        spi = self.limiter.sampled / max(self.limiter.inserted, 1)
+        log.record("distributed/samples_per_insert", spi)
+        log.record("distributed/episodes", self.episodes)
+        for key, values in learner.stats.items():
+            if values:
+                log.record(f"train/{key}", float(np.mean(values)))
+        learner.stats.clear()
+        log.dump(self.num_timesteps)
+
+    def _result(self, learner: Learner) -> Q2Opt:
+        """The learner's model with the run's settings (not the role's never-train ones)."""
+        model = learner.model
+        model.num_timesteps = self.num_timesteps
+        model.buffer_size = self.buffer_size
+        model.learning_starts = self.learning_starts
+        model.optimize_memory_usage = bool(self.settings.get("optimize_memory_usage", False))
+        if "n_steps" in self.settings:
+            model.n_steps = int(self.settings["n_steps"])
+        model.env = None
+        return model
+
+
+def _callback(callback: MaybeCallback, model: Q2Opt) -> BaseCallback:
+    if isinstance(callback, list):
+        callback = CallbackList(callback)
+    elif callback is None:
+        callback = CallbackList([])
+    elif not isinstance(callback, BaseCallback):
+        callback = ConvertCallback(callback)
+    callback.init_callback(model)
+    return callback

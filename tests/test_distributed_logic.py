@@ -1,0 +1,208 @@
+"""The distributed roles without Ray: the rate limiter, the replay, the roles, the inline driver."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from conftest import FAST, REACH_ID
+
+from sb3_q2opt import Q2Opt
+from sb3_q2opt.distributed import (
+    Collector,
+    DistributedQ2Opt,
+    EnvSpec,
+    EpisodeRecord,
+    EpisodeReplay,
+    Learner,
+    SampleToInsertRatio,
+    Updater,
+)
+from sb3_q2opt.distributed.replay import to_samples
+
+SETTINGS = {k: v for k, v in FAST.items() if k != "seed"}
+
+
+# ------------------------------------------------------------------ rate limiter
+
+
+@pytest.mark.parametrize("spi,batch,episode", [(64.0, 64, 20), (8.0, 32, 5), (0.5, 4, 3)])
+def test_rate_limiter_holds_its_bounds_and_never_blocks_both_ways(spi, batch, episode):
+    rng = np.random.default_rng(0)
+    lim = SampleToInsertRatio(spi, min_size_to_sample=50, max_insert=episode, max_sample=batch)
+    low = lim.centre - lim.error_buffer
+    high = lim.centre + lim.error_buffer + (episode - 1) * spi  # an admitted episode may overshoot
+    for _ in range(5000):
+        can_insert, can_sample = lim.can_insert(), lim.can_sample(batch)
+        assert can_insert or can_sample, "deadlock"
+        # a random interleaving of whatever is allowed
+        if can_insert and (not can_sample or rng.random() < 0.5):
+            lim.insert(int(rng.integers(1, episode + 1)))
+        else:
+            lim.sample(batch)
+        if lim.inserted >= lim.min_size_to_sample:
+            assert low - batch < lim.diff <= high
+    assert lim.sampled / lim.inserted == pytest.approx(spi, rel=0.2)
+
+
+def test_rate_limiter_refuses_settings_that_can_deadlock_or_make_no_sense():
+    with pytest.raises(ValueError, match="can deadlock"):
+        SampleToInsertRatio(64.0, min_size_to_sample=10, error_buffer=10.0, max_sample=64)
+    for bad in (0, -1.0, float("inf"), "2", True):
+        with pytest.raises(ValueError, match="samples_per_insert"):
+            SampleToInsertRatio(bad)
+    with pytest.raises(ValueError, match="min_size_to_sample"):
+        SampleToInsertRatio(1.0, min_size_to_sample=0)
+
+
+def test_rate_limiter_lets_nothing_sample_before_min_size():
+    lim = SampleToInsertRatio(4.0, min_size_to_sample=10, max_sample=2)
+    for _ in range(9):
+        assert lim.can_insert() and not lim.can_sample(1)
+        lim.insert(1)
+    lim.insert(1)
+    assert lim.can_sample(2)
+
+
+# ------------------------------------------------------------------ replay
+
+
+def _episode(eid, n, dict_obs=False, value=0.0):
+    frames = np.full((n + 1, 3, 4, 4), value, np.float32) + np.arange(n + 1)[:, None, None, None]
+    obs = {"image": frames, "state": frames[:, 0, 0, :2]} if dict_obs else frames
+    dones = np.zeros(n, np.float32)
+    dones[-1] = 1.0
+    return EpisodeRecord(
+        eid,
+        obs,
+        np.zeros((n, 2), np.float32),
+        np.arange(n, dtype=np.float32),
+        dones,
+        np.zeros(n, np.float32),
+    )
+
+
+def test_replay_adds_each_episode_id_once_and_drops_the_oldest():
+    replay = EpisodeReplay(capacity=10)
+    assert replay.add_episode(_episode((0, 0, 0), 4))
+    assert not replay.add_episode(_episode((0, 0, 0), 4))  # a re-send counts once
+    assert replay.add_episode(_episode((1, 0, 0), 4))
+    assert replay.add_episode(_episode((0, 1, 0), 4))  # a new incarnation is a new episode
+    assert replay.size == 8 and replay.inserted == 12  # the first was dropped
+    assert not replay.add_episode(_episode((0, 0, 0), 4))  # dropped ids stay seen
+    with pytest.raises(ValueError, match="need T \\+ 1"):
+        bad = _episode((5, 0, 0), 3)
+        bad.observations = bad.observations[:3]
+        replay.add_episode(bad)
+
+
+@pytest.mark.parametrize("dict_obs", [False, True])
+def test_replay_transitions_pair_frame_t_with_frame_t_plus_1(dict_obs):
+    replay = EpisodeReplay(capacity=100)
+    for i in range(5):
+        replay.add_episode(_episode((i, 0, 0), 3 + i, dict_obs, value=100.0 * i))
+    batch = replay.sample(256, np.random.default_rng(0))
+    obs, nxt = batch["observations"], batch["next_observations"]
+    img, nimg = (obs["image"], nxt["image"]) if dict_obs else (obs, nxt)
+    np.testing.assert_array_equal(nimg - img, np.ones_like(img))
+    t = img[:, 0, 0, 0] % 100  # frame index = reward index of the transition
+    np.testing.assert_array_equal(batch["rewards"].ravel(), t)
+    samples = to_samples(batch)
+    assert samples.rewards.shape == (256, 1) and samples.dones.shape == (256, 1)
+
+
+# ------------------------------------------------------------------ roles
+
+
+def test_updater_targets_equal_the_bellman_updater_bit_for_bit():
+    spec = EnvSpec(REACH_ID, {"max_steps": 3}).probe()
+    settings = {**SETTINGS, "variant": "q2f"}
+    learner = Learner(spec, "MlpPolicy", settings, seed=0)
+    updater = Updater(spec, "MlpPolicy", settings, seed=5)
+    collector = Collector(spec, "MlpPolicy", settings, seed=0)
+    weights = learner.initial_weights()
+    updater.set_weights(weights)
+    replay = EpisodeReplay(100)
+    while replay.size < 32:
+        for ep in collector.run_episodes(2, 0):
+            replay.add_episode(ep)
+    batch = replay.sample(16, np.random.default_rng(0))
+    labelled = updater.label(batch)
+    samples = to_samples(batch)
+    policy = learner.model.policy
+    expected = learner.model.bellman.targets(
+        samples.rewards,
+        samples.dones,
+        samples.next_observations,
+        policy.critic_target1,
+        policy.critic_target2,
+        generator=th.Generator().manual_seed(5),
+    )
+    assert th.equal(th.as_tensor(labelled["targets"]), expected)
+    loss = learner.fit(labelled)
+    assert np.isfinite(loss) and learner.gradient_steps == 1
+
+
+def test_collector_episodes_have_unique_ids_and_scaled_binary_actions():
+    spec = EnvSpec(REACH_ID, {"max_steps": 3}).probe()
+    collector = Collector(spec, "MlpPolicy", SETTINGS, index=2, incarnation=1, seed=0)
+    episodes = collector.run_episodes(5, 0) + collector.run_episodes(3, 10_000)
+    ids = [e.episode_id for e in episodes]
+    assert ids == [(2, 1, n) for n in range(8)]
+    for e in episodes:
+        assert 1 <= len(e) <= 3 and e.dones[-1] == 1.0
+        assert set(np.unique(e.actions[:, 2])) <= {-1.0, 1.0}  # the terminate dim as stored
+        assert len(e.observations) == len(e) + 1
+
+
+def test_env_spec_refuses_an_unknown_id_at_the_start():
+    with pytest.raises(ValueError, match="NoSuchEnv-v0"):
+        EnvSpec("NoSuchEnv-v0").probe()
+
+
+def test_bad_counts_get_one_clear_error():
+    for key in ("collectors", "bellman_updaters", "weight_sync_steps"):
+        for bad in (0, -2, 1.5):
+            with pytest.raises(ValueError, match=key):
+                DistributedQ2Opt("MlpPolicy", REACH_ID, inline=True, **{key: bad}, **SETTINGS)
+    with pytest.raises(ValueError, match="inline runs one collector"):
+        DistributedQ2Opt("MlpPolicy", REACH_ID, inline=True, collectors=2, **SETTINGS)
+    with pytest.raises(ValueError, match="registered env id"):
+        DistributedQ2Opt("MlpPolicy", object(), inline=True, **SETTINGS)
+    with pytest.raises(ValueError, match="Q2OptTest/NoSuch-v0"):
+        DistributedQ2Opt("MlpPolicy", "Q2OptTest/NoSuch-v0", inline=True, **SETTINGS)
+
+
+# ------------------------------------------------------------------ inline driver
+
+
+def _inline(seed):
+    run = DistributedQ2Opt(
+        "MlpPolicy",
+        REACH_ID,
+        env_kwargs={"max_steps": 2},
+        inline=True,
+        variant="q2r",
+        weight_sync_steps=5,
+        seed=seed,
+        **SETTINGS,
+    )
+    return run, run.learn(300, log_interval=1e9)
+
+
+def test_inline_run_is_reproducible_and_returns_an_ordinary_model(tmp_path):
+    run, model = _inline(3)
+    _, again = _inline(3)
+    a_state, b_state = model.policy.state_dict(), again.policy.state_dict()
+    for a, b in zip(a_state.values(), b_state.values(), strict=True):
+        assert th.equal(a, b)
+    assert run.num_timesteps >= 300 and model.num_timesteps == run.num_timesteps
+    spi = run.limiter.sampled / run.limiter.inserted
+    assert model._n_updates > 0 and spi <= run.limiter.samples_per_insert * 1.5
+    model.save(tmp_path / "m")
+    loaded = Q2Opt.load(tmp_path / "m")
+    obs = np.zeros((4, 3), np.float32)
+    np.testing.assert_array_equal(
+        loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0]
+    )
+    assert loaded.buffer_size == SETTINGS["buffer_size"]
