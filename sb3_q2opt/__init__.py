@@ -6,6 +6,7 @@ are").
 
 from __future__ import annotations
 
+from sb3_q2opt import envs  # noqa: F401 - registers sb3_q2opt/Reach-v0
 from sb3_q2opt.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, Q2OptPolicy
 from sb3_q2opt.q2opt import Q2Opt
 from sb3_q2opt.rollout import Episode, run_episodes

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import gymnasium as gym
-import numpy as np
 import pytest
-from gymnasium import spaces
+
+from sb3_q2opt.envs import REACH_ID, ReachEnv  # noqa: F401 - shared with the test modules
 
 #: Small Q2Opt settings that make a few hundred steps run in a second.
 FAST = dict(
@@ -21,47 +20,6 @@ FAST = dict(
 )
 
 
-class ReachEnv(gym.Env):
-    """One- or few-step task: move to the target shown in the observation and press terminate.
-
-    Action ``[x, y, terminate]`` (``binary_action_dims == (2,)``); reward 1 at the end if the
-    last ``(x, y)`` is within ``tol`` (max-norm) of the target, else 0; ``info["is_success"]``.
-    """
-
-    def __init__(self, max_steps: int = 1, tol: float = 0.4, image: int = 0, dict_obs=False):
-        self.max_steps, self.tol, self.image, self.dict_obs = max_steps, tol, image, dict_obs
-        vec = spaces.Box(-1, 1, (3,), np.float32)
-        if image:
-            img = spaces.Box(0, 255, (image, image, 3), np.uint8)
-            self.observation_space = spaces.Dict(image=img, state=vec) if dict_obs else img
-        else:
-            self.observation_space = vec
-        self.action_space = spaces.Box(-1, 1, (3,), np.float32)
-        self.binary_action_dims = (2,)
-
-    def _obs(self):
-        vec = np.r_[self.target, self.t / self.max_steps].astype(np.float32)
-        if not self.image:
-            return vec
-        img = np.zeros((self.image, self.image, 3), np.uint8)
-        cx, cy = ((self.target + 1) / 2 * (self.image - 1)).astype(int)
-        img[cy, cx] = 255
-        return {"image": img, "state": vec} if self.dict_obs else img
-
-    def reset(self, seed=None, options=None):
-        super().reset(seed=seed)
-        self.target = self.np_random.uniform(-1, 1, 2).astype(np.float32)
-        self.t = 0
-        return self._obs(), {}
-
-    def step(self, action):
-        self.t += 1
-        done = bool(action[2] > 0) or self.t >= self.max_steps
-        success = done and float(np.abs(action[:2] - self.target).max()) < self.tol
-        info = {"is_success": success} if done else {}
-        return self._obs(), float(success), done, False, info
-
-
 @pytest.fixture
 def reach_env():
     """The :class:`ReachEnv` class: ``reach_env(max_steps=2)`` builds one."""
@@ -72,9 +30,3 @@ def reach_env():
 def fast():
     """A copy of :data:`FAST`."""
     return dict(FAST)
-
-
-#: ReachEnv under a registered id, for what builds envs from an id (the distributed roles)
-REACH_ID = "Q2OptTest/Reach-v0"
-if REACH_ID not in gym.registry:
-    gym.register(REACH_ID, entry_point=ReachEnv)

@@ -169,8 +169,8 @@ def test_bad_counts_get_one_clear_error():
         DistributedQ2Opt("MlpPolicy", REACH_ID, inline=True, collectors=2, **SETTINGS)
     with pytest.raises(ValueError, match="registered env id"):
         DistributedQ2Opt("MlpPolicy", object(), inline=True, **SETTINGS)
-    with pytest.raises(ValueError, match="Q2OptTest/NoSuch-v0"):
-        DistributedQ2Opt("MlpPolicy", "Q2OptTest/NoSuch-v0", inline=True, **SETTINGS)
+    with pytest.raises(ValueError, match="sb3_q2opt/NoSuch-v0"):
+        DistributedQ2Opt("MlpPolicy", "sb3_q2opt/NoSuch-v0", inline=True, **SETTINGS)
 
 
 # ------------------------------------------------------------------ inline driver
