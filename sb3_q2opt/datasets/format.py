@@ -337,6 +337,32 @@ class _DatasetWriter:
             pass
         self._write_metadata()
 
+    @classmethod
+    def reopen(cls, dataset_id: str, data_path: str | os.PathLike | None = None) -> _DatasetWriter:
+        """The writer of an existing dataset, to append episodes after the committed ones (a
+        restarted process continues its episode database).
+
+        :raises DatasetError: no such dataset, or one not written by this writer
+        """
+        _check_dataset_id(dataset_id)
+        self = cls.__new__(cls)
+        self.dataset_id = dataset_id
+        self.dataset_dir = _datasets_root(data_path) / dataset_id
+        self.data_dir = self.dataset_dir / "data"
+        self.episode_dir = self.data_dir / _EPISODE_DIR
+        self.main_path = self.data_dir / _MAIN_FILE
+        self.meta_path = self.data_dir / _METADATA_FILE
+        if not self.meta_path.is_file() or not self.episode_dir.is_dir():
+            raise DatasetError(f"dataset {dataset_id!r}: no q2opt dataset at {self.dataset_dir}")
+        self.metadata = json.loads(self.meta_path.read_text())
+        if "q2opt" not in self.metadata:
+            raise DatasetError(f"dataset {dataset_id!r} was not written by q2opt; cannot append")
+        self.total_episodes = int(self.metadata.get("total_episodes", 0))
+        self.total_steps = int(self.metadata.get("total_steps", 0))
+        self._bytes = int(float(self.metadata.get("dataset_size", 0.0)) * 1e6)
+        self.metadata["q2opt"]["status"] = "collecting"
+        return self
+
     def _write_metadata(self) -> None:
         self.metadata["total_episodes"] = self.total_episodes
         self.metadata["total_steps"] = self.total_steps
@@ -361,6 +387,8 @@ class _DatasetWriter:
         tmp_main = self.data_dir / f".{_MAIN_FILE}.{uuid.uuid4().hex}.tmp"
         shutil.copyfile(self.main_path, tmp_main)
         with h5py.File(tmp_main, "r+") as f:
+            if f"episode_{i}" in f:  # left by a process killed before its metadata update
+                del f[f"episode_{i}"]
             f[f"episode_{i}"] = h5py.ExternalLink(f"{_EPISODE_DIR}/{name}", f"/{_EPISODE_GROUP}")
         os.replace(tmp_main, self.main_path)
         self.total_episodes = i + 1
