@@ -22,10 +22,25 @@ class ReachEnv(gym.Env):
 
     Action ``[x, y, terminate]`` (``binary_action_dims == (2,)``); reward 1 at the end if the
     last ``(x, y)`` is within ``tol`` (max-norm) of the target, else 0; ``info["is_success"]``.
+
+    :param max_steps: steps before the episode ends
+    :param tol: success radius
+    :param image: 0: a vector observation; N: an N×N RGB image showing the target
+    :param dict_obs: with ``image``: ``{"image", "state"}``
+    :param crash_every: fault injection: every this many steps (counted per instance) ``step``
+        raises ``RuntimeError`` (0: never)
     """
 
-    def __init__(self, max_steps: int = 1, tol: float = 0.4, image: int = 0, dict_obs=False):
+    def __init__(
+        self,
+        max_steps: int = 1,
+        tol: float = 0.4,
+        image: int = 0,
+        dict_obs: bool = False,
+        crash_every: int = 0,
+    ):
         self.max_steps, self.tol, self.image, self.dict_obs = max_steps, tol, image, dict_obs
+        self.crash_every, self.steps_taken = int(crash_every), 0
         vec = spaces.Box(-1, 1, (3,), np.float32)
         if image:
             img = spaces.Box(0, 255, (image, image, 3), np.uint8)
@@ -51,6 +66,9 @@ class ReachEnv(gym.Env):
         return self._obs(), {}
 
     def step(self, action):
+        self.steps_taken += 1
+        if self.crash_every and self.steps_taken % self.crash_every == 0:
+            raise RuntimeError(f"ReachEnv: injected crash at step {self.steps_taken}")
         self.t += 1
         done = bool(action[2] > 0) or self.t >= self.max_steps
         success = done and float(np.abs(action[:2] - self.target).max()) < self.tol

@@ -51,6 +51,16 @@ class DistributedQ2Opt:
         updaters act on the newest published version
     :param rebuild_env_every: a collector rebuilds its env every this many episodes (None: never)
     :param seed: the run's seed
+    :param address: a Ray cluster ("auto", "HOST:PORT", "ray://..."); None starts a local Ray
+        instance sized for this machine (or uses one this process already started)
+    :param run_dir: where the learner's checkpoint, the episode database and the run's counts
+        go (None: a new temporary folder); a folder of an earlier run resumes it
+    :param checkpoint_every: gradient steps between learner checkpoints (what a lost learner
+        loses at most)
+    :param max_batches_in_flight: sampled / labelled / queued batches at once (bounds the
+        object store: ~85 MB a batch of 64 at 472×472)
+    :param timeout: seconds any wait (a blocked insert or sample, a stalled run) lasts before it
+        is answered or reported
     :param q2opt_kwargs: every other :class:`~sb3_q2opt.Q2Opt` setting (variant, risk, ...)
     :raises ValueError: counts below 1, ``inline`` with K or M above 1, or an env id that does
         not exist (found here, not in a worker later)
@@ -69,11 +79,22 @@ class DistributedQ2Opt:
         weight_sync_steps: int = 20,
         rebuild_env_every: int | None = None,
         seed: int | None = None,
+        address: str | None = None,
+        run_dir: str | None = None,
+        checkpoint_every: int = 500,
+        max_batches_in_flight: int = 6,
+        timeout: float = 30.0,
         **q2opt_kwargs: Any,
     ) -> None:
         self.collectors = _count("collectors", collectors)
         self.bellman_updaters = _count("bellman_updaters", bellman_updaters)
         self.weight_sync_steps = _count("weight_sync_steps", weight_sync_steps)
+        self.checkpoint_every = _count("checkpoint_every", checkpoint_every)
+        self.max_batches_in_flight = _count("max_batches_in_flight", max_batches_in_flight, low=2)
+        if not isinstance(timeout, int | float) or not timeout > 0:
+            raise ValueError(f"timeout must be a number of seconds > 0, got {timeout!r}")
+        self.timeout = float(timeout)
+        self.address, self.run_dir = address, run_dir
         if rebuild_env_every is not None:
             _count("rebuild_env_every", rebuild_env_every)
         if inline and (self.collectors > 1 or self.bellman_updaters > 1):
@@ -100,10 +121,15 @@ class DistributedQ2Opt:
         gradient_steps = self.settings.get("gradient_steps", 1)
         if samples_per_insert is None:
             samples_per_insert = self.batch_size * max(int(gradient_steps), 1) / int(train_freq)
+        if not self.inline:
+            # Ray missing, or an address that cannot be reached: one line, here, not later
+            from sb3_q2opt.distributed.ray_driver import check_address  # needs q2opt[ray]
+
+            check_address(address)
         self.spec = EnvSpec(env, dict(env_kwargs or {})).probe()
         # a Q2Opt built here checks every other setting now, with the messages Q2Opt gives
         self._check = Learner(self.spec, policy, self.settings, seed)
-        max_steps = getattr(self.spec.make().spec, "max_episode_steps", None) or 100
+        max_steps = self.spec.max_episode_steps or 100
         self.limiter = SampleToInsertRatio(
             samples_per_insert,
             min_size_to_sample=max(self.learning_starts, 1),
@@ -113,6 +139,8 @@ class DistributedQ2Opt:
         )
         self.num_timesteps = 0
         self.episodes = 0
+        self.stats: dict[str, Any] = {}
+        self.actors: dict[str, Any] = {}  # the Ray actors while learn() runs
         self.model: Q2Opt | None = None
 
     # ---------------------------------------------------------------- inline mode
@@ -135,7 +163,9 @@ class DistributedQ2Opt:
         """
         total = _count("total_timesteps", total_timesteps)
         if not self.inline:
-            raise NotImplementedError("the Ray mode is not built yet; use inline=True")
+            from sb3_q2opt.distributed.ray_driver import learn_with_ray  # needs q2opt[ray]
+
+            return learn_with_ray(self, total, callback, log_interval)
         return self._learn_inline(total, callback, log_interval)
 
     def _learn_inline(self, total: int, callback: MaybeCallback, log_interval: float) -> Q2Opt:

@@ -72,6 +72,7 @@ class EnvSpec:
     observation_space: spaces.Space | None = None
     action_space: spaces.Space | None = None
     binary_dims: tuple[int, ...] = ()
+    max_episode_steps: int | None = None
 
     def make(self) -> gym.Env:
         return gym.make(self.env_id, **self.env_kwargs)
@@ -88,6 +89,7 @@ class EnvSpec:
         try:
             self.observation_space, self.action_space = env.observation_space, env.action_space
             self.binary_dims = tuple(binary_action_dims(env))
+            self.max_episode_steps = getattr(env.spec, "max_episode_steps", None)
         finally:
             env.close()
         return self

@@ -1,0 +1,418 @@
+"""The Ray mode of :class:`~sb3_q2opt.distributed.DistributedQ2Opt`: actors, the driver loop,
+faults, checkpoints and resume.
+
+The driver holds only references and small dicts: episodes go from collectors to the replay,
+batches from the replay to updaters to the learner, as references the driver passes on. What is
+in flight is capped (one call per collector, ``max_batches_in_flight`` batches). A dead actor's
+call raises in the driver; Ray restarts the actor (``max_restarts``) and the driver sends the
+work again: a collector's unfinished episode is lost and never counted; an updater's batch is
+labelled again by another; a learner continues from its checkpoint; a replay rebuilds itself
+from the episode database.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import tempfile
+import time
+import uuid
+from collections import deque
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+try:
+    import ray
+except ImportError as err:  # pragma: no cover - the message is the point
+    raise ImportError(
+        "the distributed mode needs Ray: pip install 'q2opt[ray]' (or pip install 'ray==2.61.0')"
+    ) from err
+
+from stable_baselines3.common.utils import configure_logger
+
+from sb3_q2opt.distributed.actors import (
+    CollectorActor,
+    LearnerActor,
+    ReplayActor,
+    UpdaterActor,
+    WeightStoreActor,
+)
+from sb3_q2opt.distributed.database import EpisodeDatabase
+from sb3_q2opt.distributed.roles import Weights
+
+if TYPE_CHECKING:
+    from sb3_q2opt.distributed.driver import DistributedQ2Opt
+    from sb3_q2opt.q2opt import Q2Opt
+
+__all__ = ["check_address", "init_ray", "learn_with_ray"]
+
+RUN_FILE = "run.json"
+DATASET_ID = "run/episodes-v0"
+_DIED = (ray.exceptions.RayActorError, ray.exceptions.ObjectLostError)
+
+
+def init_ray(address: str | None, num_cpus: int, object_store_memory: int) -> bool:
+    """Connect to Ray: the cluster at ``address``, or a local instance started here.
+
+    :return: whether this call started Ray (then the run shuts it down)
+    :raises ValueError: an address that cannot be reached, in one line
+    """
+    if ray.is_initialized():
+        return False
+    if address is None:
+        # Ray nices its workers to 15 by default: beside any busy process (another training
+        # run) an actor then starves (importing torch took 40 s instead of 2 on 2 busy cores)
+        os.environ.setdefault("RAY_worker_niceness", "0")
+        ray.init(
+            num_cpus=num_cpus,
+            include_dashboard=False,
+            object_store_memory=object_store_memory,
+            configure_logging=False,
+            log_to_driver=True,
+        )
+        return True
+    try:
+        ray.init(address=address, configure_logging=False)
+    except (ConnectionError, RuntimeError, ValueError) as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ValueError(f"cannot reach a Ray cluster at address={address!r}: {first}") from None
+    return True
+
+
+def check_address(address: str | None) -> None:
+    """Fail in seconds, in one line, where ``ray.init`` would wait minutes for a GCS that is
+    not there."""
+    if address is None or address == "auto":
+        return  # Ray itself says at once that no local instance runs
+    hostport = address.split("://", 1)[-1].rsplit("/", 1)[0]
+    host, _, port = hostport.rpartition(":")
+    if not host or not port.isdigit():
+        raise ValueError(f"address={address!r}: give 'auto', 'HOST:PORT' or 'ray://HOST:PORT'")
+    try:
+        with socket.create_connection((host, int(port)), timeout=5.0):
+            pass
+    except OSError as err:
+        raise ValueError(
+            f"cannot reach a Ray cluster at address={address!r}: {err.strerror or err}"
+        ) from None
+
+
+def _run_record(run: DistributedQ2Opt) -> dict[str, Any]:
+    return {
+        "env_id": run.spec.env_id,
+        "env_kwargs": run.spec.env_kwargs,
+        "variant": run.settings.get("variant", "q2f"),
+        "policy": run.policy if isinstance(run.policy, str) else "custom",
+    }
+
+
+def _check_resume(run_dir: Path, record: dict[str, Any]) -> dict[str, Any] | None:
+    """The saved record of an earlier run in ``run_dir`` (None: a new run there)."""
+    path = run_dir / RUN_FILE
+    if not path.exists():
+        if run_dir.exists() and any(run_dir.iterdir()):
+            raise ValueError(
+                f"run_dir {str(run_dir)!r} is not empty and holds no {RUN_FILE}: not a "
+                "checkpoint of a distributed run; give a new or empty folder"
+            )
+        return None
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"run_dir {str(run_dir)!r}: unreadable {RUN_FILE} ({err})") from None
+    for key in ("env_id", "env_kwargs", "variant", "policy"):
+        if json.dumps(saved.get(key), sort_keys=True) != json.dumps(record[key], sort_keys=True):
+            raise ValueError(
+                f"run_dir {str(run_dir)!r} belongs to another run: its {key} is "
+                f"{saved.get(key)!r}, this run's {record[key]!r}"
+            )
+    return saved
+
+
+def _write_record(run_dir: Path, record: dict[str, Any]) -> None:
+    tmp = run_dir / f".{RUN_FILE}.tmp"
+    tmp.write_text(json.dumps(record, indent=1, sort_keys=True))
+    os.replace(tmp, run_dir / RUN_FILE)
+
+
+class _Counters:
+    def __init__(self) -> None:
+        self.restarts = {"collector": 0, "updater": 0, "learner": 0, "replay": 0}
+        self.env_errors = 0
+        self.relabelled = 0
+        self.gradient_steps = 0
+        self.successes: deque[bool] = deque(maxlen=100)
+        self.collector_versions: dict[int, int] = {}
+        self.updater_versions: deque[int] = deque(maxlen=50)
+
+
+def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interval: float) -> Q2Opt:
+    """Train ``run`` for ``total`` env steps on Ray actors; returns the learner's model."""
+    from sb3_q2opt.distributed.driver import _callback
+
+    record = _run_record(run)
+    given = Path(run.run_dir) if run.run_dir else None
+    saved = None if given is None else _check_resume(given, record)  # before anything starts
+    k, m = run.collectors, run.bellman_updaters
+    started = init_ray(run.address, max(os.cpu_count() or 1, k + m + 1), 2 * 1024**3)
+    run_dir = given or Path(tempfile.mkdtemp(prefix="q2opt-run-"))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    learner_model = run._check.model
+    spec, policy, settings, seed = run.spec, run.policy, run.settings, run.seed
+    db_kwargs = {
+        "dataset_id": DATASET_ID,
+        "env_observation_space": spec.observation_space,
+        "action_space": spec.action_space,
+        "algorithm_observation_space": learner_model.observation_space,
+        "data_path": str(run_dir / "datasets"),
+        "metadata": {"env_id": spec.env_id, "variant": record["variant"]},
+    }
+    incarnation_base = 0
+    if saved is not None:
+        db = EpisodeDatabase(**db_kwargs)
+        ids = db.episode_ids()
+        incarnation_base = 1 + max((i[1] for i in ids), default=-1)
+    lim = run.limiter
+    limiter_kwargs = {
+        "samples_per_insert": lim.samples_per_insert,
+        "min_size_to_sample": lim.min_size_to_sample,
+        "error_buffer": lim.error_buffer,
+        "max_insert": lim.max_insert,
+        "max_sample": lim.max_sample,
+    }
+    restart = {"max_restarts": -1, "max_task_retries": 0}
+    tag = uuid.uuid4().hex[:8]
+    names = {"store": f"q2opt-store-{tag}", "replay": f"q2opt-replay-{tag}"}
+    store = WeightStoreActor.options(num_cpus=0, name=names["store"]).remote(incarnation_base)
+    replay = ReplayActor.options(num_cpus=0, name=names["replay"], **restart).remote(
+        run.buffer_size, limiter_kwargs, db_kwargs, run.timeout
+    )
+    learner = LearnerActor.options(num_cpus=1, **restart).remote(
+        spec,
+        policy,
+        settings,
+        seed,
+        names["store"],
+        run.weight_sync_steps,
+        str(run_dir),
+        run.checkpoint_every,
+    )
+    ray.get([learner.__ray_ready__.remote(), replay.__ray_ready__.remote()])
+    collectors = [
+        CollectorActor.options(num_cpus=1, **restart).remote(
+            i, spec, policy, settings, seed, names["replay"], names["store"], run.rebuild_env_every
+        )
+        for i in range(k)
+    ]
+    updaters = [
+        UpdaterActor.options(num_cpus=1, **restart).remote(
+            j, spec, policy, settings, seed, names["store"]
+        )
+        for j in range(m)
+    ]
+    # the live handles, for callbacks that watch or fault-inject (tests); cleared at the end
+    run.actors = {
+        "store": store,
+        "replay": replay,
+        "learner": learner,
+        "collectors": collectors,
+        "updaters": updaters,
+    }
+    stats = ray.get(replay.stats.remote())
+    run.num_timesteps = int(stats["inserted"])
+    run.episodes = int(stats["episodes"])
+    _write_record(run_dir, {**record, "num_timesteps": run.num_timesteps})
+    learner_model.set_logger(
+        configure_logger(settings.get("verbose", 0), settings.get("tensorboard_log"), "Ray", True)
+    )
+    cb = _callback(callback, learner_model)
+    cb.on_training_start(locals(), globals())
+    counters = _Counters()
+    collect: dict[Any, int] = {}
+    labels: dict[Any, tuple[Any, Any, int]] = {}  # status ref -> (batch ref, labelled, tries)
+    ready: deque[Any] = deque()  # labelled refs waiting for the learner
+    fits: deque[Any] = deque()
+    sample_seed = 0 if seed is None else int(seed) * 1_000_003
+    next_updater = 0
+    start = last_log = last_progress = time.time()
+    version_seen = -1
+    batch = run.batch_size
+
+    def submit_collect(i: int) -> None:
+        collect[collectors[i].collect.remote(run.num_timesteps)] = i
+
+    def submit_label(batch_ref: Any, tries: int = 0) -> None:
+        nonlocal next_updater
+        j = next_updater % m
+        next_updater += 1
+        status, labelled = updaters[j].label.options(num_returns=2).remote(batch_ref)
+        labels[status] = (batch_ref, labelled, tries)
+
+    def in_flight() -> int:
+        return len(labels) + len(ready) + len(fits)
+
+    for i in range(k):
+        submit_collect(i)
+    try:
+        while run.num_timesteps < total:
+            while in_flight() < run.max_batches_in_flight and len(fits) < 2:
+                if ready:
+                    fits.append(learner.fit.remote(ready.popleft(), run.num_timesteps))
+                elif len(labels) < 2 * m:
+                    sample_seed += 1
+                    submit_label(replay.sample.remote(batch, sample_seed))
+                else:
+                    break
+            done, _ = ray.wait(
+                [*collect, *labels, *fits], num_returns=1, timeout=1.0, fetch_local=True
+            )
+            for ref in done:
+                if ref in collect:
+                    i = collect.pop(ref)
+                    try:
+                        out = ray.get(ref)
+                    except _DIED:
+                        counters.restarts["collector"] += 1
+                        out = None
+                    except ray.exceptions.RayTaskError as err:
+                        raise RuntimeError(
+                            f"collector {i}'s env keeps failing: {err.cause!r}"
+                        ) from None
+                    if out is not None:
+                        counters.env_errors += out["env_error"] is not None
+                        counters.collector_versions[i] = out["version"]
+                        if out["inserted"] is not None:
+                            run.num_timesteps = max(run.num_timesteps, int(out["inserted"]))
+                            counters.successes.extend(
+                                bool(s) for s in out["successes"] if s is not None
+                            )
+                            run.episodes += len(out["successes"])
+                            last_progress = time.time()
+                    if run.num_timesteps < total:
+                        submit_collect(i)
+                elif ref in labels:
+                    batch_ref, labelled, tries = labels.pop(ref)
+                    try:
+                        status = ray.get(ref)
+                    except (*_DIED, ray.exceptions.RayTaskError):
+                        # an updater died (or the replay under the batch's sample): the same
+                        # batch is labelled again by the next updater, once
+                        counters.restarts["updater"] += 1
+                        if tries == 0:
+                            counters.relabelled += 1
+                            submit_label(batch_ref, tries + 1)
+                        continue
+                    if status is None:  # the replay's sample timed out, or it restarted
+                        continue
+                    counters.updater_versions.append(status)
+                    ready.append(labelled)
+                else:
+                    fits.remove(ref)
+                    try:
+                        out = ray.get(ref)
+                    except _DIED:
+                        counters.restarts["learner"] += 1
+                        continue
+                    except ray.exceptions.RayTaskError as err:
+                        if isinstance(err.cause, _DIED):  # the replay died under its sample
+                            counters.restarts["replay"] += 1
+                            continue
+                        raise
+                    counters.gradient_steps = max(counters.gradient_steps, out["gradient_steps"])
+                    last_progress = time.time()
+            if done:
+                learner_model.num_timesteps = run.num_timesteps
+                if callback is not None:
+                    version_seen = _refresh(store, learner_model, version_seen)
+                if not cb.on_step():
+                    break
+            now = time.time()
+            if now - last_progress > max(3 * run.timeout, 60.0):
+                raise RuntimeError(
+                    f"the distributed run made no progress for {now - last_progress:.0f} s "
+                    f"(env steps {run.num_timesteps}, gradient steps {counters.gradient_steps}); "
+                    "see the Ray logs"
+                )
+            if now - last_log >= log_interval:
+                _log(run, learner_model, replay, learner, store, counters, start)
+                _write_record(run_dir, {**record, "num_timesteps": run.num_timesteps})
+                last_log = now
+        # the last steps: let the queued gradient steps finish, keep their result
+        for ref in list(fits):
+            try:
+                out = ray.get(ref)
+                counters.gradient_steps = max(counters.gradient_steps, out["gradient_steps"])
+            except (*_DIED, ray.exceptions.RayTaskError):
+                pass
+        ray.get(learner.checkpoint.remote())
+        final = ray.get(learner.state.remote())
+        run._check.restore(final["learner"])
+        stats = ray.get(replay.stats.remote())
+        run.num_timesteps = max(run.num_timesteps, int(stats["inserted"]))
+        run.stats = {**stats, **{f"restarts_{k}": v for k, v in counters.restarts.items()}}
+        run.stats.update(
+            gradient_steps=run._check.gradient_steps,
+            env_errors=counters.env_errors,
+            relabelled=counters.relabelled,
+            incarnations=ray.get(store.restarts.remote()),
+            run_dir=str(run_dir),
+        )
+        _log(run, learner_model, replay, learner, store, counters, start)
+        _write_record(run_dir, {**record, "num_timesteps": run.num_timesteps})
+        ray.get(replay.close.remote())
+    finally:
+        cb.on_training_end()
+        run.actors = {}
+        for actor in [*collectors, *updaters, learner, replay, store]:
+            ray.kill(actor, no_restart=True)
+        if started:
+            ray.shutdown()
+    run.model = run._result(run._check)
+    run.model.num_timesteps = run.num_timesteps
+    return run.model
+
+
+def _refresh(store: Any, model: Q2Opt, seen: int) -> int:
+    """Give the driver's model the newest weights (for callbacks that evaluate it)."""
+    weights: Weights | None = ray.get(store.get.remote(seen))
+    if weights is None:
+        return seen
+    policy = model.policy
+    policy.critic.load_state_dict(weights.critic)
+    policy.critic_target1.load_state_dict(weights.target1)
+    policy.critic_target2.load_state_dict(weights.target2)
+    return weights.version
+
+
+def _log(run, model, replay, learner, store, counters: _Counters, start: float) -> None:
+    elapsed = max(time.time() - start, 1e-9)
+    stats = ray.get(replay.stats.remote())
+    train = ray.get(learner.stats.remote())
+    version = ray.get(store.version.remote())
+    log = model.logger
+    log.record("time/total_timesteps", run.num_timesteps)
+    log.record("time/elapsed_s", elapsed)
+    log.record("distributed/env_steps_per_s", run.num_timesteps / elapsed)
+    log.record("distributed/gradient_steps", train["gradient_steps"])
+    log.record("distributed/gradient_steps_per_s", train["gradient_steps"] / elapsed)
+    log.record("distributed/samples_per_insert", stats["sampled"] / max(stats["inserted"], 1))
+    log.record("distributed/replay_size", stats["size"])
+    log.record("distributed/weights_version", version)
+    if counters.collector_versions:
+        lag = version - min(counters.collector_versions.values())
+        log.record("distributed/collector_weights_lag", lag)
+    if counters.updater_versions:
+        log.record(
+            "distributed/updater_weights_lag", version - float(np.mean(counters.updater_versions))
+        )
+    for key, value in counters.restarts.items():
+        log.record(f"distributed/restarts_{key}", value)
+    if counters.successes:
+        log.record("rollout/success_rate", float(np.mean(counters.successes)))
+    for key, value in train.items():
+        if key not in ("gradient_steps", "time"):
+            log.record(f"train/{key}", value)
+    log.dump(run.num_timesteps)
