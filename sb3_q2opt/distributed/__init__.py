@@ -3,6 +3,7 @@ and a weight store. The roles are plain classes (:mod:`.roles`); :class:`Distrib
 them, in this process (``inline=True``: one of each, reproducible for a seed) or as Ray actors.
 """
 
+from sb3_q2opt.distributed.database import EpisodeDatabase
 from sb3_q2opt.distributed.driver import DistributedQ2Opt
 from sb3_q2opt.distributed.episodes import EpisodeRecord, EpisodeRecorder
 from sb3_q2opt.distributed.ratelimit import SampleToInsertRatio
@@ -13,6 +14,7 @@ __all__ = [
     "Collector",
     "DistributedQ2Opt",
     "EnvSpec",
+    "EpisodeDatabase",
     "EpisodeRecord",
     "EpisodeRecorder",
     "EpisodeReplay",

@@ -355,6 +355,8 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
         run.stats = {**stats, **{f"restarts_{k}": v for k, v in counters.restarts.items()}}
         run.stats.update(
             gradient_steps=run._check.gradient_steps,
+            weights_version=ray.get(store.version.remote()),
+            restored_at=final["restored_at"],
             env_errors=counters.env_errors,
             relabelled=counters.relabelled,
             incarnations=ray.get(store.restarts.remote()),

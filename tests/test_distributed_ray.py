@@ -1,0 +1,232 @@
+"""The distributed run on a local Ray instance (one per module): a smoke run with exact accounting,
+each role killed mid-run, a crashing env, resume, a `ray start --head` cluster by address, and
+the one-line errors. ReachEnv, vector observations: the point is the system, not the learning."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from conftest import REACH_ID  # noqa: E402
+from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
+
+from sb3_q2opt import Q2Opt  # noqa: E402
+from sb3_q2opt.distributed import DistributedQ2Opt, EpisodeDatabase  # noqa: E402
+from sb3_q2opt.distributed.ray_driver import DATASET_ID  # noqa: E402
+
+SETTINGS = dict(
+    batch_size=8,
+    buffer_size=300,
+    learning_starts=20,
+    exploration_steps=50,
+    exploration_policy="random",
+    cem_samples=8,
+    cem_elites=2,
+    n_quantiles=None,
+    variant="q2f",
+)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def local_ray():
+    os.environ.setdefault("RAY_worker_niceness", "0")
+    ray.init(num_cpus=6, include_dashboard=False, configure_logging=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def _run(tmp_path, **kwargs):
+    settings = {**SETTINGS, **kwargs.pop("settings", {})}
+    kwargs.setdefault("env_kwargs", {"max_steps": 2})
+    return DistributedQ2Opt(
+        "MlpPolicy",
+        REACH_ID,
+        seed=0,
+        run_dir=str(tmp_path / "run"),
+        checkpoint_every=50,
+        weight_sync_steps=10,
+        **kwargs,
+        **settings,
+    )
+
+
+def _database(run):
+    spec = run.spec
+    model = run._check.model
+    return EpisodeDatabase(
+        DATASET_ID,
+        spec.observation_space,
+        spec.action_space,
+        model.observation_space,
+        data_path=os.path.join(run.run_dir, "datasets"),
+    )
+
+
+def _check_accounting(run):
+    stats = run.stats
+    assert stats["inserted"] == stats["database_steps"] == run.num_timesteps
+    ids = _database(run).episode_ids()
+    assert len(ids) == len(set(ids)) == stats["database_episodes"]
+    return ids
+
+
+class KillAt(BaseCallback):
+    """Kill one actor of the running ``run`` once, after ``at`` env steps (Ray restarts it)."""
+
+    def __init__(self, run, role: str, at: int = 150):
+        super().__init__()
+        self.run, self.role, self.at, self.killed_at = run, role, at, None
+
+    def _on_step(self) -> bool:
+        if self.killed_at is None and self.run.num_timesteps >= self.at:
+            actor = self.run.actors[self.role]
+            actor = actor[0] if isinstance(actor, list) else actor
+            ray.kill(actor, no_restart=False)
+            self.killed_at = self.run.num_timesteps
+        return True
+
+
+def test_smoke_two_collectors_accounting_and_an_ordinary_model(tmp_path):
+    run = _run(tmp_path, collectors=2, bellman_updaters=1)
+    model = run.learn(400, log_interval=1e9)
+    stats = run.stats
+    assert run.num_timesteps >= 400 and model.num_timesteps == run.num_timesteps
+    assert stats["gradient_steps"] > 50 and stats["weights_version"] > 3
+    ids = _check_accounting(run)
+    assert {c for c, _, _ in ids} == {0, 1}  # both collectors' episodes arrived
+    achieved = stats["sampled"] / stats["inserted"]
+    assert 0.5 * run.limiter.samples_per_insert < achieved < 1.5 * run.limiter.samples_per_insert
+    model.save(tmp_path / "model")
+    loaded = Q2Opt.load(tmp_path / "model")
+    obs = np.zeros((3, 3), np.float32)
+    np.testing.assert_array_equal(
+        loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0]
+    )
+
+
+@pytest.mark.parametrize("role", ["collectors", "updaters", "learner", "replay"])
+def test_a_killed_role_restarts_and_loses_at_most_what_the_table_says(tmp_path, role):
+    run = _run(tmp_path, collectors=2, bellman_updaters=2 if role == "updaters" else 1)
+    kill = KillAt(run, role)
+    run.learn(500, callback=kill, log_interval=1e9)
+    assert kill.killed_at is not None and run.num_timesteps >= 500
+    stats = run.stats
+    _check_accounting(run)  # exactly once: nothing acknowledged was lost or doubled
+    if role == "collectors":
+        assert stats["incarnations"]["collector-0"] == 1  # a new incarnation, new episode ids
+        ids = _database(run).episode_ids()
+        assert any(inc == 1 for c, inc, _ in ids if c == 0)
+    elif role == "updaters":
+        assert stats["incarnations"]["updater-0"] == 1
+    elif role == "learner":
+        assert stats["incarnations"]["learner"] == 1
+        assert stats["restored_at"] is not None and stats["restored_at"] % 50 == 0
+        assert stats["gradient_steps"] > stats["restored_at"]
+    else:
+        assert stats["rebuilt_from_database"] > 0
+
+
+def test_a_crashing_env_inside_a_collector_is_rebuilt(tmp_path):
+    run = _run(tmp_path, env_kwargs={"max_steps": 2, "crash_every": 15})
+    run.learn(200, log_interval=1e9)
+    assert run.stats["env_errors"] >= 3
+    _check_accounting(run)
+
+
+def test_resume_continues_counts_weights_and_replay(tmp_path):
+    first = _run(tmp_path)
+    first.learn(200, log_interval=1e9)
+    steps, grads = first.num_timesteps, first.stats["gradient_steps"]
+    first.model.save(tmp_path / "first")
+    again = _run(tmp_path)
+    model = again.learn(400, log_interval=1e9)
+    assert again.stats["rebuilt_from_database"] == first.stats["database_episodes"]
+    assert again.num_timesteps >= 400 and again.stats["gradient_steps"] > grads
+    ids = _check_accounting(again)
+    assert len(ids) > first.stats["database_episodes"] and again.num_timesteps > steps
+    model.save(tmp_path / "resumed")
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "q2opt.cli",
+            "eval",
+            str(tmp_path / "resumed.zip"),
+            "--env",
+            REACH_ID,
+            "--episodes",
+            "5",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "success rate" in out.stdout
+
+
+def test_resume_refuses_another_runs_folder(tmp_path):
+    run = _run(tmp_path)
+    run.learn(60, log_interval=1e9)
+    other = _run(tmp_path, settings={"variant": "q2r"})
+    with pytest.raises(ValueError, match="belongs to another run: its variant"):
+        other.learn(100)
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "file").write_text("x")
+    junk = DistributedQ2Opt("MlpPolicy", REACH_ID, run_dir=str(tmp_path / "junk"), **SETTINGS)
+    with pytest.raises(ValueError, match="not a checkpoint of a distributed run"):
+        junk.learn(100)
+
+
+def test_a_cluster_started_with_ray_start_is_reached_by_address(tmp_path):
+    env = {**os.environ, "RAY_worker_niceness": "0"}
+    port = 6391
+    start = [
+        "ray",
+        "start",
+        "--head",
+        f"--port={port}",
+        "--num-cpus=4",
+        "--include-dashboard=false",
+        "--disable-usage-stats",
+    ]
+    subprocess.run(start, check=True, capture_output=True, timeout=120, env=env)
+    try:
+        script = textwrap.dedent(f"""
+            from sb3_q2opt.distributed import DistributedQ2Opt
+            run = DistributedQ2Opt("MlpPolicy", {REACH_ID!r}, env_kwargs={{"max_steps": 2}},
+                                   address="127.0.0.1:{port}", seed=0, **{SETTINGS!r})
+            model = run.learn(100, log_interval=1e9)
+            print("steps", run.num_timesteps, "grads", run.stats["gradient_steps"])
+        """)
+        out = subprocess.run(
+            [sys.executable, "-c", script],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env=env,
+            cwd=tmp_path,
+        )
+        assert out.returncode == 0, out.stderr[-3000:]
+        assert "steps 1" in out.stdout
+    finally:
+        subprocess.run(["ray", "stop", "--force"], capture_output=True, timeout=120)
+
+
+def test_bad_input_gets_one_line(tmp_path):
+    with pytest.raises(ValueError, match="cannot reach a Ray cluster at address='127.0.0.1:1'"):
+        DistributedQ2Opt("MlpPolicy", REACH_ID, address="127.0.0.1:1", **SETTINGS)
+    with pytest.raises(ValueError, match="give 'auto', 'HOST:PORT'"):
+        DistributedQ2Opt("MlpPolicy", REACH_ID, address="nowhere", **SETTINGS)
+    with pytest.raises(ValueError, match="bellman_updaters must be an int >= 1"):
+        DistributedQ2Opt("MlpPolicy", REACH_ID, bellman_updaters=0, **SETTINGS)
+    with pytest.raises(ValueError, match="NoSuchEnv-v9"):
+        DistributedQ2Opt("MlpPolicy", "NoSuchEnv-v9", **SETTINGS)
+    assert not (tmp_path / "run").exists()
