@@ -93,21 +93,34 @@ def split_episodes(episodes: list[Any], held_out: float, seed: int) -> tuple[lis
     return [episodes[i] for i in order[n_test:]], [episodes[i] for i in order[:n_test]]
 
 
-def fill_buffer(model: Q2Opt, episodes: list[Any]) -> int:
+def fill_buffer(model: Q2Opt, episodes: list[Any], monte_carlo: bool = False) -> int:
     """Add every transition of ``episodes`` to ``model.replay_buffer``, actions as Q2Opt stores
-    them (scaled, binary dimensions ±1)."""
+    them (scaled, binary dimensions ±1).
+
+    With ``monte_carlo`` each transition's reward is its discounted return to the episode's end
+    and every transition is terminal: the critic then regresses on Monte Carlo returns
+    (supervised, no bootstrapping) -- what the observation can tell at best with this data.
+    """
     # the model's env transposes images to channels-first (VecTransposeImage), as its buffer holds
     transpose = getattr(model.env, "transpose_observations", lambda obs: obs)
     n = 0
     for ep in episodes:
         actions = model.policy.canonical(model.policy.scale_action(np.asarray(ep.actions)))
+        rewards = np.asarray(ep.rewards, dtype=np.float64)
+        if monte_carlo:
+            returns = np.zeros_like(rewards)
+            running = 0.0
+            for t in reversed(range(len(rewards))):
+                running = rewards[t] + model.gamma * running
+                returns[t] = running
+            rewards = returns
         for t in range(len(ep.rewards)):
-            done = bool(ep.terminations[t] or ep.truncations[t])
+            done = monte_carlo or bool(ep.terminations[t] or ep.truncations[t])
             model.replay_buffer.add(
                 transpose(_stack([_at(ep.observations, t)])),
                 transpose(_stack([_at(ep.observations, t + 1)])),
                 actions[t : t + 1],
-                np.array([ep.rewards[t]], dtype=np.float32),
+                np.array([rewards[t]], dtype=np.float32),
                 np.array([done]),
                 [{}],
             )
@@ -150,6 +163,7 @@ def run_probe(
     eval_every: int,
     seed: int,
     rollouts: int = 0,
+    monte_carlo: bool = False,
 ) -> list[dict[str, Any]]:
     """Train one critic on ``train`` and score it on ``test`` every ``eval_every`` steps."""
     policy = (
@@ -164,7 +178,7 @@ def run_probe(
         **{"buffer_size": n_transitions + 2, "learning_starts": 0, **settings},
     )
     model.set_logger(configure(None, []))
-    fill_buffer(model, train)
+    fill_buffer(model, train, monte_carlo)
     final, close = probe_points(test, 0), probe_points(test, 1)
     rows, done, start = [], 0, time.perf_counter()
     while done < steps:
@@ -229,6 +243,12 @@ def main() -> None:
     p.add_argument("--cache", default="runs/probe_cache", help="where the dataset is kept")
     p.add_argument("--rollouts", type=int, default=0, help="greedy episodes per evaluation")
     p.add_argument("--out", default=None, help="write the rows as json here")
+    p.add_argument(
+        "--targets",
+        choices=("td", "mc"),
+        default="td",
+        help="td: Q2Opt's Bellman targets; mc: regress on Monte Carlo returns (supervised)",
+    )
     args = p.parse_args()
     th.set_num_threads(args.threads)
     env_kwargs = {"image_size": args.image_size, "obs_mode": args.obs_mode}
@@ -239,7 +259,8 @@ def main() -> None:
     print(
         f"{args.env} {args.obs_mode} {args.image_size}px: {len(episodes)} scripted episodes "
         f"(epsilon {args.epsilon:g}) "
-        f"(success {rate:.2f}), {len(train)} train / {len(test)} held out; settings {settings}"
+        f"(success {rate:.2f}), {len(train)} train / {len(test)} held out; settings {settings}; "
+        f"targets {args.targets}"
     )
     env = gym.make(args.env, **env_kwargs)
     rows = []
@@ -254,6 +275,7 @@ def main() -> None:
             args.eval_every,
             args.seed,
             args.rollouts,
+            args.targets == "mc",
         )
     env.close()
     if args.out:

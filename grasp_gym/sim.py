@@ -119,15 +119,19 @@ class Sim:
     """One pybullet client with a fixed time step, named bodies and a renderer.
 
     :param renderer: ``"auto"`` (EGL for images of at least :data:`AUTO_EGL_MIN_SIZE` pixels when
-        the plugin loads, else TinyRenderer), ``"egl"`` (error if the plugin cannot load) or
-        ``"tiny"``.
+        the plugin loads and no other live Sim of this process uses it, else TinyRenderer),
+        ``"egl"`` (error if the plugin cannot load, or another live Sim uses it: pybullet's EGL
+        plugin allows one per process) or ``"tiny"``.
     :param image_size: the side of the square images :meth:`render` will mostly produce; only used
         by ``renderer="auto"`` to pick the faster renderer.
     :param time_step: physics time step (s).
     :param solver_iterations: constraint-solver iterations per time step.
     :param gravity: gravitational acceleration along z (m/s^2).
-    :raises ValueError: unknown renderer, or ``"egl"`` requested where the plugin does not load.
+    :raises ValueError: unknown renderer, or ``"egl"`` requested where the plugin does not load
+        or is in use by another Sim of this process.
     """
+
+    _egl_users = 0  # live Sims of this process that loaded the EGL plugin (at most one)
 
     def __init__(
         self,
@@ -156,8 +160,21 @@ class Sim:
             )
         self._egl_plugin = -1
         want_egl = renderer == "egl" or (renderer == "auto" and image_size >= AUTO_EGL_MIN_SIZE)
+        if want_egl and Sim._egl_users > 0:
+            # pybullet's EGL plugin holds one display per process: disconnecting any client that
+            # loaded it destroys the others' too (their next image is a segfault)
+            if renderer == "egl":
+                self.close()
+                raise ValueError(
+                    "renderer='egl': another simulation in this process already renders with "
+                    "pybullet's EGL plugin, which allows one per process (closing either would "
+                    "crash the other); close it first, or use renderer='auto' or 'tiny' here"
+                )
+            want_egl = False
         if want_egl:
             self._egl_plugin = self._load_egl()
+            if self._egl_plugin >= 0:
+                Sim._egl_users += 1
             if self._egl_plugin < 0 and renderer == "egl":
                 self.close()
                 raise ValueError(
@@ -215,6 +232,8 @@ class Sim:
             client.disconnect()
         except pybullet.error:
             pass
+        if self._egl_plugin >= 0:
+            Sim._egl_users -= 1
         self._egl_plugin = -1
         self.bodies.clear()
         self._shape_cache.clear()

@@ -42,6 +42,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.preprocessing import is_image_space
 
 import grasp_gym  # registers BinGrasp-v1; its evaluate_without_replacement
+from q2opt.distributed_cli import add_distributed_arguments, distributed_run
 from q2opt.evaluation import (
     EvalCsvCallback,
     evaluate,
@@ -149,8 +150,8 @@ def _show_bar(args: argparse.Namespace) -> bool:
 def _line_writer(args: argparse.Namespace) -> Callable[[str], None] | None:
     """Where progress lines go: stdout when it is not a terminal; None on one or with
     ``--no-progress``."""
-    if args.no_progress or sys.stdout.isatty():
-        return None
+    if args.no_progress or (sys.stdout.isatty() and not getattr(args, "distributed", False)):
+        return None  # (distributed runs print lines on a terminal too: no bar there)
     return _print
 
 
@@ -225,7 +226,6 @@ def cmd_train(args: argparse.Namespace) -> int:
     eval_env = _make_env(args.env, env_kwargs)  # validates the env arguments before anything else
     names = ("env", "variant", "risk", "timesteps", "preset", "n_envs", "device", "out")
     _header("train", args, *names, env_kwargs=env_kwargs)
-    env = make_vec_env(args.env, n_envs=args.n_envs, seed=args.seed, env_kwargs=env_kwargs)
     model_kwargs: dict[str, Any] = {
         **(recipe_model if args.preset == "cpu" else {}),
         **PRESETS[args.preset],
@@ -242,12 +242,17 @@ def cmd_train(args: argparse.Namespace) -> int:
         model_kwargs.update(parse_settings(args.set))
     except ValueError as exc:
         raise CliError(f"--set: {exc}") from exc
+    run = None
     try:
-        model = Q2Opt(_policy_name(env.observation_space), env, **model_kwargs)
-    except (ValueError, TypeError) as exc:  # a bad value, or an unknown --set name
-        env.close()
+        if args.distributed:
+            run = distributed_run(args, env_kwargs, model_kwargs, out, eval_env.observation_space)
+            model = run._check.model
+        else:
+            env = make_vec_env(args.env, n_envs=args.n_envs, seed=args.seed, env_kwargs=env_kwargs)
+            model = Q2Opt(_policy_name(env.observation_space), env, **model_kwargs)
+    except (ValueError, TypeError, ImportError) as exc:  # a bad value, an unknown --set name
         eval_env.close()
-        raise CliError(str(exc)) from exc
+        raise CliError(str(exc).strip().splitlines()[0]) from exc
     setattr(model, ENV_INFO_KEY, {"id": args.env, "kwargs": env_kwargs})
     model.set_logger(
         configure(
@@ -279,8 +284,12 @@ def cmd_train(args: argparse.Namespace) -> int:
             )
         )
     t0 = time.time()
-    model.learn(total_timesteps=args.timesteps, callback=callbacks, progress_bar=_show_bar(args))
-    env.close()
+    if run is not None:
+        model = run.learn(args.timesteps, callback=callbacks, log_interval=PROGRESS_SECONDS)
+        setattr(model, ENV_INFO_KEY, {"id": args.env, "kwargs": env_kwargs})
+    else:
+        model.learn(args.timesteps, callback=callbacks, progress_bar=_show_bar(args))
+        env.close()
     model_path = out / "model.zip"
     model.save(model_path, include=[ENV_INFO_KEY])
     (out / "config.json").write_text(
@@ -568,6 +577,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--dataset", default=None, help="train offline from this Minari dataset id")
     t.add_argument("--gradient-steps", type=_positive_int, default=1000)
     t.add_argument("--verbose", action="store_true", help="also print SB3's logger to stdout")
+    add_distributed_arguments(t)
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser("eval", help="print a saved model's success rate")

@@ -237,3 +237,25 @@ def test_close_twice_and_use_after_close():
     assert not s.connected
     with pytest.raises(RuntimeError, match="closed"):
         s.step()
+
+
+def test_a_second_sim_in_a_process_never_shares_the_egl_plugin():
+    # pybullet's EGL plugin holds one display per process: closing a second EGL client used to
+    # destroy the first one's, whose next image was a segfault
+    first = Sim(renderer="auto", image_size=200)
+    if first.renderer != "egl":
+        first.close()
+        pytest.skip("pybullet's EGL plugin does not load here")
+    try:
+        second = Sim(renderer="auto", image_size=200)
+        assert second.renderer == "tiny"
+        with pytest.raises(ValueError, match="allows one per process"):
+            Sim(renderer="egl", image_size=200)
+        second.close()
+        camera = Camera(eye=(0.0, -1.0, 1.0), target=(0.0, 0.0, 0.0))
+        assert first.render(camera, 32).shape == (32, 32, 3)  # still alive
+    finally:
+        first.close()
+    third = Sim(renderer="auto", image_size=200)  # the plugin is free again
+    assert third.renderer == "egl"
+    third.close()

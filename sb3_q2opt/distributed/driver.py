@@ -12,10 +12,10 @@ import time
 from typing import Any
 
 import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.common.utils import configure_logger
 
+from sb3_q2opt.distributed.callbacks import as_callback, step_callbacks
 from sb3_q2opt.distributed.ratelimit import SampleToInsertRatio
 from sb3_q2opt.distributed.replay import EpisodeReplay
 from sb3_q2opt.distributed.roles import Collector, EnvSpec, Learner, Updater
@@ -188,27 +188,30 @@ class DistributedQ2Opt:
         collector.set_weights(weights)
         updater.set_weights(weights)
         model._setup_learn(total, None, True, "DistributedQ2Opt", False)
-        model.set_logger(
-            configure_logger(
-                self.settings.get("verbose", 0),
-                self.settings.get("tensorboard_log"),
-                "DistributedQ2Opt",
-                True,
+        if not model._custom_logger:  # the caller's logger (e.g. q2opt train's csv) stays
+            model.set_logger(
+                configure_logger(
+                    self.settings.get("verbose", 0),
+                    self.settings.get("tensorboard_log"),
+                    "DistributedQ2Opt",
+                    True,
+                )
             )
-        )
-        cb = _callback(callback, model)
+        cb = as_callback(callback, model)
         cb.on_training_start(locals(), globals())
         start, last_log = time.time(), time.time()
         try:
             while self.num_timesteps < total:
                 if self.limiter.can_insert():
+                    before, successes = self.num_timesteps, []
                     for episode in collector.run_episodes(1, self.num_timesteps):
                         if replay.add_episode(episode):
                             self.limiter.insert(len(episode))
                             self.num_timesteps += len(episode)
                             self.episodes += 1
-                    model.num_timesteps = self.num_timesteps
-                    if not cb.on_step():
+                            successes.append(episode.success)
+                    _, go_on = step_callbacks(cb, model, before, self.num_timesteps, successes)
+                    if not go_on:
                         break
                 while self.limiter.can_sample(self.batch_size):
                     labelled = updater.label(replay.sample(self.batch_size, rng))
@@ -255,14 +258,3 @@ class DistributedQ2Opt:
             model.n_steps = int(self.settings["n_steps"])
         model.env = None
         return model
-
-
-def _callback(callback: MaybeCallback, model: Q2Opt) -> BaseCallback:
-    if isinstance(callback, list):
-        callback = CallbackList(callback)
-    elif callback is None:
-        callback = CallbackList([])
-    elif not isinstance(callback, BaseCallback):
-        callback = ConvertCallback(callback)
-    callback.init_callback(model)
-    return callback

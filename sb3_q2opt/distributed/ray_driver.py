@@ -40,6 +40,7 @@ from sb3_q2opt.distributed.actors import (
     UpdaterActor,
     WeightStoreActor,
 )
+from sb3_q2opt.distributed.callbacks import as_callback, step_callbacks
 from sb3_q2opt.distributed.database import EpisodeDatabase
 from sb3_q2opt.distributed.roles import Weights
 
@@ -100,6 +101,25 @@ def check_address(address: str | None) -> None:
         ) from None
 
 
+def _started(actors: dict[str, Any], timeout: float) -> None:
+    """Wait until every actor has started; a constructor that raised (an env that cannot be
+    built in a worker, a bad setting) is one clear error here, not a stall later."""
+    refs = {name: actor.__ray_ready__.remote() for name, actor in actors.items()}
+    for name, ref in refs.items():
+        try:
+            ray.get(ref, timeout=timeout)
+        except ray.exceptions.GetTimeoutError:
+            raise RuntimeError(f"{name} did not start within {timeout:.0f} s") from None
+        except ray.exceptions.RayActorError as err:
+            raise RuntimeError(f"{name} failed to start: {_first_line(err)}") from None
+
+
+def _first_line(err: BaseException) -> str:
+    """The last line of the innermost traceback (the exception itself), for one-line errors."""
+    lines = [line for line in str(err).strip().splitlines() if line.strip()]
+    return lines[-1].strip() if lines else type(err).__name__
+
+
 def _run_record(run: DistributedQ2Opt) -> dict[str, Any]:
     return {
         "env_id": run.spec.env_id,
@@ -151,8 +171,6 @@ class _Counters:
 
 def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interval: float) -> Q2Opt:
     """Train ``run`` for ``total`` env steps on Ray actors; returns the learner's model."""
-    from sb3_q2opt.distributed.driver import _callback
-
     record = _run_record(run)
     given = Path(run.run_dir) if run.run_dir else None
     saved = None if given is None else _check_resume(given, record)  # before anything starts
@@ -200,7 +218,10 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
         str(run_dir),
         run.checkpoint_every,
     )
-    ray.get([learner.__ray_ready__.remote(), replay.__ray_ready__.remote()])
+    _started(
+        {"the learner": learner, "the replay": replay},
+        run.timeout * 4,
+    )
     collectors = [
         CollectorActor.options(num_cpus=1, **restart).remote(
             i, spec, policy, settings, seed, names["replay"], names["store"], run.rebuild_env_every
@@ -213,6 +234,13 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
         )
         for j in range(m)
     ]
+    _started(
+        {
+            **{f"collector {i}": c for i, c in enumerate(collectors)},
+            **{f"updater {j}": u for j, u in enumerate(updaters)},
+        },
+        run.timeout * 4,
+    )
     # the live handles, for callbacks that watch or fault-inject (tests); cleared at the end
     run.actors = {
         "store": store,
@@ -225,10 +253,13 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
     run.num_timesteps = int(stats["inserted"])
     run.episodes = int(stats["episodes"])
     _write_record(run_dir, {**record, "num_timesteps": run.num_timesteps})
-    learner_model.set_logger(
-        configure_logger(settings.get("verbose", 0), settings.get("tensorboard_log"), "Ray", True)
-    )
-    cb = _callback(callback, learner_model)
+    if not learner_model._custom_logger:  # the caller's logger (e.g. q2opt train's csv) stays
+        learner_model.set_logger(
+            configure_logger(
+                settings.get("verbose", 0), settings.get("tensorboard_log"), "Ray", True
+            )
+        )
+    cb = as_callback(callback, learner_model)
     cb.on_training_start(locals(), globals())
     counters = _Counters()
     collect: dict[Any, int] = {}
@@ -240,6 +271,8 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
     start = last_log = last_progress = time.time()
     version_seen = -1
     batch = run.batch_size
+    counted = run.num_timesteps  # env steps the callbacks have seen
+    finished: list[bool | None] = []  # episodes since the callbacks last ran
 
     def submit_collect(i: int) -> None:
         collect[collectors[i].collect.remote(run.num_timesteps)] = i
@@ -289,6 +322,7 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
                             counters.successes.extend(
                                 bool(s) for s in out["successes"] if s is not None
                             )
+                            finished.extend(out["successes"])
                             run.episodes += len(out["successes"])
                             last_progress = time.time()
                     if run.num_timesteps < total:
@@ -323,11 +357,14 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
                         raise
                     counters.gradient_steps = max(counters.gradient_steps, out["gradient_steps"])
                     last_progress = time.time()
-            if done:
-                learner_model.num_timesteps = run.num_timesteps
-                if callback is not None:
+            if run.num_timesteps > counted:
+                if callback is not None:  # callbacks (e.g. evaluations) see the newest weights
                     version_seen = _refresh(store, learner_model, version_seen)
-                if not cb.on_step():
+                counted, go_on = step_callbacks(
+                    cb, learner_model, counted, run.num_timesteps, finished
+                )
+                finished = []
+                if not go_on:
                     break
             now = time.time()
             if now - last_progress > max(3 * run.timeout, 60.0):
@@ -382,10 +419,7 @@ def _refresh(store: Any, model: Q2Opt, seen: int) -> int:
     weights: Weights | None = ray.get(store.get.remote(seen))
     if weights is None:
         return seen
-    policy = model.policy
-    policy.critic.load_state_dict(weights.critic)
-    policy.critic_target1.load_state_dict(weights.target1)
-    policy.critic_target2.load_state_dict(weights.target2)
+    weights.load_into(model.policy)
     return weights.version
 
 

@@ -16,6 +16,8 @@ only carries the spaces (and the binary action dimensions) of the real one.
 from __future__ import annotations
 
 import copy
+import importlib
+import io
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -23,8 +25,8 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.logger import configure
 from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
+from stable_baselines3.common.utils import update_learning_rate
 
 from sb3_q2opt.distributed.episodes import EpisodeRecord, EpisodeRecorder
 from sb3_q2opt.distributed.replay import to_samples
@@ -74,7 +76,21 @@ class EnvSpec:
     binary_dims: tuple[int, ...] = ()
     max_episode_steps: int | None = None
 
+    entry_point: Any = None
+
     def make(self) -> gym.Env:
+        """The env, in any process: where the id is not registered yet (a fresh Ray worker),
+        the module of its entry point is imported first (the package that registers it, e.g.
+        ``grasp_gym``), or the id is registered with the entry point found at :meth:`probe`."""
+        if self.env_id not in gym.registry and self.entry_point is not None:
+            if isinstance(self.entry_point, str):
+                importlib.import_module(self.entry_point.split(":")[0])
+            if self.env_id not in gym.registry:
+                gym.register(
+                    self.env_id,
+                    entry_point=self.entry_point,
+                    max_episode_steps=self.max_episode_steps,
+                )
         return gym.make(self.env_id, **self.env_kwargs)
 
     def probe(self) -> EnvSpec:
@@ -86,6 +102,7 @@ class EnvSpec:
             env = self.make()
         except gym.error.Error as err:
             raise ValueError(f"env {self.env_id!r}: {err}") from None
+        self.entry_point = gym.spec(self.env_id).entry_point
         try:
             self.observation_space, self.action_space = env.observation_space, env.action_space
             self.binary_dims = tuple(binary_action_dims(env))
@@ -102,7 +119,9 @@ class EnvSpec:
 
 @dataclass
 class Weights:
-    """A version of the critic's three networks, by value (CPU tensors).
+    """A version of the critic's three networks, by value: each a ``torch.save`` blob (plain
+    bytes travel through Ray as one buffer; tensors deserialised in place from Ray's shared
+    memory crashed a driver that loaded them, so none are sent).
 
     :param version: how many times the learner published (0: the initial weights)
     :param critic: θ, what collectors act with
@@ -112,14 +131,30 @@ class Weights:
     """
 
     version: int
-    critic: dict[str, th.Tensor]
-    target1: dict[str, th.Tensor]
-    target2: dict[str, th.Tensor]
+    critic: bytes
+    target1: bytes
+    target2: bytes
     num_timesteps: int = 0
 
+    @staticmethod
+    def pack(module: th.nn.Module) -> bytes:
+        buffer = io.BytesIO()
+        th.save(module.state_dict(), buffer)
+        return buffer.getvalue()
 
-def _cpu(state: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
-    return {k: v.detach().to("cpu", copy=True) for k, v in state.items()}
+    def state(self, part: str) -> dict[str, th.Tensor]:
+        """The state dict of ``part`` ("critic", "target1" or "target2")."""
+        return th.load(io.BytesIO(getattr(self, part)), map_location="cpu", weights_only=True)
+
+    def load_into(self, policy: Any, parts: tuple[str, ...] = ("critic", "target1", "target2")):
+        """Load the named parts into a :class:`~sb3_q2opt.policies.Q2OptPolicy`."""
+        nets = {
+            "critic": policy.critic,
+            "target1": policy.critic_target1,
+            "target2": policy.critic_target2,
+        }
+        for part in parts:
+            nets[part].load_state_dict(self.state(part))
 
 
 class _Role:
@@ -137,13 +172,7 @@ class _Role:
         """Load the named networks of ``weights`` if they are newer than what is held."""
         if weights.version <= self.version:
             return False
-        nets = {
-            "critic": self.model.policy.critic,
-            "target1": self.model.policy.critic_target1,
-            "target2": self.model.policy.critic_target2,
-        }
-        for part in parts:
-            nets[part].load_state_dict(getattr(weights, part))
+        weights.load_into(self.model.policy, parts)
         self.version = weights.version
         return True
 
@@ -274,7 +303,6 @@ class Learner(_Role):
         self, spec: EnvSpec, policy: Any, settings: dict[str, Any], seed: int | None = None
     ) -> None:
         super().__init__(policy, spec.spaces_env(), settings, seed)
-        self.model.set_logger(configure(None, []))  # quiet until a driver sets one up
         self.settings = dict(settings)
         self.published = 0
         self.stats: dict[str, list[float]] = {}
@@ -283,7 +311,9 @@ class Learner(_Role):
         """One gradient step on a labelled batch (:meth:`Updater.label`)."""
         model = self.model
         model.policy.set_training_mode(True)
-        model._update_learning_rate(model.policy.optimizer)
+        # the schedule at the model's progress (SB3's _update_learning_rate, without its logging)
+        lr = model.lr_schedule(model._current_progress_remaining)
+        update_learning_rate(model.policy.optimizer, lr)
         target = th.as_tensor(np.array(labelled["targets"]))
         return model.fit(to_samples(labelled), target, self.stats)
 
@@ -297,9 +327,9 @@ class Learner(_Role):
         policy = self.model.policy
         return Weights(
             version=self.published,
-            critic=_cpu(policy.critic.state_dict()),
-            target1=_cpu(policy.critic_target1.state_dict()),
-            target2=_cpu(policy.critic_target2.state_dict()),
+            critic=Weights.pack(policy.critic),
+            target1=Weights.pack(policy.critic_target1),
+            target2=Weights.pack(policy.critic_target2),
             num_timesteps=int(num_timesteps),
         )
 
