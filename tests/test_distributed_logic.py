@@ -206,3 +206,25 @@ def test_inline_run_is_reproducible_and_returns_an_ordinary_model(tmp_path):
         loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0]
     )
     assert loaded.buffer_size == SETTINGS["buffer_size"]
+
+
+def test_a_collector_rebuilds_its_env_every_n_episodes():
+    spec = EnvSpec(REACH_ID, {"max_steps": 2}).probe()
+    collector = Collector(spec, "MlpPolicy", SETTINGS, seed=0, rebuild_every=2)
+    first_env = collector.model.env
+    episodes = [e for _ in range(5) for e in collector.run_episodes(1, 0)]
+    assert collector.rebuilds == 2 and collector.model.env is not first_env
+    assert [e.episode_id[2] for e in episodes] == list(range(5))
+    collector.close()
+
+
+def test_without_ray_the_distributed_mode_says_how_to_install_it(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray fails, as where it is missing
+    for name in ("sb3_q2opt.distributed.ray_driver", "sb3_q2opt.distributed.actors"):
+        monkeypatch.delitem(sys.modules, name, raising=False)
+    with pytest.raises(ImportError, match=r"pip install 'q2opt\[ray\]'"):
+        DistributedQ2Opt("MlpPolicy", REACH_ID, **SETTINGS)
+    # inline needs no Ray
+    DistributedQ2Opt("MlpPolicy", REACH_ID, inline=True, **SETTINGS)

@@ -5,14 +5,19 @@ the one-line errors. ReachEnv, vector observations: the point is the system, not
 from __future__ import annotations
 
 import os
+import socket
 import subprocess
 import sys
 import textwrap
+import time
 
 import numpy as np
 import pytest
 
 ray = pytest.importorskip("ray")
+
+# one worker runs this module (pytest -n 2 --dist loadgroup): one local Ray instance for all of it
+pytestmark = pytest.mark.xdist_group("ray")
 
 from conftest import REACH_ID  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
@@ -188,17 +193,32 @@ def test_resume_refuses_another_runs_folder(tmp_path):
 def test_a_cluster_started_with_ray_start_is_reached_by_address(tmp_path):
     env = {**os.environ, "RAY_worker_niceness": "0"}
     port = 6391
-    start = [
-        "ray",
-        "start",
-        "--head",
-        f"--port={port}",
-        "--num-cpus=4",
-        "--include-dashboard=false",
-        "--disable-usage-stats",
-    ]
-    subprocess.run(start, check=True, capture_output=True, timeout=120, env=env)
+    # --block: this one head (and only it) stops with the process; `ray stop` would stop every
+    # Ray instance of the machine, this module's own among them
+    head = subprocess.Popen(
+        [
+            "ray",
+            "start",
+            "--head",
+            f"--port={port}",
+            "--num-cpus=4",
+            "--block",
+            "--include-dashboard=false",
+            "--disable-usage-stats",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=env,
+    )
     try:
+        deadline = time.time() + 120
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                assert time.time() < deadline and head.poll() is None, "ray start failed"
+                time.sleep(0.5)
         script = textwrap.dedent(f"""
             from sb3_q2opt.distributed import DistributedQ2Opt
             run = DistributedQ2Opt("MlpPolicy", {REACH_ID!r}, env_kwargs={{"max_steps": 2}},
@@ -217,7 +237,8 @@ def test_a_cluster_started_with_ray_start_is_reached_by_address(tmp_path):
         assert out.returncode == 0, out.stderr[-3000:]
         assert "steps 1" in out.stdout
     finally:
-        subprocess.run(["ray", "stop", "--force"], capture_output=True, timeout=120)
+        head.terminate()
+        head.wait(timeout=120)
 
 
 def test_bad_input_gets_one_line(tmp_path):
