@@ -115,7 +115,13 @@ def main() -> None:
     import ray
 
     os.environ.setdefault("RAY_worker_niceness", "0")
-    ray.init(num_cpus=8, include_dashboard=False, configure_logging=False, log_to_driver=False)
+    ray.init(
+        address="local",
+        num_cpus=8,
+        include_dashboard=False,
+        configure_logging=False,
+        log_to_driver=False,
+    )
     env_kwargs = {"image_size": args.image_size, "obs_mode": "rgb_proprio"}
     settings = {"exploration_steps": args.steps // 3, "learning_starts": args.steps // 5, "seed": 0}
     configs = [tuple(int(x) for x in c.split(",")) for c in args.configs]

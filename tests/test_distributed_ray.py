@@ -42,7 +42,13 @@ SETTINGS = dict(
 @pytest.fixture(scope="module", autouse=True)
 def local_ray():
     os.environ.setdefault("RAY_worker_niceness", "0")
-    ray.init(num_cpus=6, include_dashboard=False, configure_logging=False, log_to_driver=False)
+    ray.init(
+        address="local",
+        num_cpus=6,
+        include_dashboard=False,
+        configure_logging=False,
+        log_to_driver=False,
+    )
     yield
     ray.shutdown()
 

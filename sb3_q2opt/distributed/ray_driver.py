@@ -68,6 +68,7 @@ def init_ray(address: str | None, num_cpus: int, object_store_memory: int) -> bo
         # run) an actor then starves (importing torch took 40 s instead of 2 on 2 busy cores)
         os.environ.setdefault("RAY_worker_niceness", "0")
         ray.init(
+            address="local",  # a new instance, even where a stale cluster file names another
             num_cpus=num_cpus,
             include_dashboard=False,
             object_store_memory=object_store_memory,
