@@ -6,9 +6,10 @@ Usage::
 
 For each step it prints the gripper's height above the bin floor, whether it is closed and its
 measured finger closure (1: closed on nothing), the action the policy takes, the critic's score ψ
-of that action, and the scores of three alternatives in the same state: terminate now (the gripper as it is), close the gripper and
-continue, close and terminate in one step. ``Q2OptPolicy.score_actions`` computes the scores with
-the deterministic policy's own quantile levels, so the chosen action's score is the one CEM found.
+of that action, and the scores of three alternatives in the same state: terminate now (the
+gripper as it is), close the gripper and continue, close and terminate in one step.
+``Q2OptPolicy.score_actions`` computes the scores with the deterministic policy's own quantile
+levels, so the chosen action's score is the one CEM found.
 This is how a policy that stops at once, never closes or never stops shows itself.
 
 The env settings (image size, observation mode) are read from the model, and so is the env id
