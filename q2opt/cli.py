@@ -362,29 +362,33 @@ def _train_offline(args: argparse.Namespace, out: Path) -> int:
             write=write,
         )
     )
+    settings = {
+        "variant": args.variant,
+        "risk": args.risk,
+        "seed": args.seed,
+        "device": args.device,
+        **PRESETS[args.preset],
+        **({"batch_size": args.batch_size} if args.batch_size else {}),
+    }
     try:
-        model = Q2Opt(
-            _policy_name(env.observation_space),
-            env,
-            variant=args.variant,
-            risk=args.risk,
-            seed=args.seed,
-            device=args.device,
-            **{
-                **PRESETS[args.preset],
-                **({"batch_size": args.batch_size} if args.batch_size else {}),
-            },
-        )
-        setattr(model, ENV_INFO_KEY, {"id": args.env, "kwargs": env_kwargs})
-        model.learn_offline(
-            dataset,
-            gradient_steps=args.gradient_steps,
-            callback=progress,
-            progress_bar=_show_bar(args),
-        )
-    except (datasets.DatasetError, ValueError) as exc:
+        if args.distributed:  # the paper's offline set-up: Bellman updaters label for the learner
+            run = distributed_run(args, env_kwargs, settings, out, env.observation_space)
+            setattr(run._check.model, ENV_INFO_KEY, {"id": args.env, "kwargs": env_kwargs})
+            model = run.learn_offline(
+                args.dataset, args.gradient_steps, callback=progress, log_interval=PROGRESS_SECONDS
+            )
+        else:
+            model = Q2Opt(_policy_name(env.observation_space), env, **settings)
+            setattr(model, ENV_INFO_KEY, {"id": args.env, "kwargs": env_kwargs})
+            model.learn_offline(
+                dataset,
+                gradient_steps=args.gradient_steps,
+                callback=progress,
+                progress_bar=_show_bar(args),
+            )
+    except (datasets.DatasetError, ValueError, ImportError) as exc:
         env.close()
-        raise CliError(str(exc)) from exc
+        raise CliError(str(exc).strip().splitlines()[0]) from exc
     model.save(out / "model.zip", include=[ENV_INFO_KEY])
     episodes = evaluate(
         model,

@@ -257,3 +257,66 @@ def test_bad_input_gets_one_line(tmp_path):
     with pytest.raises(ValueError, match="NoSuchEnv-v9"):
         DistributedQ2Opt("MlpPolicy", "NoSuchEnv-v9", **SETTINGS)
     assert not (tmp_path / "run").exists()
+
+
+def test_offline_bellman_updaters_label_a_dataset_for_the_learner(tmp_path):
+    from sb3_q2opt import datasets
+
+    datasets.collect(
+        REACH_ID,
+        env_kwargs={"max_steps": 2},
+        policy="random",
+        episodes=60,
+        dataset_id="reach/random-v0",
+        data_path=str(tmp_path),
+        seed=0,
+        progress_bar=False,
+    )
+    run = _run(tmp_path, bellman_updaters=2)
+    model = run.learn_offline("reach/random-v0", 120, data_path=str(tmp_path), log_interval=1e9)
+    assert run.stats["gradient_steps"] >= 120 and run.stats["episodes"] == 60
+    assert model.predict(np.zeros((2, 3), np.float32), deterministic=True)[0].shape == (2, 3)
+
+
+def test_q2opt_train_distributed_on_the_command_line(tmp_path):
+    cmd = [
+        sys.executable,
+        "-m",
+        "q2opt.cli",
+        "train",
+        "--env",
+        REACH_ID,
+        "--distributed",
+        "--collectors",
+        "2",
+        "--timesteps",
+        "150",
+        "--exploration-steps",
+        "40",
+        "--learning-starts",
+        "20",
+        "--batch-size",
+        "8",
+        "--eval-freq",
+        "100",
+        "--eval-episodes",
+        "3",
+        "--final-episodes",
+        "3",
+        "--out",
+        str(tmp_path / "out"),
+    ]
+    out = subprocess.run(
+        cmd,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "RAY_worker_niceness": "0"},
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "success rate" in out.stdout and (tmp_path / "out" / "model.zip").exists()
+    assert (tmp_path / "out" / "run" / "run.json").exists()
+    bad = subprocess.run(
+        [*cmd[:6], "--collectors", "0"], capture_output=True, text=True, timeout=120
+    )
+    assert bad.returncode == 2 and "--collectors: must be at least 1" in bad.stderr

@@ -26,7 +26,7 @@ from typing import Any
 import ray
 import torch as th
 
-from sb3_q2opt.distributed.database import EpisodeDatabase
+from sb3_q2opt.distributed.database import EpisodeDatabase, dataset_records
 from sb3_q2opt.distributed.episodes import EpisodeRecord
 from sb3_q2opt.distributed.ratelimit import SampleToInsertRatio
 from sb3_q2opt.distributed.replay import EpisodeReplay
@@ -93,19 +93,27 @@ class ReplayActor:
     :param limiter: :class:`SampleToInsertRatio` keyword arguments
     :param database: :class:`EpisodeDatabase` keyword arguments (None: no database)
     :param timeout: seconds a blocked insert or sample waits before answering None
+    :param dataset: offline: :func:`dataset_records` keyword arguments; the replay then holds
+        that dataset, takes no inserts and samples without a rate limit
     """
 
     def __init__(
         self,
         capacity: int,
-        limiter: dict[str, Any],
+        limiter: dict[str, Any] | None,
         database: dict[str, Any] | None,
         timeout: float = 30.0,
         threads: int = 1,
+        dataset: dict[str, Any] | None = None,
     ) -> None:
         _threads(threads)
         self.replay = EpisodeReplay(capacity)
-        self.limiter = SampleToInsertRatio(**limiter)
+        self.limiter = None if limiter is None else SampleToInsertRatio(**limiter)
+        if dataset is not None:
+            records = dataset_records(**dataset)
+            self.replay = EpisodeReplay(max(capacity, sum(len(r) for r in records)))
+            for record in records:
+                self.replay.add_episode(record)
         self.timeout = float(timeout)
         self.database = EpisodeDatabase(**database) if database else None
         self.rebuilt = 0
@@ -161,6 +169,8 @@ class ReplayActor:
 
         cond = self._condition()
         async with cond:
+            if self.limiter is None:  # offline: the dataset is all there is
+                return self.replay.sample(n, np.random.default_rng(seed))
             if not await self._wait(lambda: self.limiter.can_sample(n)):
                 return None
             self.limiter.sample(n)
@@ -168,9 +178,10 @@ class ReplayActor:
             return self.replay.sample(n, np.random.default_rng(seed))
 
     def stats(self) -> dict[str, Any]:
+        limiter = self.limiter
         return {
-            "inserted": self.limiter.inserted,
-            "sampled": self.limiter.sampled,
+            "inserted": self.replay.inserted if limiter is None else limiter.inserted,
+            "sampled": 0 if limiter is None else limiter.sampled,
             "size": self.replay.size,
             "episodes": len(self.replay.seen),
             "database_steps": None if self.database is None else self.database.total_steps,

@@ -26,10 +26,10 @@ from sb3_q2opt.datasets.format import (
     _DatasetWriter,
     _EpisodeArrays,
 )
-from sb3_q2opt.datasets.validate import _layout_converter
+from sb3_q2opt.datasets.validate import _layout_converter, check_spaces, load
 from sb3_q2opt.distributed.episodes import EpisodeId, EpisodeRecord
 
-__all__ = ["EpisodeDatabase"]
+__all__ = ["EpisodeDatabase", "dataset_records"]
 
 ROLE = "distributed-episode-database"
 
@@ -173,3 +173,33 @@ class EpisodeDatabase:
 
     def close(self, status: str = "complete") -> None:
         self.writer.finish(status)
+
+
+def dataset_records(
+    dataset_id: str,
+    env_observation_space: spaces.Space,
+    action_space: spaces.Space,
+    algorithm_observation_space: spaces.Space,
+    data_path: str | os.PathLike | None = None,
+) -> list[EpisodeRecord]:
+    """Every episode of any Minari dataset as the replay holds them (offline training): ids
+    ``(0, 0, i)``, observations in the algorithm's layout, actions scaled.
+
+    :raises DatasetError: an unknown or damaged dataset, or spaces that do not fit the env's
+    """
+    dataset = load(dataset_id, data_path=data_path)
+    check_spaces(dataset, env_observation_space, action_space)
+    convert = _converters(env_observation_space, algorithm_observation_space)
+    out = []
+    for i, episode in enumerate(dataset.iterate_episodes()):
+        out.append(
+            EpisodeRecord(
+                episode_id=(0, 0, i),
+                observations=convert(episode.observations),
+                actions=_scale(np.asarray(episode.actions), action_space),
+                rewards=np.asarray(episode.rewards, dtype=np.float32),
+                dones=np.asarray(episode.terminations, dtype=np.float32),
+                timeouts=np.asarray(episode.truncations, dtype=np.float32),
+            )
+        )
+    return out

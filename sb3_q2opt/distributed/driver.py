@@ -168,6 +168,32 @@ class DistributedQ2Opt:
             return learn_with_ray(self, total, callback, log_interval)
         return self._learn_inline(total, callback, log_interval)
 
+    def learn_offline(
+        self,
+        dataset: str,
+        gradient_steps: int,
+        callback: MaybeCallback = None,
+        data_path: str | None = None,
+        log_interval: float = 30.0,
+    ) -> Q2Opt:
+        """
+        Batch RL from a Minari dataset on Ray: its episodes in the replay, the Bellman updaters
+        labelling batches for the learner (the paper's offline set-up); no env step.
+
+        :param dataset: a dataset id (any Minari dataset of this env's spaces)
+        :param gradient_steps: gradient steps
+        :param callback: SB3 callbacks, once per gradient step
+        :param data_path: datasets root (default: Minari's)
+        :return: the learner's :class:`~sb3_q2opt.Q2Opt` model
+        :raises ValueError: inline mode (use ``Q2Opt.learn_offline`` in one process)
+        """
+        steps = _count("gradient_steps", gradient_steps)
+        if self.inline:
+            raise ValueError("inline offline training is Q2Opt.learn_offline; leave inline off")
+        from sb3_q2opt.distributed.ray_driver import learn_offline_with_ray  # needs q2opt[ray]
+
+        return learn_offline_with_ray(self, dataset, steps, data_path, callback, log_interval)
+
     def _learn_inline(self, total: int, callback: MaybeCallback, log_interval: float) -> Q2Opt:
         learner = self._check
         model = learner.model

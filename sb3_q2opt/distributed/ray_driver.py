@@ -48,7 +48,7 @@ if TYPE_CHECKING:
     from sb3_q2opt.distributed.driver import DistributedQ2Opt
     from sb3_q2opt.q2opt import Q2Opt
 
-__all__ = ["check_address", "init_ray", "learn_with_ray"]
+__all__ = ["check_address", "init_ray", "learn_offline_with_ray", "learn_with_ray"]
 
 RUN_FILE = "run.json"
 DATASET_ID = "run/episodes-v0"
@@ -453,3 +453,135 @@ def _log(run, model, replay, learner, store, counters: _Counters, start: float) 
         if key not in ("gradient_steps", "time"):
             log.record(f"train/{key}", value)
     log.dump(run.num_timesteps)
+
+
+def learn_offline_with_ray(
+    run: DistributedQ2Opt,
+    dataset_id: str,
+    gradient_steps: int,
+    data_path: str | None = None,
+    callback: Any = None,
+    log_interval: float = 30.0,
+) -> Q2Opt:
+    """Batch RL on Ray: a replay holding the dataset, M updaters labelling its batches, the
+    learner; no collectors. Callbacks are called once per gradient step (as ``learn_offline``).
+    """
+    m = run.bellman_updaters
+    started = init_ray(run.address, max(os.cpu_count() or 1, m + 2), 2 * 1024**3)
+    learner_model = run._check.model
+    spec, policy, settings, seed = run.spec, run.policy, run.settings, run.seed
+    tag = uuid.uuid4().hex[:8]
+    names = {"store": f"q2opt-store-{tag}", "replay": f"q2opt-replay-{tag}"}
+    restart = {"max_restarts": -1, "max_task_retries": 0}
+    dataset = {
+        "dataset_id": dataset_id,
+        "env_observation_space": spec.observation_space,
+        "action_space": spec.action_space,
+        "algorithm_observation_space": learner_model.observation_space,
+        "data_path": data_path,
+    }
+    store = WeightStoreActor.options(num_cpus=0, name=names["store"]).remote(0)
+    replay = ReplayActor.options(num_cpus=0, name=names["replay"], **restart).remote(
+        run.buffer_size, None, None, run.timeout, 1, dataset
+    )
+    learner = LearnerActor.options(num_cpus=1, **restart).remote(
+        spec,
+        policy,
+        settings,
+        seed,
+        names["store"],
+        run.weight_sync_steps,
+        run.run_dir,
+        run.checkpoint_every,
+    )
+    updaters = [
+        UpdaterActor.options(num_cpus=1, **restart).remote(
+            j, spec, policy, settings, seed, names["store"]
+        )
+        for j in range(m)
+    ]
+    run.actors = {"store": store, "replay": replay, "learner": learner, "updaters": updaters}
+    try:
+        _started({"the replay": replay, "the learner": learner}, run.timeout * 4)
+        _started({f"updater {j}": u for j, u in enumerate(updaters)}, run.timeout * 4)
+        if not learner_model._custom_logger:
+            learner_model.set_logger(
+                configure_logger(settings.get("verbose", 0), None, "Ray", True)
+            )
+        cb = as_callback(callback, learner_model)
+        cb.on_training_start(locals(), globals())
+        counters = _Counters()
+        labels: dict[Any, tuple[Any, Any, int]] = {}
+        ready: deque[Any] = deque()
+        fits: deque[Any] = deque()
+        sample_seed, next_updater, done_steps = (0 if seed is None else int(seed)), 0, 0
+        start = last_log = time.time()
+        stop = False
+        while done_steps < gradient_steps and not stop:
+            while len(labels) + len(ready) + len(fits) < run.max_batches_in_flight:
+                if ready and len(fits) < 2:
+                    fits.append(learner.fit.remote(ready.popleft(), 0))
+                elif len(labels) < 2 * m:
+                    sample_seed += 1
+                    j = next_updater % m
+                    next_updater += 1
+                    batch_ref = replay.sample.remote(run.batch_size, sample_seed)
+                    status, labelled = updaters[j].label.options(num_returns=2).remote(batch_ref)
+                    labels[status] = (batch_ref, labelled, 0)
+                else:
+                    break
+            finished, _ = ray.wait([*labels, *fits], num_returns=1, timeout=1.0)
+            for ref in finished:
+                if ref in labels:
+                    batch_ref, labelled, tries = labels.pop(ref)
+                    try:
+                        if ray.get(ref) is not None:
+                            ready.append(labelled)
+                    except (*_DIED, ray.exceptions.RayTaskError):
+                        counters.restarts["updater"] += 1
+                        if tries == 0:
+                            j = next_updater % m
+                            next_updater += 1
+                            status, again = (
+                                updaters[j].label.options(num_returns=2).remote(batch_ref)
+                            )
+                            labels[status] = (batch_ref, again, 1)
+                else:
+                    fits.remove(ref)
+                    try:
+                        out = ray.get(ref)
+                    except (*_DIED, ray.exceptions.RayTaskError):
+                        counters.restarts["learner"] += 1
+                        continue
+                    now_steps = int(out["gradient_steps"])
+                    while done_steps < now_steps and not stop:
+                        done_steps += 1
+                        stop = not cb.on_step()
+            if time.time() - last_log >= log_interval:
+                log = learner_model.logger
+                elapsed = time.time() - start
+                log.record("distributed/gradient_steps", done_steps)
+                log.record("distributed/gradient_steps_per_s", done_steps / max(elapsed, 1e-9))
+                log.dump(done_steps)
+                last_log = time.time()
+        for ref in list(fits):
+            try:
+                ray.get(ref)
+            except (*_DIED, ray.exceptions.RayTaskError):
+                pass
+        final = ray.get(learner.state.remote())
+        run._check.restore(final["learner"])
+        run.stats = {
+            **ray.get(replay.stats.remote()),
+            "gradient_steps": run._check.gradient_steps,
+            **{f"restarts_{key}": v for key, v in counters.restarts.items()},
+        }
+        cb.on_training_end()
+    finally:
+        run.actors = {}
+        for actor in [*updaters, learner, replay, store]:
+            ray.kill(actor, no_restart=True)
+        if started:
+            ray.shutdown()
+    run.model = run._result(run._check)
+    return run.model
