@@ -119,19 +119,19 @@ class Sim:
     """One pybullet client with a fixed time step, named bodies and a renderer.
 
     :param renderer: ``"auto"`` (EGL for images of at least :data:`AUTO_EGL_MIN_SIZE` pixels when
-        the plugin loads and no other live Sim of this process uses it, else TinyRenderer),
-        ``"egl"`` (error if the plugin cannot load, or another live Sim uses it: pybullet's EGL
-        plugin allows one per process) or ``"tiny"``.
+        the plugin loads, else TinyRenderer), ``"egl"`` (error if the plugin cannot load) or
+        ``"tiny"``. Several EGL Sims may live in one process; as pybullet's plugin shares one
+        display among them, a closed one is emptied at once and disconnected with the last.
     :param image_size: the side of the square images :meth:`render` will mostly produce; only used
         by ``renderer="auto"`` to pick the faster renderer.
     :param time_step: physics time step (s).
     :param solver_iterations: constraint-solver iterations per time step.
     :param gravity: gravitational acceleration along z (m/s^2).
-    :raises ValueError: unknown renderer, or ``"egl"`` requested where the plugin does not load
-        or is in use by another Sim of this process.
+    :raises ValueError: unknown renderer, or ``"egl"`` requested where the plugin does not load.
     """
 
-    _egl_users = 0  # live Sims of this process that loaded the EGL plugin (at most one)
+    _egl_users = 0  # live Sims of this process that loaded the EGL plugin
+    _egl_parked: list = []  # closed EGL clients, disconnected when the last EGL Sim closes
 
     def __init__(
         self,
@@ -160,17 +160,6 @@ class Sim:
             )
         self._egl_plugin = -1
         want_egl = renderer == "egl" or (renderer == "auto" and image_size >= AUTO_EGL_MIN_SIZE)
-        if want_egl and Sim._egl_users > 0:
-            # pybullet's EGL plugin holds one display per process: disconnecting any client that
-            # loaded it destroys the others' too (their next image is a segfault)
-            if renderer == "egl":
-                self.close()
-                raise ValueError(
-                    "renderer='egl': another simulation in this process already renders with "
-                    "pybullet's EGL plugin, which allows one per process (closing either would "
-                    "crash the other); close it first, or use renderer='auto' or 'tiny' here"
-                )
-            want_egl = False
         if want_egl:
             self._egl_plugin = self._load_egl()
             if self._egl_plugin >= 0:
@@ -227,13 +216,23 @@ class Sim:
         client, self.client = self.client, None
         try:
             if self._egl_plugin >= 0:
-                with _silenced_c_output():
-                    client.unloadPlugin(self._egl_plugin)
-            client.disconnect()
+                Sim._egl_users -= 1
+                if Sim._egl_users > 0:
+                    # pybullet's EGL plugin holds one display per process: disconnecting this
+                    # client would destroy the other live clients' too (their next image is a
+                    # segfault). Empty it now; disconnect it with the last EGL client.
+                    client.resetSimulation()
+                    Sim._egl_parked.append((client, self._egl_plugin))
+                else:
+                    for parked, plugin in [*Sim._egl_parked, (client, self._egl_plugin)]:
+                        with _silenced_c_output():
+                            parked.unloadPlugin(plugin)
+                        parked.disconnect()
+                    Sim._egl_parked.clear()
+            else:
+                client.disconnect()
         except pybullet.error:
             pass
-        if self._egl_plugin >= 0:
-            Sim._egl_users -= 1
         self._egl_plugin = -1
         self.bodies.clear()
         self._shape_cache.clear()

@@ -239,23 +239,21 @@ def test_close_twice_and_use_after_close():
         s.step()
 
 
-def test_a_second_sim_in_a_process_never_shares_the_egl_plugin():
-    # pybullet's EGL plugin holds one display per process: closing a second EGL client used to
-    # destroy the first one's, whose next image was a segfault
+def test_closing_one_egl_sim_leaves_the_others_rendering():
+    # pybullet's EGL plugin holds one display per process: disconnecting a second EGL client
+    # used to destroy the first one's, whose next image was a segfault
     first = Sim(renderer="auto", image_size=200)
     if first.renderer != "egl":
         first.close()
         pytest.skip("pybullet's EGL plugin does not load here")
-    try:
-        second = Sim(renderer="auto", image_size=200)
-        assert second.renderer == "tiny"
-        with pytest.raises(ValueError, match="allows one per process"):
-            Sim(renderer="egl", image_size=200)
-        second.close()
-        camera = Camera(eye=(0.0, -1.0, 1.0), target=(0.0, 0.0, 0.0))
-        assert first.render(camera, 32).shape == (32, 32, 3)  # still alive
-    finally:
-        first.close()
-    third = Sim(renderer="auto", image_size=200)  # the plugin is free again
-    assert third.renderer == "egl"
+    camera = Camera(eye=(0.0, -1.0, 1.0), target=(0.0, 0.0, 0.0))
+    second = Sim(renderer="egl", image_size=200)
+    assert second.renderer == "egl"
+    expected = second.render(camera, 32)
+    second.close()
+    assert np.array_equal(first.render(camera, 32), expected)  # still alive, same image
+    third = Sim(renderer="auto", image_size=200)
+    first.close()
+    assert third.render(camera, 32).shape == (32, 32, 3)
     third.close()
+    assert not Sim._egl_parked and Sim._egl_users == 0
