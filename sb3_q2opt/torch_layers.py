@@ -103,10 +103,16 @@ class AutoCNN(BaseFeaturesExtractor):
 
     :param observation_space: channels-first image space
     :param features_dim: output size (default 512 for NatureCNN, 256 for QTOptCNN)
+    :param trunk: "auto" (by size, :func:`image_trunk_class`), "nature" or "qtopt"
     """
 
-    def __init__(self, observation_space: spaces.Box, features_dim: int | None = None) -> None:
-        cls = image_trunk_class(observation_space)
+    def __init__(
+        self, observation_space: spaces.Box, features_dim: int | None = None, trunk: str = "auto"
+    ) -> None:
+        trunks = {"nature": NatureCNN, "qtopt": QTOptCNN}
+        if trunk != "auto" and trunk not in trunks:
+            raise ValueError(f"unknown image trunk {trunk!r}; expected 'auto', 'nature' or 'qtopt'")
+        cls = image_trunk_class(observation_space) if trunk == "auto" else trunks[trunk]
         if features_dim is None:
             features_dim = 256 if cls is QTOptCNN else 512
         super().__init__(observation_space, features_dim)
@@ -132,6 +138,7 @@ class Q2OptCombinedExtractor(BaseFeaturesExtractor):
     :param observation_space: a Dict space
     :param cnn_output_dim: features per image key (None: the trunk's default)
     :param normalized_image: SB3's flag for images already in [0, 1]
+    :param trunk: the image trunk, as :class:`AutoCNN`'s
     """
 
     def __init__(
@@ -139,13 +146,14 @@ class Q2OptCombinedExtractor(BaseFeaturesExtractor):
         observation_space: spaces.Dict,
         cnn_output_dim: int | None = None,
         normalized_image: bool = False,
+        trunk: str = "auto",
     ) -> None:
         super().__init__(observation_space, features_dim=1)
         extractors: dict[str, nn.Module] = {}
         total = 0
         for key, subspace in observation_space.spaces.items():
             if is_image_space(subspace, normalized_image=normalized_image):
-                extractors[key] = AutoCNN(subspace, features_dim=cnn_output_dim)
+                extractors[key] = AutoCNN(subspace, features_dim=cnn_output_dim, trunk=trunk)
                 total += extractors[key].features_dim
             elif isinstance(subspace, spaces.Box):
                 extractors[key] = BoxScaler(subspace)

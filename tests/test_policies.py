@@ -240,3 +240,16 @@ def test_deterministic_seeding(seeding):
     assert same_start == (seeding == "fixed")  # observation seeding: other states, other draws
     with pytest.raises(ValueError, match="deterministic_seeding"):
         CEMConfig(deterministic_seeding="clock")
+
+
+def test_the_image_trunk_can_be_chosen_by_name():
+    from sb3_q2opt.torch_layers import AutoCNN, Q2OptCombinedExtractor, QTOptCNN
+
+    image = spaces.Box(0, 255, (3, 64, 64), np.uint8)
+    assert isinstance(AutoCNN(image, trunk="qtopt").trunk, QTOptCNN)
+    both = spaces.Dict(image=image, state=spaces.Box(-1, 1, (4,), np.float32))
+    extractor = Q2OptCombinedExtractor(both, trunk="qtopt")
+    out = extractor({"image": th.zeros(2, 3, 64, 64), "state": th.zeros(2, 4)})
+    assert out.shape == (2, 256 + 4)
+    with pytest.raises(ValueError, match="unknown image trunk 'resnet'"):
+        AutoCNN(image, trunk="resnet")
