@@ -23,12 +23,14 @@ import time
 from typing import Any
 
 import gymnasium as gym
+import ray
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
 import grasp_gym  # noqa: F401 - registers BinGrasp
 from sb3_q2opt import Q2Opt
 from sb3_q2opt.distributed import DistributedQ2Opt
+from sb3_q2opt.distributed.ray_driver import init_ray
 
 
 class FirstUpdate(BaseCallback):
@@ -54,8 +56,6 @@ class FirstUpdateDistributed(BaseCallback):
 
     def _on_step(self) -> bool:
         if self.first is None and self.run.actors:
-            import ray
-
             steps = ray.get(self.run.actors["learner"].stats.remote())["gradient_steps"]
             if steps > 0:
                 self.first = time.perf_counter() - self.start
@@ -112,16 +112,7 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=2)
     args = p.parse_args()
     th.set_num_threads(1)
-    import ray
-
-    os.environ.setdefault("RAY_worker_niceness", "0")
-    ray.init(
-        address="local",
-        num_cpus=8,
-        include_dashboard=False,
-        configure_logging=False,
-        log_to_driver=False,
-    )
+    init_ray(None, num_cpus=8, object_store_memory=2 * 1024**3, log_to_driver=False)
     env_kwargs = {"image_size": args.image_size, "obs_mode": "rgb_proprio"}
     settings = {"exploration_steps": args.steps // 3, "learning_starts": args.steps // 5, "seed": 0}
     configs = [tuple(int(x) for x in c.split(",")) for c in args.configs]

@@ -377,16 +377,14 @@ class Q2Opt(OffPolicyAlgorithm):
         for _ in range(gradient_steps):
             # the only access to the data: anything with SB3's sample() can stand in (batch RL)
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
-            target, _ = self.bellman_targets(data)
+            target = self.bellman_targets(data)
             self.fit(data, target, stats)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         for key, values in stats.items():
             if values:
                 self.logger.record(f"train/{key}", float(np.mean(values)))
 
-    def bellman_targets(
-        self, data: Any, generator: th.Generator | None = None
-    ) -> tuple[th.Tensor, Any]:
+    def bellman_targets(self, data: Any, generator: th.Generator | None = None) -> th.Tensor:
         """
         The Bellman targets of a batch on this model's target networks:
         q̂ = r·1 + γ(1 − done)·q_θ̄1(s', π_θ̄2(s', τ''), τ') (paper, "Quantile QT-Opt"). What a
@@ -395,15 +393,14 @@ class Q2Opt(OffPolicyAlgorithm):
         :param data: a batch with SB3's replay fields (``rewards``, ``dones``,
             ``next_observations`` and optionally ``discounts``)
         :param generator: random source of τ', τ'' and CEM (None: torch's global RNG)
-        :return: the targets (B, N') and the next observations they were computed on (shifted
-            when ``image_shift`` is on)
+        :return: the targets (B, N')
         """
         if not self._warned_reward_range:  # once: rewards outside what the critic can hold
             self._warned_reward_range = get_variant(self.variant).warn_on_rewards(data.rewards)
         next_obs = data.next_observations
         if self.image_shift:  # DrQ: s' shifted here, s in fit(), independently
             next_obs = shift_observations(next_obs, self.observation_space, self.image_shift)
-        target = self.bellman.targets(
+        return self.bellman.targets(
             data.rewards,
             data.dones,
             next_obs,
@@ -412,7 +409,6 @@ class Q2Opt(OffPolicyAlgorithm):
             generator=generator,
             gamma=getattr(data, "discounts", None),
         )
-        return target, next_obs
 
     def fit(
         self, data: Any, target: th.Tensor, stats: dict[str, list[float]] | None = None

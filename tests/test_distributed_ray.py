@@ -13,42 +13,29 @@ import time
 
 import numpy as np
 import pytest
+import ray  # a test dependency (the "test" extra): the distributed mode is tested, never skipped
+from conftest import FAST, REACH_ID
+from stable_baselines3.common.callbacks import BaseCallback
 
-ray = pytest.importorskip("ray")
+from sb3_q2opt import Q2Opt
+from sb3_q2opt.distributed import DistributedQ2Opt, EpisodeDatabase
+from sb3_q2opt.distributed.ray_driver import DATASET_ID, init_ray
 
 # one worker runs this module (pytest -n 2 --dist loadgroup): one local Ray instance for all of it
 pytestmark = pytest.mark.xdist_group("ray")
 
-from conftest import REACH_ID  # noqa: E402
-from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
-
-from sb3_q2opt import Q2Opt  # noqa: E402
-from sb3_q2opt.distributed import DistributedQ2Opt, EpisodeDatabase  # noqa: E402
-from sb3_q2opt.distributed.ray_driver import DATASET_ID  # noqa: E402
-
-SETTINGS = dict(
-    batch_size=8,
-    buffer_size=300,
-    learning_starts=20,
-    exploration_steps=50,
-    exploration_policy="random",
-    cem_samples=8,
-    cem_elites=2,
-    n_quantiles=None,
-    variant="q2f",
-)
+SETTINGS = {
+    **{k: v for k, v in FAST.items() if k != "seed"},
+    "buffer_size": 300,
+    "learning_starts": 20,
+    "exploration_steps": 50,
+    "variant": "q2f",
+}
 
 
 @pytest.fixture(scope="module", autouse=True)
 def local_ray():
-    os.environ.setdefault("RAY_worker_niceness", "0")
-    ray.init(
-        address="local",
-        num_cpus=6,
-        include_dashboard=False,
-        configure_logging=False,
-        log_to_driver=False,
-    )
+    init_ray(None, num_cpus=6, object_store_memory=2 * 1024**3, log_to_driver=False)
     yield
     ray.shutdown()
 

@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import ray
 import torch as th
 
@@ -50,6 +51,15 @@ def checkpoint_path(directory: str | os.PathLike) -> Path:
 
 def _threads(n: int) -> None:
     th.set_num_threads(max(1, int(n)))
+
+
+def _join(threads: int, store: str, role: str) -> tuple[Any, int]:
+    """An actor's start: its torch threads, the weight store (by name, not handle: a restart
+    must not depend on a constructor argument's lineage, ray-project/ray#53727) and this start's
+    incarnation number for ``role``."""
+    _threads(threads)
+    handle = ray.get_actor(store)
+    return handle, ray.get(handle.next_incarnation.remote(role))
 
 
 @ray.remote
@@ -119,10 +129,9 @@ class ReplayActor:
         self.rebuilt = 0
         if self.database is not None and self.database.total_episodes:
             # a restart or a resumed run: the acknowledged episodes are all in the database
-            self.replay.seen.update(self.database.episode_ids())
             for record in self.database.records(capacity):
-                self.replay.seen.discard(tuple(record.episode_id))
                 self.replay.add_episode(record)
+            self.replay.seen.update(self.database.episode_ids())  # also those too old to hold
             self.replay.inserted = self.database.total_steps
             self.limiter.inserted = self.database.total_steps
             # the samples drawn before are not recorded: start at the ratio's centre
@@ -165,8 +174,6 @@ class ReplayActor:
 
     async def sample(self, n: int, seed: int) -> dict[str, Any] | None:
         """``n`` transitions, once the rate limiter admits them; None after the timeout."""
-        import numpy as np
-
         cond = self._condition()
         async with cond:
             if self.limiter is None:  # offline: the dataset is all there is
@@ -211,13 +218,9 @@ class CollectorActor:
         threads: int = 1,
         env_failures: int = 3,
     ) -> None:
-        _threads(threads)
-        # by name, not handle: a restart must not depend on a constructor argument's lineage
-        # (ray-project/ray#53727)
-        replay, store = ray.get_actor(replay), ray.get_actor(store)
-        incarnation = ray.get(store.next_incarnation.remote(f"collector-{index}"))
+        self.store, incarnation = _join(threads, store, f"collector-{index}")
+        self.replay = ray.get_actor(replay)
         self.role = Collector(spec, policy, settings, index, incarnation, seed, rebuild_every)
-        self.replay, self.store = replay, store
         self.pending: list[EpisodeRecord] = []
         self.env_failures, self.failures_in_a_row = env_failures, 0
         self._pull()
@@ -243,7 +246,7 @@ class CollectorActor:
                 if self.failures_in_a_row > self.env_failures:
                     raise
                 env_error = f"{type(err).__name__}: {err}"
-                self.role._rebuild()
+                self.role.rebuild_env()
         out = {
             "added": 0,
             "inserted": None,
@@ -285,12 +288,9 @@ class UpdaterActor:
         store: str,
         threads: int = 1,
     ) -> None:
-        _threads(threads)
-        store = ray.get_actor(store)
-        incarnation = ray.get(store.next_incarnation.remote(f"updater-{index}"))
+        self.store, incarnation = _join(threads, store, f"updater-{index}")
         base = 0 if seed is None else int(seed)
         self.role = Updater(spec, policy, settings, base + 101 + index + 1000 * incarnation)
-        self.store = store
 
     def label(self, batch: dict[str, Any] | None) -> tuple[int | None, dict[str, Any] | None]:
         """(the target version used, the labelled batch); (None, None) for no batch (a sample
@@ -326,14 +326,11 @@ class LearnerActor:
         checkpoint_every: int,
         threads: int = 1,
     ) -> None:
-        _threads(threads)
-        store = ray.get_actor(store)
+        self.store, self.incarnation = _join(threads, store, "learner")
         self.role = Learner(spec, policy, settings, seed)
-        self.store = store
         self.sync, self.every = int(weight_sync_steps), int(checkpoint_every)
         self.dir = None if checkpoint_dir is None else Path(checkpoint_dir)
         self.num_timesteps = 0
-        self.incarnation = ray.get(store.next_incarnation.remote("learner"))
         self.restored_at = None
         if self.dir is not None and checkpoint_path(self.dir).is_file():
             state = th.load(checkpoint_path(self.dir), weights_only=False)
@@ -341,13 +338,13 @@ class LearnerActor:
             self.num_timesteps = int(state["num_timesteps"])
             self.restored_at = self.role.gradient_steps
             # the store may hold newer weights than the checkpoint: keep its version moving
-            self.role.published = max(self.role.published, ray.get(store.version.remote()))
+            self.role.published = max(self.role.published, ray.get(self.store.version.remote()))
         weights = (
             self.role.initial_weights()
             if self.restored_at is None and self.incarnation == 0
             else self.role.weights(self.num_timesteps)
         )
-        ray.get(store.publish.remote(weights))
+        ray.get(self.store.publish.remote(weights))
 
     def fit(self, labelled: dict[str, Any] | None, num_timesteps: int) -> dict[str, Any]:
         if labelled is None:

@@ -55,7 +55,9 @@ DATASET_ID = "run/episodes-v0"
 _DIED = (ray.exceptions.RayActorError, ray.exceptions.ObjectLostError)
 
 
-def init_ray(address: str | None, num_cpus: int, object_store_memory: int) -> bool:
+def init_ray(
+    address: str | None, num_cpus: int, object_store_memory: int, log_to_driver: bool = True
+) -> bool:
     """Connect to Ray: the cluster at ``address``, or a local instance started here.
 
     :return: whether this call started Ray (then the run shuts it down)
@@ -73,7 +75,7 @@ def init_ray(address: str | None, num_cpus: int, object_store_memory: int) -> bo
             include_dashboard=False,
             object_store_memory=object_store_memory,
             configure_logging=False,
-            log_to_driver=True,
+            log_to_driver=log_to_driver,
         )
         return True
     try:
@@ -113,6 +115,55 @@ def _started(actors: dict[str, Any], timeout: float) -> None:
             raise RuntimeError(f"{name} did not start within {timeout:.0f} s") from None
         except ray.exceptions.RayActorError as err:
             raise RuntimeError(f"{name} failed to start: {_first_line(err)}") from None
+
+
+def _start_actors(
+    run: DistributedQ2Opt,
+    collectors: int,
+    replay_args: tuple,
+    checkpoint_dir: str | None,
+    incarnation_base: int,
+) -> tuple[Any, Any, Any, list[Any], list[Any]]:
+    """The weight store, replay, learner, ``collectors`` collectors and the run's updaters,
+    each started (a constructor that fails is an error here). Every role but the store restarts
+    when it dies; roles find the store and the replay by name."""
+    restart = {"max_restarts": -1, "max_task_retries": 0}
+    tag = uuid.uuid4().hex[:8]
+    names = {"store": f"q2opt-store-{tag}", "replay": f"q2opt-replay-{tag}"}
+    spec, policy, settings, seed = run.spec, run.policy, run.settings, run.seed
+    store = WeightStoreActor.options(num_cpus=0, name=names["store"]).remote(incarnation_base)
+    replay = ReplayActor.options(num_cpus=0, name=names["replay"], **restart).remote(*replay_args)
+    learner = LearnerActor.options(num_cpus=1, **restart).remote(
+        spec,
+        policy,
+        settings,
+        seed,
+        names["store"],
+        run.weight_sync_steps,
+        checkpoint_dir,
+        run.checkpoint_every,
+    )
+    _started({"the learner": learner, "the replay": replay}, run.timeout * 4)
+    collector_actors = [
+        CollectorActor.options(num_cpus=1, **restart).remote(
+            i, spec, policy, settings, seed, names["replay"], names["store"], run.rebuild_env_every
+        )
+        for i in range(collectors)
+    ]
+    updaters = [
+        UpdaterActor.options(num_cpus=1, **restart).remote(
+            j, spec, policy, settings, seed, names["store"]
+        )
+        for j in range(run.bellman_updaters)
+    ]
+    _started(
+        {
+            **{f"collector {i}": c for i, c in enumerate(collector_actors)},
+            **{f"updater {j}": u for j, u in enumerate(updaters)},
+        },
+        run.timeout * 4,
+    )
+    return store, replay, learner, collector_actors, updaters
 
 
 def _first_line(err: BaseException) -> str:
@@ -180,7 +231,7 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
     run_dir = given or Path(tempfile.mkdtemp(prefix="q2opt-run-"))
     run_dir.mkdir(parents=True, exist_ok=True)
     learner_model = run._check.model
-    spec, policy, settings, seed = run.spec, run.policy, run.settings, run.seed
+    spec, settings, seed = run.spec, run.settings, run.seed
     db_kwargs = {
         "dataset_id": DATASET_ID,
         "env_observation_space": spec.observation_space,
@@ -202,45 +253,12 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
         "max_insert": lim.max_insert,
         "max_sample": lim.max_sample,
     }
-    restart = {"max_restarts": -1, "max_task_retries": 0}
-    tag = uuid.uuid4().hex[:8]
-    names = {"store": f"q2opt-store-{tag}", "replay": f"q2opt-replay-{tag}"}
-    store = WeightStoreActor.options(num_cpus=0, name=names["store"]).remote(incarnation_base)
-    replay = ReplayActor.options(num_cpus=0, name=names["replay"], **restart).remote(
-        run.buffer_size, limiter_kwargs, db_kwargs, run.timeout
-    )
-    learner = LearnerActor.options(num_cpus=1, **restart).remote(
-        spec,
-        policy,
-        settings,
-        seed,
-        names["store"],
-        run.weight_sync_steps,
+    store, replay, learner, collectors, updaters = _start_actors(
+        run,
+        k,
+        (run.buffer_size, limiter_kwargs, db_kwargs, run.timeout),
         str(run_dir),
-        run.checkpoint_every,
-    )
-    _started(
-        {"the learner": learner, "the replay": replay},
-        run.timeout * 4,
-    )
-    collectors = [
-        CollectorActor.options(num_cpus=1, **restart).remote(
-            i, spec, policy, settings, seed, names["replay"], names["store"], run.rebuild_env_every
-        )
-        for i in range(k)
-    ]
-    updaters = [
-        UpdaterActor.options(num_cpus=1, **restart).remote(
-            j, spec, policy, settings, seed, names["store"]
-        )
-        for j in range(m)
-    ]
-    _started(
-        {
-            **{f"collector {i}": c for i, c in enumerate(collectors)},
-            **{f"updater {j}": u for j, u in enumerate(updaters)},
-        },
-        run.timeout * 4,
+        incarnation_base,
     )
     # the live handles, for callbacks that watch or fault-inject (tests); cleared at the end
     run.actors = {
@@ -469,10 +487,7 @@ def learn_offline_with_ray(
     m = run.bellman_updaters
     started = init_ray(run.address, max(os.cpu_count() or 1, m + 2), 2 * 1024**3)
     learner_model = run._check.model
-    spec, policy, settings, seed = run.spec, run.policy, run.settings, run.seed
-    tag = uuid.uuid4().hex[:8]
-    names = {"store": f"q2opt-store-{tag}", "replay": f"q2opt-replay-{tag}"}
-    restart = {"max_restarts": -1, "max_task_retries": 0}
+    spec, settings, seed = run.spec, run.settings, run.seed
     dataset = {
         "dataset_id": dataset_id,
         "env_observation_space": spec.observation_space,
@@ -480,30 +495,11 @@ def learn_offline_with_ray(
         "algorithm_observation_space": learner_model.observation_space,
         "data_path": data_path,
     }
-    store = WeightStoreActor.options(num_cpus=0, name=names["store"]).remote(0)
-    replay = ReplayActor.options(num_cpus=0, name=names["replay"], **restart).remote(
-        run.buffer_size, None, None, run.timeout, 1, dataset
+    store, replay, learner, _, updaters = _start_actors(
+        run, 0, (run.buffer_size, None, None, run.timeout, 1, dataset), run.run_dir, 0
     )
-    learner = LearnerActor.options(num_cpus=1, **restart).remote(
-        spec,
-        policy,
-        settings,
-        seed,
-        names["store"],
-        run.weight_sync_steps,
-        run.run_dir,
-        run.checkpoint_every,
-    )
-    updaters = [
-        UpdaterActor.options(num_cpus=1, **restart).remote(
-            j, spec, policy, settings, seed, names["store"]
-        )
-        for j in range(m)
-    ]
     run.actors = {"store": store, "replay": replay, "learner": learner, "updaters": updaters}
     try:
-        _started({"the replay": replay, "the learner": learner}, run.timeout * 4)
-        _started({f"updater {j}": u for j, u in enumerate(updaters)}, run.timeout * 4)
         if not learner_model._custom_logger:
             learner_model.set_logger(
                 configure_logger(settings.get("verbose", 0), None, "Ray", True)

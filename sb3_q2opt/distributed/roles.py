@@ -227,7 +227,7 @@ class Collector(_Role):
         model = self.model
         model.num_timesteps = int(num_timesteps)
         if self.rebuild_every and self.episodes_since_build >= self.rebuild_every:
-            self._rebuild()
+            self.rebuild_env()
         try:
             model.collect_rollouts(
                 model.env,
@@ -244,7 +244,8 @@ class Collector(_Role):
         self.episodes_since_build += len(episodes)
         return episodes
 
-    def _rebuild(self) -> None:
+    def rebuild_env(self) -> None:
+        """Close the env and build a new one (a new seed, a new exploration policy)."""
         model = self.model
         model.env.close()
         self.rebuilds += 1
@@ -282,7 +283,7 @@ class Updater(_Role):
 
         :param batch: a numpy batch of :meth:`EpisodeReplay.sample`
         """
-        target, _ = self.model.bellman_targets(to_samples(batch), self.generator)
+        target = self.model.bellman_targets(to_samples(batch), self.generator)
         out = dict(batch)
         out["targets"] = target.numpy()
         out["target_version"] = self.version
