@@ -1,8 +1,9 @@
 """The roles as Ray actors (core Ray, no RLlib). Each sets its torch threads, builds what it
 needs inside its own process (envs are never pickled) and survives a restart:
 
-- :class:`WeightStoreActor` holds the newest weights by value, and hands out incarnation
-  numbers, so both outlive every other actor;
+- :class:`WeightStoreActor` holds the newest weights by value (plain bytes: it never imports
+  torch, so it starts in a fraction of a second), and hands out incarnation numbers, so both
+  outlive every other actor;
 - :class:`ReplayActor` (async) holds the replay, the rate limiter and the episode database;
   every wait has a timeout; a restarted replay rebuilds itself from the database;
 - :class:`CollectorActor` acts and pushes whole episodes to the replay itself (frames never pass
@@ -62,30 +63,43 @@ def _join(threads: int, store: str, role: str) -> tuple[Any, int]:
     return handle, ray.get(handle.next_incarnation.remote(role))
 
 
+def _newest(store: Any, since: int, wait_s: float = 0.0) -> Weights | None:
+    """The store's weights if newer than version ``since``, else None. A role that holds none
+    yet (``since < 0``) waits up to ``wait_s`` seconds for the first: all actors start at once,
+    and none acts or labels with weights of its own."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        data = ray.get(store.get.remote(since))
+        if data is not None or since >= 0 or time.monotonic() >= deadline:
+            return Weights.from_dict(data)
+        time.sleep(0.05)
+
+
 @ray.remote
 class WeightStoreActor:
-    """The parameter server: the newest :class:`Weights` by value, and incarnation numbers."""
+    """The parameter server: the newest weights by value (:meth:`Weights.to_dict`: bytes and
+    ints, so this process never imports torch), and incarnation numbers."""
 
     def __init__(self, incarnation_base: int = 0) -> None:
-        self.weights: Weights | None = None
+        self.weights: dict[str, Any] | None = None
         self.incarnations: dict[str, int] = {}
         self.base = int(incarnation_base)  # a resumed run's ids never repeat the earlier ones
         self.pulls = 0
 
-    def publish(self, weights: Weights) -> int:
-        if self.weights is None or weights.version > self.weights.version:
+    def publish(self, weights: dict[str, Any]) -> int:
+        if self.weights is None or weights["version"] > self.weights["version"]:
             self.weights = weights
-        return self.weights.version
+        return self.weights["version"]
 
-    def get(self, since: int = -1) -> Weights | None:
+    def get(self, since: int = -1) -> dict[str, Any] | None:
         """The newest weights if their version is above ``since``, else None (cheap)."""
-        if self.weights is None or self.weights.version <= since:
+        if self.weights is None or self.weights["version"] <= since:
             return None
         self.pulls += 1
         return self.weights
 
     def version(self) -> int:
-        return -1 if self.weights is None else self.weights.version
+        return -1 if self.weights is None else self.weights["version"]
 
     def next_incarnation(self, role: str) -> int:
         n = self.incarnations.get(role, self.base - 1) + 1
@@ -217,16 +231,18 @@ class CollectorActor:
         rebuild_every: int | None = None,
         threads: int = 1,
         env_failures: int = 3,
+        timeout: float = 30.0,
     ) -> None:
         self.store, incarnation = _join(threads, store, f"collector-{index}")
         self.replay = ray.get_actor(replay)
         self.role = Collector(spec, policy, settings, index, incarnation, seed, rebuild_every)
         self.pending: list[EpisodeRecord] = []
         self.env_failures, self.failures_in_a_row = env_failures, 0
+        self.timeout = float(timeout)
         self._pull()
 
-    def _pull(self) -> None:
-        weights = ray.get(self.store.get.remote(self.role.version))
+    def _pull(self, wait_s: float = 0.0) -> None:
+        weights = _newest(self.store, self.role.version, wait_s)
         if weights is not None:
             self.role.set_weights(weights)
 
@@ -234,10 +250,11 @@ class CollectorActor:
         """Act ``episodes`` episodes (unless some are still unacknowledged) and push them.
 
         :return: transitions the replay acknowledged, its total, the weights version acted with
+            (nothing acted or added while no weights are published yet)
         """
-        self._pull()
+        self._pull(self.timeout)
         env_error = None
-        if not self.pending:
+        if not self.pending and self.role.version >= 0:
             try:
                 self.pending = self.role.run_episodes(episodes, num_timesteps)
                 self.failures_in_a_row = 0
@@ -287,20 +304,25 @@ class UpdaterActor:
         seed: int | None,
         store: str,
         threads: int = 1,
+        timeout: float = 30.0,
     ) -> None:
         self.store, incarnation = _join(threads, store, f"updater-{index}")
         base = 0 if seed is None else int(seed)
         self.role = Updater(spec, policy, settings, base + 101 + index + 1000 * incarnation)
+        self.timeout = float(timeout)
 
     def label(self, batch: dict[str, Any] | None) -> tuple[int | None, dict[str, Any] | None]:
         """(the target version used, the labelled batch); (None, None) for no batch (a sample
-        that timed out). Called with ``num_returns=2``: the driver reads the small first part
-        only and hands the second to the learner."""
+        that timed out, or no target weights published within the timeout). Called with
+        ``num_returns=2``: the driver reads the small first part only and hands the second to
+        the learner."""
         if batch is None:
             return None, None
-        weights = ray.get(self.store.get.remote(self.role.version))
+        weights = _newest(self.store, self.role.version, self.timeout)
         if weights is not None:
             self.role.set_weights(weights)
+        if self.role.version < 0:
+            return None, None
         return self.role.version, self.role.label(batch)
 
     def version(self) -> int:
@@ -339,12 +361,20 @@ class LearnerActor:
             self.restored_at = self.role.gradient_steps
             # the store may hold newer weights than the checkpoint: keep its version moving
             self.role.published = max(self.role.published, ray.get(self.store.version.remote()))
-        weights = (
-            self.role.initial_weights()
-            if self.restored_at is None and self.incarnation == 0
-            else self.role.weights(self.num_timesteps)
-        )
-        ray.get(self.store.publish.remote(weights))
+        first = None
+        if self.restored_at is None and self.incarnation == 0:
+            # a new run: the driver published version 0 from its own model (so nobody waits for
+            # this start); take those networks, whatever the seed. Else publish our own.
+            first = _newest(self.store, -1)
+        if first is not None and first.version == 0:
+            first.load_into(self.role.model.policy)
+        else:
+            weights = (
+                self.role.initial_weights()
+                if self.restored_at is None and self.incarnation == 0
+                else self.role.weights(self.num_timesteps)
+            )
+            ray.get(self.store.publish.remote(weights.to_dict()))
 
     def fit(self, labelled: dict[str, Any] | None, num_timesteps: int) -> dict[str, Any]:
         if labelled is None:
@@ -353,7 +383,7 @@ class LearnerActor:
         loss = self.role.fit(labelled)
         steps = self.role.gradient_steps
         if steps % self.sync == 0:
-            self.store.publish.remote(self.role.weights(self.num_timesteps))
+            self.store.publish.remote(self.role.weights(self.num_timesteps).to_dict())
         if self.dir is not None and steps % self.every == 0:
             self.checkpoint()
         return {"gradient_steps": steps, "loss": loss, "target_version": labelled["target_version"]}

@@ -137,6 +137,9 @@ class DistributedQ2Opt:
             max_insert=int(max_steps),
             max_sample=self.batch_size,
         )
+        # version 0 of a new Ray run, published by the driver before any actor starts (the
+        # learner takes these networks): collectors need not wait for the learner's start
+        self.initial_weights = None if self.inline else self._check.initial_weights()
         self.num_timesteps = 0
         self.episodes = 0
         self.stats: dict[str, Any] = {}

@@ -39,6 +39,7 @@ from sb3_q2opt.distributed.actors import (
     ReplayActor,
     UpdaterActor,
     WeightStoreActor,
+    checkpoint_path,
 )
 from sb3_q2opt.distributed.callbacks import as_callback, step_callbacks
 from sb3_q2opt.distributed.database import EpisodeDatabase
@@ -104,66 +105,121 @@ def check_address(address: str | None) -> None:
         ) from None
 
 
-def _started(actors: dict[str, Any], timeout: float) -> None:
-    """Wait until every actor has started; a constructor that raised (an env that cannot be
-    built in a worker, a bad setting) is one clear error here, not a stall later."""
-    refs = {name: actor.__ray_ready__.remote() for name, actor in actors.items()}
-    for name, ref in refs.items():
-        try:
-            ray.get(ref, timeout=timeout)
-        except ray.exceptions.GetTimeoutError:
-            raise RuntimeError(f"{name} did not start within {timeout:.0f} s") from None
-        except ray.exceptions.RayActorError as err:
-            raise RuntimeError(f"{name} failed to start: {_first_line(err)}") from None
+def _started(
+    actors: dict[str, Any], timeout: float, clock: float | None = None
+) -> dict[str, float]:
+    """Wait until every actor has started (all at once); a constructor that raised (an env that
+    cannot be built in a worker, a bad setting) is one clear error here, not a stall later.
+
+    :param clock: a ``time.perf_counter()`` reading (None: this call's start)
+    :return: for each actor, the seconds from ``clock`` until it was ready
+    """
+    clock = time.perf_counter() if clock is None else clock
+    pending = {actor.__ray_ready__.remote(): name for name, actor in actors.items()}
+    ready: dict[str, float] = {}
+    deadline = time.perf_counter() + timeout
+    while pending:
+        done, _ = ray.wait(list(pending), num_returns=1, timeout=deadline - time.perf_counter())
+        if not done:
+            late = ", ".join(pending.values())
+            raise RuntimeError(f"{late} did not start within {timeout:.0f} s")
+        for ref in done:
+            name = pending.pop(ref)
+            try:
+                ray.get(ref)
+            except ray.exceptions.RayActorError as err:
+                raise RuntimeError(f"{name} failed to start: {_first_line(err)}") from None
+            ready[name] = time.perf_counter() - clock
+    return ready
 
 
-def _start_actors(
-    run: DistributedQ2Opt,
-    collectors: int,
-    replay_args: tuple,
-    checkpoint_dir: str | None,
-    incarnation_base: int,
-) -> tuple[Any, Any, Any, list[Any], list[Any]]:
-    """The weight store, replay, learner, ``collectors`` collectors and the run's updaters,
-    each started (a constructor that fails is an error here). Every role but the store restarts
-    when it dies; roles find the store and the replay by name."""
-    restart = {"max_restarts": -1, "max_task_retries": 0}
-    tag = uuid.uuid4().hex[:8]
-    names = {"store": f"q2opt-store-{tag}", "replay": f"q2opt-replay-{tag}"}
-    spec, policy, settings, seed = run.spec, run.policy, run.settings, run.seed
-    store = WeightStoreActor.options(num_cpus=0, name=names["store"]).remote(incarnation_base)
-    replay = ReplayActor.options(num_cpus=0, name=names["replay"], **restart).remote(*replay_args)
-    learner = LearnerActor.options(num_cpus=1, **restart).remote(
-        spec,
-        policy,
-        settings,
-        seed,
-        names["store"],
-        run.weight_sync_steps,
-        checkpoint_dir,
-        run.checkpoint_every,
-    )
-    _started({"the learner": learner, "the replay": replay}, run.timeout * 4)
-    collector_actors = [
-        CollectorActor.options(num_cpus=1, **restart).remote(
-            i, spec, policy, settings, seed, names["replay"], names["store"], run.rebuild_env_every
+class _Actors:
+    """The run's actors, created all at once (none waits for another to start: on a small
+    machine their starts, each a Python process importing torch, are most of the time to the
+    first gradient step). Every role but the store restarts when it dies; roles find the store
+    and the replay by name.
+
+    :param initial: weights the store holds before any actor starts (a new run: the driver's
+        version 0, so collectors need not wait for the learner to start)
+    """
+
+    def __init__(
+        self,
+        run: DistributedQ2Opt,
+        collectors: int,
+        replay_args: tuple,
+        checkpoint_dir: str | None,
+        incarnation_base: int,
+        initial: Weights | None = None,
+    ) -> None:
+        restart = {"max_restarts": -1, "max_task_retries": 0}
+        tag = uuid.uuid4().hex[:8]
+        names = {"store": f"q2opt-store-{tag}", "replay": f"q2opt-replay-{tag}"}
+        policy, settings, seed, timeout = run.policy, run.settings, run.seed, run.timeout
+        self.spec = run.spec
+        self.store = WeightStoreActor.options(num_cpus=0, name=names["store"]).remote(
+            incarnation_base
         )
-        for i in range(collectors)
-    ]
-    updaters = [
-        UpdaterActor.options(num_cpus=1, **restart).remote(
-            j, spec, policy, settings, seed, names["store"]
+        if initial is not None:
+            self.store.publish.remote(initial.to_dict())
+        # the collectors first: their start, then learning_starts env steps, is the critical path
+        self.collectors = [
+            CollectorActor.options(num_cpus=1, **restart).remote(
+                i,
+                self.spec,
+                policy,
+                settings,
+                seed,
+                names["replay"],
+                names["store"],
+                run.rebuild_env_every,
+                timeout=timeout,
+            )
+            for i in range(collectors)
+        ]
+        self.replay = ReplayActor.options(num_cpus=0, name=names["replay"], **restart).remote(
+            *replay_args
         )
-        for j in range(run.bellman_updaters)
-    ]
-    _started(
-        {
-            **{f"collector {i}": c for i, c in enumerate(collector_actors)},
-            **{f"updater {j}": u for j, u in enumerate(updaters)},
-        },
-        run.timeout * 4,
-    )
-    return store, replay, learner, collector_actors, updaters
+        self.learner = LearnerActor.options(num_cpus=1, **restart).remote(
+            self.spec,
+            policy,
+            settings,
+            seed,
+            names["store"],
+            run.weight_sync_steps,
+            checkpoint_dir,
+            run.checkpoint_every,
+        )
+        self.updaters = [
+            UpdaterActor.options(num_cpus=1, **restart).remote(
+                j, self.spec, policy, settings, seed, names["store"], timeout=timeout
+            )
+            for j in range(run.bellman_updaters)
+        ]
+
+    def named(self) -> dict[str, Any]:
+        """Every actor by a name for messages, the store first."""
+        return {
+            "the weight store": self.store,
+            "the replay": self.replay,
+            "the learner": self.learner,
+            **{f"collector {i}": c for i, c in enumerate(self.collectors)},
+            **{f"updater {j}": u for j, u in enumerate(self.updaters)},
+        }
+
+    def handles(self) -> dict[str, Any]:
+        """The live handles, for callbacks that watch or fault-inject (tests)."""
+        return {
+            "store": self.store,
+            "replay": self.replay,
+            "learner": self.learner,
+            "collectors": self.collectors,
+            "updaters": self.updaters,
+        }
+
+    def kill(self) -> None:
+        for actor in [*self.collectors, *self.updaters, self.learner, self.replay, self.store]:
+            ray.kill(actor, no_restart=True)
 
 
 def _first_line(err: BaseException) -> str:
@@ -222,12 +278,19 @@ class _Counters:
 
 
 def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interval: float) -> Q2Opt:
-    """Train ``run`` for ``total`` env steps on Ray actors; returns the learner's model."""
+    """Train ``run`` for ``total`` env steps on Ray actors; returns the learner's model.
+
+    ``run.stats["timeline"]`` says where the time to the first gradient step went: seconds from
+    this call to Ray's start, each actor's start, the first inserted episode, ``learning_starts``
+    inserted, and the first gradient step.
+    """
+    t0 = time.perf_counter()
     record = _run_record(run)
     given = Path(run.run_dir) if run.run_dir else None
     saved = None if given is None else _check_resume(given, record)  # before anything starts
     k, m = run.collectors, run.bellman_updaters
     started = init_ray(run.address, max(os.cpu_count() or 1, k + m + 1), 2 * 1024**3)
+    timeline: dict[str, Any] = {"ray_init": time.perf_counter() - t0}
     run_dir = given or Path(tempfile.mkdtemp(prefix="q2opt-run-"))
     run_dir.mkdir(parents=True, exist_ok=True)
     learner_model = run._check.model
@@ -253,24 +316,44 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
         "max_insert": lim.max_insert,
         "max_sample": lim.max_sample,
     }
-    store, replay, learner, collectors, updaters = _start_actors(
+    fresh = saved is None and not checkpoint_path(run_dir).is_file()
+    actors = _Actors(
         run,
         k,
         (run.buffer_size, limiter_kwargs, db_kwargs, run.timeout),
         str(run_dir),
         incarnation_base,
+        initial=run.initial_weights if fresh else None,
     )
+    store, replay, learner = actors.store, actors.replay, actors.learner
+    collectors, updaters = actors.collectors, actors.updaters
     # the live handles, for callbacks that watch or fault-inject (tests); cleared at the end
-    run.actors = {
-        "store": store,
-        "replay": replay,
-        "learner": learner,
-        "collectors": collectors,
-        "updaters": updaters,
-    }
-    stats = ray.get(replay.stats.remote())
-    run.num_timesteps = int(stats["inserted"])
-    run.episodes = int(stats["episodes"])
+    run.actors = actors.handles()
+    named = actors.named()
+    collect: dict[Any, int] = {}
+
+    def submit_collect(i: int) -> None:
+        collect[collectors[i].collect.remote(run.num_timesteps)] = i
+
+    up: dict[str, float] = {}
+    try:
+        if saved is None:  # a new run: nothing inserted yet, the collectors act at once
+            stats = {"inserted": 0, "episodes": 0}
+        else:  # a resumed run's counts come from the replay (rebuilt from its database)
+            up = _started(
+                {n: named[n] for n in ("the weight store", "the replay")}, run.timeout * 4, t0
+            )
+            stats = ray.get(replay.stats.remote())
+        run.num_timesteps = int(stats["inserted"])
+        run.episodes = int(stats["episodes"])
+        for i in range(k):  # they act while the other actors are still starting
+            submit_collect(i)
+    except BaseException:
+        run.actors = {}
+        actors.kill()
+        if started:
+            ray.shutdown()
+        raise
     _write_record(run_dir, {**record, "num_timesteps": run.num_timesteps})
     if not learner_model._custom_logger:  # the caller's logger (e.g. q2opt train's csv) stays
         learner_model.set_logger(
@@ -279,9 +362,9 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
             )
         )
     cb = as_callback(callback, learner_model)
+    total_timesteps = total  # noqa: F841 - in locals() for callbacks (SB3's ProgressBarCallback)
     cb.on_training_start(locals(), globals())
     counters = _Counters()
-    collect: dict[Any, int] = {}
     labels: dict[Any, tuple[Any, Any, int]] = {}  # status ref -> (batch ref, labelled, tries)
     ready: deque[Any] = deque()  # labelled refs waiting for the learner
     fits: deque[Any] = deque()
@@ -293,9 +376,6 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
     counted = run.num_timesteps  # env steps the callbacks have seen
     finished: list[bool | None] = []  # episodes since the callbacks last ran
 
-    def submit_collect(i: int) -> None:
-        collect[collectors[i].collect.remote(run.num_timesteps)] = i
-
     def submit_label(batch_ref: Any, tries: int = 0) -> None:
         nonlocal next_updater
         j = next_updater % m
@@ -306,9 +386,9 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
     def in_flight() -> int:
         return len(labels) + len(ready) + len(fits)
 
-    for i in range(k):
-        submit_collect(i)
     try:
+        up.update(_started({n: a for n, a in named.items() if n not in up}, run.timeout * 4, t0))
+        timeline["actors_ready"] = up
         while run.num_timesteps < total:
             while in_flight() < run.max_batches_in_flight and len(fits) < 2:
                 if ready:
@@ -338,6 +418,9 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
                         counters.collector_versions[i] = out["version"]
                         if out["inserted"] is not None:
                             run.num_timesteps = max(run.num_timesteps, int(out["inserted"]))
+                            timeline.setdefault("first_episode", time.perf_counter() - t0)
+                            if run.num_timesteps >= run.learning_starts:
+                                timeline.setdefault("learning_starts", time.perf_counter() - t0)
                             counters.successes.extend(
                                 bool(s) for s in out["successes"] if s is not None
                             )
@@ -375,6 +458,7 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
                             continue
                         raise
                     counters.gradient_steps = max(counters.gradient_steps, out["gradient_steps"])
+                    timeline.setdefault("first_gradient_step", time.perf_counter() - t0)
                     last_progress = time.time()
             if run.num_timesteps > counted:
                 if callback is not None:  # callbacks (e.g. evaluations) see the newest weights
@@ -417,6 +501,7 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
             relabelled=counters.relabelled,
             incarnations=ray.get(store.restarts.remote()),
             run_dir=str(run_dir),
+            timeline=timeline,
         )
         _log(run, learner_model, replay, learner, store, counters, start)
         _write_record(run_dir, {**record, "num_timesteps": run.num_timesteps})
@@ -424,8 +509,7 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
     finally:
         cb.on_training_end()
         run.actors = {}
-        for actor in [*collectors, *updaters, learner, replay, store]:
-            ray.kill(actor, no_restart=True)
+        actors.kill()
         if started:
             ray.shutdown()
     run.model = run._result(run._check)
@@ -435,7 +519,7 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
 
 def _refresh(store: Any, model: Q2Opt, seen: int) -> int:
     """Give the driver's model the newest weights (for callbacks that evaluate it)."""
-    weights: Weights | None = ray.get(store.get.remote(seen))
+    weights = Weights.from_dict(ray.get(store.get.remote(seen)))
     if weights is None:
         return seen
     weights.load_into(model.policy)
@@ -495,11 +579,19 @@ def learn_offline_with_ray(
         "algorithm_observation_space": learner_model.observation_space,
         "data_path": data_path,
     }
-    store, replay, learner, _, updaters = _start_actors(
-        run, 0, (run.buffer_size, None, None, run.timeout, 1, dataset), run.run_dir, 0
+    fresh = run.run_dir is None or not checkpoint_path(run.run_dir).is_file()
+    actors = _Actors(
+        run,
+        0,
+        (run.buffer_size, None, None, run.timeout, 1, dataset),
+        run.run_dir,
+        0,
+        initial=run.initial_weights if fresh else None,
     )
-    run.actors = {"store": store, "replay": replay, "learner": learner, "updaters": updaters}
+    store, replay, learner, updaters = actors.store, actors.replay, actors.learner, actors.updaters
+    run.actors = actors.handles()
     try:
+        _started(actors.named(), run.timeout * 4)
         if not learner_model._custom_logger:
             learner_model.set_logger(
                 configure_logger(settings.get("verbose", 0), None, "Ray", True)
@@ -575,8 +667,7 @@ def learn_offline_with_ray(
         cb.on_training_end()
     finally:
         run.actors = {}
-        for actor in [*updaters, learner, replay, store]:
-            ray.kill(actor, no_restart=True)
+        actors.kill()
         if started:
             ray.shutdown()
     run.model = run._result(run._check)

@@ -136,6 +136,22 @@ class Weights:
     target2: bytes
     num_timesteps: int = 0
 
+    def to_dict(self) -> dict[str, Any]:
+        """Plain types only (bytes and ints), as the weight store holds them: unpickling this
+        needs no class of this package, so the store's process never imports torch."""
+        return {
+            "version": self.version,
+            "critic": self.critic,
+            "target1": self.target1,
+            "target2": self.target2,
+            "num_timesteps": self.num_timesteps,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None) -> Weights | None:
+        """The inverse of :meth:`to_dict` (None stays None)."""
+        return None if data is None else cls(**data)
+
     @staticmethod
     def pack(module: th.nn.Module) -> bytes:
         buffer = io.BytesIO()
@@ -157,11 +173,46 @@ class Weights:
             nets[part].load_state_dict(self.state(part))
 
 
-class _Role:
-    """A role's model: ``Q2Opt(policy, env, **settings)`` that never trains on its own."""
+class _NoOptimizer:
+    """The optimizer of a model that never takes a gradient step (a collector's, an updater's):
+    it holds nothing, and spares the process torch's import of ``torch._dynamo`` (which
+    building any ``torch.optim`` optimizer triggers: ~1.5 s of CPU, most of an actor's start)."""
 
-    def __init__(self, policy: Any, env: gym.Env, settings: dict[str, Any], seed: int | None):
+    def __init__(self, params: Any, **kwargs: Any) -> None:
+        self.param_groups = [{"params": list(params), **kwargs}]
+        self.state: dict[Any, Any] = {}
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        pass
+
+    def step(self, closure: Any = None) -> None:
+        raise RuntimeError("this role's model takes no gradient steps (only the learner does)")
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"state": {}, "param_groups": []}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        pass
+
+
+class _Role:
+    """A role's model: ``Q2Opt(policy, env, **settings)`` that never trains on its own (and,
+    unless ``trains``, holds no optimizer: :class:`_NoOptimizer`)."""
+
+    def __init__(
+        self,
+        policy: Any,
+        env: gym.Env,
+        settings: dict[str, Any],
+        seed: int | None,
+        trains: bool = False,
+    ):
         kwargs = {**settings, "seed": seed, "learning_starts": _NEVER, "device": "cpu"}
+        if not trains:
+            kwargs["policy_kwargs"] = {
+                **(settings.get("policy_kwargs") or {}),
+                "optimizer_class": _NoOptimizer,
+            }
         kwargs["buffer_size"] = 1
         kwargs["optimize_memory_usage"] = False
         kwargs.pop("n_steps", None)  # n-step windows are the replay's business
@@ -303,7 +354,7 @@ class Learner(_Role):
     def __init__(
         self, spec: EnvSpec, policy: Any, settings: dict[str, Any], seed: int | None = None
     ) -> None:
-        super().__init__(policy, spec.spaces_env(), settings, seed)
+        super().__init__(policy, spec.spaces_env(), settings, seed, trains=True)
         self.settings = dict(settings)
         self.published = 0
         self.stats: dict[str, list[float]] = {}
