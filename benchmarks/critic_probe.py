@@ -26,6 +26,7 @@ A few minutes per variant on one CPU core at 64×64 (500 episodes, 1000 steps).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import time
 from pathlib import Path
@@ -55,6 +56,9 @@ def roc_auc(positive: np.ndarray, negative: np.ndarray) -> float:
 def _dataset(args: argparse.Namespace, env_kwargs: dict[str, Any]):
     name = f"{args.env.lower().replace('-', '_')}_{args.obs_mode}_{args.image_size}px"
     eps = f"_eps{round(100 * args.epsilon)}" if args.epsilon else ""
+    if env_kwargs.get("camera") is not None:
+        key = json.dumps(env_kwargs["camera"], sort_keys=True).encode()
+        name += f"_cam{hashlib.sha1(key).hexdigest()[:8]}"
     dataset_id = f"probe/{name}_scripted{args.episodes}{eps}_s{args.seed}-v0"
     try:
         return datasets.load(dataset_id, data_path=args.cache)
@@ -180,18 +184,20 @@ def run_probe(
     model.set_logger(configure(None, []))
     fill_buffer(model, train, monte_carlo)
     final, close = probe_points(test, 0), probe_points(test, 1)
+    seen = probe_points(train[: len(test)], 1)  # the close on train episodes: fitted at all?
     rows, done, start = [], 0, time.perf_counter()
     while done < steps:
         chunk = min(eval_every, steps - done)
         model.train(gradient_steps=chunk, batch_size=model.batch_size)
         done += chunk
-        f, c = score(model, final), score(model, close)
+        f, c, s = score(model, final), score(model, close), score(model, seen)
         rows.append(
             {
                 "variant": variant,
                 "steps": done,
                 **{f"final_{k}": v for k, v in f.items()},
                 **{f"close_{k}": v for k, v in c.items()},
+                "train_close_auc": s["auc"],
                 "train_s": round(time.perf_counter() - start, 1),
             }
         )
@@ -216,7 +222,8 @@ def run_probe(
                 f"empty close {r['greedy_empty_close']:.2f} / re-open {r['greedy_regrasp']:.2f}"
             )
         print(
-            f"{variant:6s} {done:6d} steps | final {final_txt} | close {close_txt}{greedy} | "
+            f"{variant:6s} {done:6d} steps | final {final_txt} | close {close_txt} "
+            f"(train episodes' close AUC {r['train_close_auc']:.3f}){greedy} | "
             f"{r['train_s']:.0f} s",
             flush=True,
         )
@@ -249,9 +256,17 @@ def main() -> None:
         default="td",
         help="td: Q2Opt's Bellman targets; mc: regress on Monte Carlo returns (supervised)",
     )
+    p.add_argument(
+        "--camera",
+        type=json.loads,
+        default=None,
+        help="another fixed view: Camera fields as JSON, e.g. '{\"fov\": 34}'",
+    )
     args = p.parse_args()
     th.set_num_threads(args.threads)
     env_kwargs = {"image_size": args.image_size, "obs_mode": args.obs_mode}
+    if args.camera is not None:
+        env_kwargs["camera"] = args.camera
     episodes = list(_dataset(args, env_kwargs).iterate_episodes())
     train, test = split_episodes(episodes, args.held_out, args.seed)
     rate = np.mean([ep.rewards[-1] > 0.5 for ep in episodes])

@@ -376,6 +376,11 @@ def test_bad_actions_raise_and_env_stays_usable(env, action, match):
         ({"max_steps": 0}, "max_steps"),
         ({"max_translation": -0.1}, "max_translation"),
         ({"high_force_threshold": float("nan")}, "high_force_threshold"),
+        ({"camera": (0, 0, 1)}, "camera must be"),
+        ({"camera": {"zoom": 2}}, "unknown fields"),
+        ({"camera": {"eye": (0, 1)}}, "camera eye"),
+        ({"camera": {"fov": 0}}, "camera fov"),
+        ({"camera": {"fov": 200}}, "fov < 180"),
     ],
 )
 def test_bad_constructor_args(kwargs, match):
@@ -393,6 +398,24 @@ def test_render_and_close_twice():
     assert make().render() is None or True
     with pytest.raises(RuntimeError, match="closed"):
         env.reset()
+
+
+def test_camera_moves_the_view_not_the_scene():
+    """Another fixed camera changes the image only: same state, reward, success, pickling."""
+    runs = {}
+    for camera in (None, {"fov": 34.0, "target": (0.0, 0.0, 0.02)}):
+        env = make(camera=camera, obs_mode="rgb_proprio")
+        obs, _ = env.reset(seed=3)
+        out = [env.step(np.array([0.2, -0.1, -1.0, 0.0, -1.0, -1.0], np.float32)) for _ in range(3)]
+        runs[camera is None] = (obs, out)
+        assert pickle.loads(pickle.dumps(env)).camera == env.camera
+        env.close()
+    (obs0, out0), (obs1, out1) = runs[True], runs[False]
+    assert not np.array_equal(obs0["image"], obs1["image"])
+    np.testing.assert_array_equal(obs0["state"], obs1["state"])
+    for a, b in zip(out0, out1, strict=True):
+        np.testing.assert_array_equal(a[0]["state"], b[0]["state"])
+        assert a[1:4] == b[1:4]
 
 
 @pytest.mark.parametrize("renderer", RENDERERS)

@@ -21,7 +21,7 @@ from grasp_gym.envs.scene import (
 )
 from grasp_gym.objects import ObjectSet
 from grasp_gym.policies import NAMED_POLICIES
-from grasp_gym.sim import RENDERERS, Sim
+from grasp_gym.sim import RENDERERS, Camera, Sim
 
 OBS_MODES = ("rgb", "rgb_proprio")
 #: Versions of the MDP (see BinGraspEnv's Version History): BinGrasp-v<version>.
@@ -31,6 +31,35 @@ MIN_IMAGE_SIZE = 32
 SETTLE_DAMPING = 2.0
 SETTLE_TIME_STEP_FACTOR = 2.0
 DEFAULT_DAMPING = (0.04, 0.04)
+
+
+def _check_camera(camera: Mapping[str, Any] | None) -> Camera:
+    """``camera`` as a :class:`Camera`: None is ``CAMERA``; a mapping overrides its fields."""
+    if camera is None:
+        return CAMERA
+    if not isinstance(camera, Mapping):
+        raise ValueError(f"camera must be None or a mapping of Camera fields, got {camera!r}")
+    fields = set(CAMERA.__dataclass_fields__)
+    unknown = sorted(set(camera) - fields)
+    if unknown:
+        raise ValueError(f"camera has unknown fields {unknown}; known: {sorted(fields)}")
+    values = {**{f: getattr(CAMERA, f) for f in fields}, **camera}
+    for name in ("eye", "target", "up"):
+        v = np.asarray(values[name], dtype=float)
+        if v.shape != (3,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"camera {name} must be 3 finite numbers, got {values[name]!r}")
+        values[name] = tuple(float(x) for x in v)
+    for name in ("fov", "near", "far"):
+        v = values[name]
+        if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v) or v <= 0:
+            raise ValueError(f"camera {name} must be a positive number, got {v!r}")
+        values[name] = float(v)
+    if values["fov"] >= 180 or values["near"] >= values["far"]:
+        raise ValueError(
+            f"camera needs 0 < fov < 180 and near < far, got fov {values['fov']}, "
+            f"near {values['near']}, far {values['far']}"
+        )
+    return Camera(**values)
 
 
 class BinGraspEnv(gym.Env, EzPickle):
@@ -166,6 +195,9 @@ class BinGraspEnv(gym.Env, EzPickle):
     :param max_substeps: physics steps an action may take at most.
     :param max_settle_steps: physics steps (of twice ``time_step``) the objects may take at most
         to come to rest at reset.
+    :param camera: ``None`` (the fixed over-the-shoulder camera, ``CAMERA``) or a mapping of
+        :class:`~grasp_gym.sim.Camera` fields (``eye``, ``target``, ``fov``, ...; missing ones
+        take ``CAMERA``'s values) for another fixed view of the same scene.
     :param version: 1 (``BinGrasp-v1``) or 0 (``BinGrasp-v0``, for models and results made with
         it); see Version History.
     :raises ValueError: an argument out of its range (the message names it).
@@ -207,6 +239,7 @@ class BinGraspEnv(gym.Env, EzPickle):
         max_substeps: int = 48,
         max_settle_steps: int = 240,
         version: int = 1,
+        camera: Mapping[str, Any] | None = None,
     ) -> None:
         EzPickle.__init__(
             self,
@@ -228,6 +261,7 @@ class BinGraspEnv(gym.Env, EzPickle):
             max_substeps=max_substeps,
             max_settle_steps=max_settle_steps,
             version=version,
+            camera=camera,
         )
         self._sim: Sim | None = None
         # ---- validate everything before any simulator exists
@@ -247,6 +281,7 @@ class BinGraspEnv(gym.Env, EzPickle):
         if renderer not in RENDERERS:
             raise ValueError(f"renderer must be one of {RENDERERS}, got {renderer!r}")
         self._num_objects = _check_num_objects(num_objects, "num_objects")
+        self.camera = _check_camera(camera)
         for name, value in (
             ("max_steps", max_steps),
             ("solver_iterations", solver_iterations),
@@ -416,7 +451,7 @@ class BinGraspEnv(gym.Env, EzPickle):
         if self.render_mode != "rgb_array":
             return None
         if self._frame is None:
-            self._frame = self._require_sim().render(CAMERA, self.image_size)
+            self._frame = self._require_sim().render(self.camera, self.image_size)
         return self._frame.copy()
 
     def close(self) -> None:
@@ -555,7 +590,7 @@ class BinGraspEnv(gym.Env, EzPickle):
         return bool(np.all(np.abs(pos[:2]) < 0.3) and BIN_FLOOR_Z - 0.05 < pos[2] < self.rim_height)
 
     def _observe(self) -> Any:
-        self._frame = self._require_sim().render(CAMERA, self.image_size)
+        self._frame = self._require_sim().render(self.camera, self.image_size)
         if self.obs_mode == "rgb":
             return self._frame
         height = float(self.robot.tcp()[2]) - BIN_FLOOR_Z
