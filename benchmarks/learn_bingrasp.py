@@ -90,7 +90,7 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
     env = make_vec_env(args.env, n_envs=1, seed=args.seed, env_kwargs=train_kwargs)
     eval_env = gym.make(args.env, **train_kwargs)
     model = Q2Opt(
-        "MultiInputPolicy" if args.obs_mode == "rgb_proprio" else "CnnPolicy",
+        "CnnPolicy" if args.obs_mode == "rgb" else "MultiInputPolicy",
         env,
         variant=variant,
         risk=risk,
@@ -278,10 +278,10 @@ def main() -> None:
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument(
         "--obs-mode",
-        choices=["rgb", "rgb_proprio"],
+        choices=["rgb", "rgb_proprio", "rgb_wrist_proprio"],
         default="rgb_proprio",
         help="rgb_proprio adds QT-Opt's state (gripper command and measured closure, height, "
-        "steps left)",
+        "steps left); rgb_wrist_proprio adds a wrist camera's image too",
     )
     p.add_argument("--gradient-steps", type=int, default=None, help="per update; Q2Opt's")
     p.add_argument("--train-freq", type=int, default=None, help="env steps between updates")

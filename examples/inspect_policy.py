@@ -38,7 +38,8 @@ def env_kwargs_of(model: Q2Opt) -> dict:
     """BinGrasp settings that match the model's observation space."""
     space = model.observation_space
     if isinstance(space, spaces.Dict):
-        return {"obs_mode": "rgb_proprio", "image_size": int(space["image"].shape[1])}
+        mode = "rgb_wrist_proprio" if "wrist" in space.spaces else "rgb_proprio"
+        return {"obs_mode": mode, "image_size": int(space["image"].shape[1])}
     return {"obs_mode": "rgb", "image_size": int(space.shape[1])}
 
 

@@ -641,8 +641,9 @@ class Sim:
         return [Contact(p[1], p[2], p[3], p[4], float(p[9])) for p in pts]
 
     # ------------------------------------------------------------------ rendering
-    def render(self, camera: Camera, size: int) -> np.ndarray:
-        """Render an RGB uint8 image (size, size, 3) from ``camera``."""
+    def render(self, camera: Camera, size: int, cache: bool = True) -> np.ndarray:
+        """Render an RGB uint8 image (size, size, 3) from ``camera``; ``cache=False`` for a
+        camera that moves (its matrices are not kept)."""
         c = self._c()
         key = (camera, int(size))
         mats = self._camera_cache.get(key)
@@ -650,7 +651,8 @@ class Sim:
             view = c.computeViewMatrix(list(camera.eye), list(camera.target), list(camera.up))
             proj = c.computeProjectionMatrixFOV(camera.fov, 1.0, camera.near, camera.far)
             mats = (view, proj)
-            self._camera_cache[key] = mats
+            if cache:
+                self._camera_cache[key] = mats
         egl = self.renderer == "egl"
         quiet = self._quiet_renders > 0
         self._quiet_renders -= int(quiet)

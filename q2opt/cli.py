@@ -520,7 +520,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--object-set", choices=["procedural", "random_urdfs"], default=None)
         p.add_argument(
             "--obs-mode",
-            choices=["rgb", "rgb_proprio"],
+            choices=["rgb", "rgb_proprio", "rgb_wrist_proprio"],
             default=None,
             help="BinGrasp's observation (train: the recipe's rgb_proprio; eval: the model's)",
         )

@@ -135,6 +135,41 @@ def test_rgb_proprio_matches_documented_space(version):
         env.close()
 
 
+def test_wrist_camera_mode_moves_with_the_gripper():
+    env = make(obs_mode="rgb_wrist_proprio")
+    plain = make(obs_mode="rgb_proprio")
+    try:
+        space = env.observation_space
+        assert set(space.spaces) == {"image", "wrist", "state"}
+        assert space["wrist"] == space["image"]
+        gym_check_env(env, skip_render_check=True)
+        obs, _ = env.reset(seed=2)
+        ref, _ = plain.reset(seed=2)
+        assert space.contains(obs)
+        # same scene, state and shoulder image as rgb_proprio; the wrist image is its own
+        np.testing.assert_array_equal(obs["image"], ref["image"])
+        np.testing.assert_array_equal(obs["state"], ref["state"])
+        assert not np.array_equal(obs["wrist"], obs["image"]) and obs["wrist"].std() > 10
+        before = obs["wrist"]
+        obs, *_ = env.step(np.array([1, 0, -1, 0, -1, -1], np.float32))  # move: the view moves
+        assert not np.array_equal(obs["wrist"], before)
+        # a moving camera keeps no per-pose matrices
+        assert len(env._require_sim()._camera_cache) == 1
+    finally:
+        env.close()
+        plain.close()
+
+
+def test_wrist_camera_turns_with_the_yaw():
+    from grasp_gym.envs.bin_grasp import wrist_camera
+
+    cam = wrist_camera(np.array([0.1, 0.0, 0.2, 0.0]))
+    assert cam.eye == pytest.approx((0.1, -0.12, 0.36))
+    assert cam.target == pytest.approx((0.1, 0, 0.18))
+    turned = wrist_camera(np.array([0.1, 0.0, 0.2, np.pi / 2]))
+    assert turned.eye == pytest.approx((0.22, 0.0, 0.36)) and turned.up == pytest.approx((-1, 0, 0))
+
+
 def test_measured_closure_tells_a_held_object_from_an_empty_close():
     # the scripted policy's close step: after it, the finger closure is ~1 on nothing and well
     # below 1 when an object sits between the fingers (the encoders a real gripper has)

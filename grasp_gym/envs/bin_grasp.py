@@ -23,7 +23,7 @@ from grasp_gym.objects import ObjectSet
 from grasp_gym.policies import NAMED_POLICIES
 from grasp_gym.sim import RENDERERS, Camera, Sim
 
-OBS_MODES = ("rgb", "rgb_proprio")
+OBS_MODES = ("rgb", "rgb_proprio", "rgb_wrist_proprio")
 #: Versions of the MDP (see BinGraspEnv's Version History): BinGrasp-v<version>.
 VERSIONS = (0, 1)
 MIN_IMAGE_SIZE = 32
@@ -31,6 +31,20 @@ MIN_IMAGE_SIZE = 32
 SETTLE_DAMPING = 2.0
 SETTLE_TIME_STEP_FACTOR = 2.0
 DEFAULT_DAMPING = (0.04, 0.04)
+
+
+def wrist_camera(tcp: np.ndarray) -> Camera:
+    """The wrist camera at a tool pose ``(x, y, z, yaw)``: fixed to the gripper 12 cm behind the
+    tool centre point (along the gripper's own −y) and 16 cm above it, looking at a point 2 cm
+    below it, up along the gripper's +y; 60° field of view."""
+    x, y, z, yaw = (float(v) for v in tcp)
+    c, s = np.cos(yaw), np.sin(yaw)
+    return Camera(
+        eye=(x + 0.12 * s, y - 0.12 * c, z + 0.16),
+        target=(x, y, z - 0.02),
+        up=(-s, c, 0.0),
+        fov=60.0,
+    )
 
 
 def _check_camera(camera: Mapping[str, Any] | None) -> Camera:
@@ -117,6 +131,13 @@ class BinGraspEnv(gym.Env, EzPickle):
     QT-Opt's state has it. ``version=0`` (``BinGrasp-v0``) has the 3-number state of the first
     release, ``[gripper command, height, steps left]``.
 
+    ``obs_mode="rgb_wrist_proprio"``: the same Dict with a second image, ``wrist``
+    (``image_size``², uint8), from a camera fixed to the gripper (eye-in-hand, as many real
+    grasping arms have): 12 cm behind and 16 cm above the tool centre point, looking down between
+    the fingers, turning with the yaw (:func:`wrist_camera`). It is not the paper's observation
+    (which is the over-the-shoulder image alone); at 64×64 the shoulder view does not show
+    whether a close will hold and the wrist view does (docs/results.md, section 1c).
+
     ## Rewards
 
     The paper's: −0.01 for every step that does not end the episode; the step that ends it
@@ -178,7 +199,7 @@ class BinGraspEnv(gym.Env, EzPickle):
     :param render_mode: ``None`` or ``"rgb_array"`` (``render()`` returns the last camera image).
     :param image_size: side of the square camera image in pixels (>= 32).
     :param num_objects: objects per episode: an int >= 1 or an inclusive ``(low, high)`` range.
-    :param obs_mode: ``"rgb"`` or ``"rgb_proprio"``.
+    :param obs_mode: ``"rgb"``, ``"rgb_proprio"`` or ``"rgb_wrist_proprio"``.
     :param renderer: ``"auto"`` (EGL plugin for images >= 160 px where it loads, else
         TinyRenderer), ``"egl"`` or ``"tiny"``.
     :param object_set: ``"procedural"`` or ``"random_urdfs"``.
@@ -204,6 +225,8 @@ class BinGraspEnv(gym.Env, EzPickle):
 
     ## Version History
 
+    * v1 (later): ``obs_mode="rgb_wrist_proprio"`` (a wrist camera) and ``camera=`` added; the
+      other modes and the default camera are unchanged.
     * v1: the ``rgb_proprio`` state adds the measured finger closure (4 numbers); the last step's
       reward is 1 or 0 without the step penalty, as in the paper. Actions, objects, success
       check and the 20-step budget are unchanged.
@@ -324,9 +347,13 @@ class BinGraspEnv(gym.Env, EzPickle):
             if self.version == 0:
                 del high[1]  # no measured closure
             high = np.array(high, np.float32)
-            self.observation_space = spaces.Dict(
-                image=image_space, state=spaces.Box(np.zeros_like(high), high, dtype=np.float32)
-            )
+            state_space = spaces.Box(np.zeros_like(high), high, dtype=np.float32)
+            if obs_mode == "rgb_wrist_proprio":
+                self.observation_space = spaces.Dict(
+                    image=image_space, wrist=image_space, state=state_space
+                )
+            else:
+                self.observation_space = spaces.Dict(image=image_space, state=state_space)
         self.action_space = spaces.Box(-1.0, 1.0, (6,), np.float32)
 
         # ---- the simulator: static scene loaded once, objects re-added per episode
@@ -601,6 +628,11 @@ class BinGraspEnv(gym.Env, EzPickle):
         state = np.clip(
             state, self.observation_space["state"].low, self.observation_space["state"].high
         )
+        if self.obs_mode == "rgb_wrist_proprio":
+            wrist = self._require_sim().render(
+                wrist_camera(self.robot.tcp()), self.image_size, cache=False
+            )
+            return {"image": self._frame, "wrist": wrist, "state": state}
         return {"image": self._frame, "state": state}
 
 
@@ -632,4 +664,4 @@ def _check_num_objects(value: Any, what: str) -> tuple[int, int]:
     return low, high
 
 
-__all__ = ["BinGraspEnv", "CAMERA", "OBS_MODES"]
+__all__ = ["BinGraspEnv", "CAMERA", "OBS_MODES", "wrist_camera"]
