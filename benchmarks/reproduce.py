@@ -1,0 +1,1554 @@
+"""The paper's simulated results (Q2-Opt, section "Results") reproduced at CPU scale.
+
+One command per experiment; every training run or evaluation is a job with its own folder under
+``--out``, run as its own process (``--jobs`` at a time) and skipped when its results exist, so an
+interrupted command, or the same command days later with more seeds, continues where it stopped:
+
+    python benchmarks/reproduce.py variants --seeds 0 1 2 --out runs/repro --jobs 2
+    python benchmarks/reproduce.py risk     --seeds 0 1   --out runs/repro --jobs 2
+    python benchmarks/reproduce.py safety   --seeds 0 1   --out runs/repro --jobs 2
+    python benchmarks/reproduce.py batch_rl --seeds 0 1   --out runs/repro --jobs 2
+    python benchmarks/reproduce.py plot                   --out runs/repro
+    python benchmarks/reproduce.py variants --seeds 0 1 --quick   # tiny budget: runs/repro_quick
+
+Experiments (``docs/reproduction.md`` has the paper's claims and numbers beside each):
+
+- ``variants``: QT-Opt, Q2R-Opt, Q2F-Opt trained online (``benchmarks/learn_bingrasp.py``, one
+  process per variant and seed), each final model scored on ``--test-episodes`` unseen-object
+  episodes; curves of success against env steps and against episodes added to the buffer.
+- ``risk``: Q2F-Opt trained with each distortion (``--risks``; neutral is the ``variants`` run
+  itself), and, as a second table, each seed's neutral Q2F-Opt evaluated under each distortion at
+  acting time only (``Q2Opt.load(path, risk=spec)``).
+- ``safety``: every policy of ``risk`` (plus QT-Opt, Q2R-Opt and the scripted policy) under the
+  paper's protocol, grasping without replacement (6 objects, 6 attempts, 5 rounds), counting
+  ``info["high_force_contacts"]`` and ``info["max_contact_force"]``. Trains what is missing.
+- ``batch_rl``: ``benchmarks/batch_rl.py`` once per seed (three datasets x three methods).
+- ``plot``: every table (markdown) and plot (png) from the saved csvs alone, no model needed.
+
+Rows are mean ± std over seeds (sample std) with a 95% confidence interval from Student's t over
+seeds, mean ± t(0.975, n - 1) · std / sqrt(n): with 2-3 seeds it is wide, and that is the point.
+
+Layout of ``--out``: ``settings.json`` (one ``--out`` holds one set of settings; the recipe of
+its runs), ``jobs.csv`` (every finished job's wall clock), ``train/<run>/seed<S>/``
+(learn_bingrasp's folder: ``result.csv``, ``<run>/eval.csv``, ``<run>/model.zip``, ...),
+``acting/seed<S>/<distortion>.csv`` and ``safety/seed<S>/<policy>.csv`` (one row per episode),
+``batch_rl/seed<S>/`` (batch_rl.py's folder), ``tables/*.md``, ``plots/*.png``, ``report.md``.
+Each job folder has ``job.json`` (what it runs; ``reproduce.py _worker <folder>`` runs it by
+hand) and ``log.txt``. A job interrupted halfway restarts from its beginning.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: The current CPU recipe (docs/results.md), as learn_bingrasp.py's ``--set KEY=VALUE`` strings;
+#: ``--set`` adds to it or overrides it. Q2Opt's own defaults do the rest (exploration_steps=5000,
+#: the paper's scripted steps; batch 64; CEM 2 x 64).
+RECIPE: dict[str, str] = {
+    "kappa": "1.0",
+    "learning_rate": "0.001",
+    "target_lag": "100",
+    "random_binary_probs": "(0.5,0.05)",
+    "exploration_epsilon": "0.2",
+    "exploration_mix": "0.2",
+}
+
+#: The budget of the real runs (each a default of a flag) and of ``--quick`` (tiny: the pipeline,
+#: not the numbers). learn_bingrasp's default CNN trunks need images of at least 36 px.
+BUDGET: dict[str, dict[str, Any]] = {
+    "real": {
+        "timesteps": 50_000,
+        "image_size": 64,
+        "eval_freq": 2500,
+        "eval_episodes": 20,
+        "test_episodes": 100,
+        "objects": 6,
+        "attempts": 6,
+        "rounds": 5,
+        "episodes": 2000,  # batch_rl: episodes per collected dataset
+        "gradient_steps": None,  # batch_rl: offline steps per method (None: --timesteps)
+        "set": [],
+    },
+    "quick": {
+        "timesteps": 100,
+        "image_size": 40,
+        "eval_freq": 50,
+        "eval_episodes": 1,
+        "test_episodes": 2,
+        "objects": 2,
+        "attempts": 2,
+        "rounds": 1,
+        "episodes": None,  # batch_rl: its own --quick sizes
+        "gradient_steps": None,
+        "set": ["exploration_steps=50", "learning_starts=30", "batch_size=8", "buffer_size=500"],
+    },
+}
+
+EXPERIMENTS = ("variants", "risk", "safety", "batch_rl")
+VARIANTS = ("qtopt", "q2r", "q2f")
+#: Experiment 2's distortions, in the order of the paper's Table sim_success (Norm(3) is only in
+#: its real-robot table).
+RISKS = (
+    "neutral",
+    "wang(0.75)",
+    "cpw(0.71)",
+    "cvar(0.25)",
+    "cvar(0.4)",
+    "wang(-0.75)",
+    "pow(-2)",
+    "norm(3)",
+)
+ENV_ID = "BinGrasp-v1"
+OBS_MODES = ("rgb_proprio", "rgb", "rgb_wrist_proprio")
+#: Seed of the first round of the safety protocol: the same bins for every policy and seed.
+SAFETY_SEED = 30_000
+HERE = Path(__file__).resolve().parent
+LEARN = HERE / "learn_bingrasp.py"
+BATCH = HERE / "batch_rl.py"
+
+#: Paper, Table sim_success: (success, std, median) over five sim runs.
+PAPER_SIM: dict[str, tuple[float, float, float]] = {
+    "qtopt": (0.903, 0.005, 0.903),
+    "q2r": (0.923, 0.006, 0.924),
+    "q2f": (0.928, 0.001, 0.928),
+    "q2f-wang(0.75)": (0.898, 0.012, 0.893),
+    "q2f-cpw(0.71)": (0.928, 0.003, 0.925),
+    "q2f-cvar(0.25)": (0.933, 0.013, 0.941),
+    "q2f-cvar(0.4)": (0.938, 0.008, 0.938),
+    "q2f-wang(-0.75)": (0.942, 0.007, 0.944),
+    "q2f-pow(-2)": (0.950, 0.004, 0.952),
+}
+#: Paper, Table real_results: real-robot success over 210 grasps (offline training).
+PAPER_REAL: dict[str, float] = {
+    "qtopt": 0.7000,
+    "q2r": 0.7950,
+    "q2f": 0.8200,
+    "q2f-cpw(0.71)": 0.7571,
+    "q2f-wang(0.75)": 0.7810,
+    "q2f-norm(3)": 0.8047,
+    "q2f-pow(-2)": 0.8381,
+    "q2f-cvar(0.4)": 0.8523,
+    "q2f-wang(-0.75)": 0.8760,
+}
+#: Paper, Fig. broken_fingers (real robot, detached gripper fingers over the evaluation; the
+#: caption gives these group counts only, no per-policy number beyond QT-Opt's and Wang(0.75)'s).
+PAPER_FINGERS: dict[str, str] = {
+    "qtopt": "4 (half of the risk-neutral 8)",
+    "q2r": "4 with Q2F-Opt (risk-neutral: 8 in all)",
+    "q2f": "4 with Q2R-Opt (risk-neutral: 8 in all)",
+    "q2f-cvar(0.4)": "1 among the three risk-averse",
+    "q2f-wang(-0.75)": "1 among the three risk-averse",
+    "q2f-pow(-2)": "1 among the three risk-averse",
+    "q2f-wang(0.75)": "4 (risk-seeking)",
+    "q2f-cpw(0.71)": "like the risk-neutral ones",
+    "q2f-norm(3)": "like the risk-neutral ones",
+}
+#: Paper, Figs. sim_offp_train_success, sim_scripted, sim_optimal (curves only; no final numbers).
+PAPER_BATCH: dict[str, str] = {
+    "online": "no method reaches the online policy's 90% (Fig. sim_offp_train_success)",
+    "scripted": "data 46% success; better than the replay data (Fig. sim_scripted)",
+    "oracle": "data 89% success; no method learns (Fig. sim_optimal)",
+}
+METHOD_NAMES = {"qtopt": "QT-Opt", "q2r": "Q2R-Opt", "q2f": "Q2F-Opt", "scripted": "scripted"}
+
+
+class UserError(Exception):
+    """Bad input: printed as one line, exit status 2."""
+
+
+# ---------------------------------------------------------------------------------- naming
+
+
+def canonical_risk(spec: str) -> str:
+    """The canonical spelling of a distortion spec (``"CVaR(0.40)"`` -> ``"cvar(0.4)"``).
+
+    :raises UserError: a spec :func:`sb3_q2opt.risk.distortion` does not accept
+    """
+    from sb3_q2opt.risk import distortion  # lazily: it imports torch
+
+    try:
+        return str(distortion(spec).spec)
+    except ValueError as exc:
+        raise UserError(f"--risks: {exc}") from None
+
+
+def run_key(variant: str, risk: str | None) -> str:
+    """``"q2f"``, ``"q2f-cvar(0.4)"``: a policy's name in the tables (neutral has no suffix)."""
+    return variant if risk in (None, "neutral") else f"{variant}-{risk}"
+
+
+def slug(text: str) -> str:
+    """A folder or file name for a policy or distortion, as learn_bingrasp.py names its runs."""
+    return text.replace("(", "").replace(")", "")
+
+
+def label(key: str) -> str:
+    """``"q2f-cvar(0.4)"`` -> ``"Q2F-Opt CVaR(0.4)"`` for tables and legends."""
+    variant, _, risk = key.partition("-")
+    name = METHOD_NAMES.get(variant, variant)
+    if not risk:
+        return name
+    kind, _, rest = risk.partition("(")
+    kind = {"cvar": "CVaR", "cpw": "CPW"}.get(kind, kind.capitalize())
+    return f"{name} {kind}({rest}"
+
+
+# ---------------------------------------------------------------------------------- settings
+
+
+@dataclass
+class Config:
+    """What a command was asked to do, with the budget's defaults filled in."""
+
+    experiment: str
+    out: Path
+    seeds: list[int] = field(default_factory=list)
+    quick: bool = False
+    jobs: int = 1
+    dry_run: bool = False
+    obs_mode: str = "rgb_proprio"
+    timesteps: int = 0
+    image_size: int = 0
+    eval_freq: int = 0
+    eval_episodes: int = 0
+    test_episodes: int = 0
+    objects: int = 0
+    attempts: int = 0
+    rounds: int = 0
+    episodes: int | None = None
+    gradient_steps: int | None = None
+    settings: list[str] = field(default_factory=list)
+    variants: list[str] = field(default_factory=list)
+    risks: list[str] = field(default_factory=list)
+
+    def train_settings(self) -> dict[str, Any]:
+        """What every training run of this ``--out`` shares (checked against settings.json)."""
+        return {
+            "env": ENV_ID,
+            "obs_mode": self.obs_mode,
+            "timesteps": self.timesteps,
+            "image_size": self.image_size,
+            "eval_freq": self.eval_freq,
+            "eval_episodes": self.eval_episodes,
+            "test_episodes": self.test_episodes,
+            "set": self.settings,
+            "quick": self.quick,
+        }
+
+    def safety_settings(self) -> dict[str, Any]:
+        return {
+            "objects": self.objects,
+            "attempts": self.attempts,
+            "rounds": self.rounds,
+            "seed": SAFETY_SEED,
+        }
+
+    def batch_argv(self) -> list[str]:
+        """batch_rl.py's flags (but ``--seed`` and ``--out``)."""
+        if self.quick:
+            argv = ["--quick"]
+            if self.episodes:
+                argv += ["--episodes", str(self.episodes)]
+            if self.gradient_steps:
+                argv += ["--gradient-steps", str(self.gradient_steps)]
+            return argv
+        steps = self.gradient_steps or self.timesteps
+        return [
+            *("--image-size", str(self.image_size)),
+            *("--episodes", str(self.episodes)),
+            *("--online-steps", str(self.timesteps)),
+            *("--exploration-steps", "5000", "--learning-starts", "1000", "--train-freq", "1"),
+            *("--gradient-steps", str(steps), "--eval-every", str(max(steps // 10, 1))),
+            *("--curve-episodes", "20", "--eval-episodes", str(self.test_episodes)),
+            *("--batch-size", "64"),
+        ]
+
+
+def recipe_settings(extra: Sequence[str]) -> list[str]:
+    """RECIPE, then ``extra`` ``KEY=VALUE`` strings (a repeated key: the later one wins)."""
+    merged = dict(RECIPE)
+    for pair in extra:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise UserError(f"--set: settings are KEY=VALUE, got {pair!r}")
+        merged[key] = value
+    return [f"{k}={v}" for k, v in merged.items()]
+
+
+def check_settings(out: Path, section: str, wanted: Any, write: bool = True) -> None:
+    """Record ``wanted`` under ``section`` in ``out/settings.json`` (unless not ``write``), or
+    check it is what is there.
+
+    :raises UserError: ``out`` holds runs made with other settings
+    """
+    path = out / "settings.json"
+    saved = saved_settings(out)
+    wanted = json.loads(json.dumps(wanted))  # tuples as lists, as they come back from the file
+    if section in saved and saved[section] != wanted:
+        old, new = saved[section], wanted
+        if isinstance(old, dict) and isinstance(new, dict):
+            diff = ", ".join(
+                f"{k} {old.get(k)!r} there, {new.get(k)!r} now"
+                for k in sorted(set(old) | set(new))
+                if old.get(k) != new.get(k)
+            )
+        else:
+            diff = f"{old!r} there, {new!r} now"
+        raise UserError(
+            f"{out} holds {section} runs made with other settings ({diff}); "
+            "use another --out, or the settings in its settings.json"
+        )
+    if section not in saved and write:
+        saved[section] = wanted
+        out.mkdir(parents=True, exist_ok=True)
+        _write_text(path, json.dumps(saved, indent=1) + "\n")
+
+
+# ---------------------------------------------------------------------------------- jobs
+
+
+@dataclass
+class Job:
+    """One process: a training run, a batch-RL run or a set of evaluations of one seed.
+
+    :param name: what the log lines call it
+    :param folder: its folder (job.json, log.txt, its outputs)
+    :param spec: what :func:`worker` does (saved as job.json)
+    :param outputs: the files that say it is done, all of them
+    :param needs: files that must exist before it can start (the models it evaluates)
+    """
+
+    name: str
+    folder: Path
+    spec: dict[str, Any]
+    outputs: list[Path]
+    needs: list[Path] = field(default_factory=list)
+
+    def done(self) -> bool:
+        return all(p.is_file() for p in self.outputs)
+
+    def command(self) -> list[str]:
+        return [
+            sys.executable,
+            str(Path(__file__).resolve()),
+            "_worker",
+            str(self.folder.resolve()),
+        ]
+
+
+def train_job(cfg: Config, variant: str, risk: str | None, seed: int) -> Job:
+    key = run_key(variant, risk)
+    folder = cfg.out / "train" / slug(key) / f"seed{seed}"
+    argv = [
+        *("--env", ENV_ID, "--variants", variant),
+        *(["--risk", risk] if risk not in (None, "neutral") else []),
+        *("--seed", str(seed), "--timesteps", str(cfg.timesteps)),
+        *("--image-size", str(cfg.image_size), "--obs-mode", cfg.obs_mode),
+        *("--eval-freq", str(cfg.eval_freq), "--eval-episodes", str(cfg.eval_episodes)),
+        *("--test-episodes", str(cfg.test_episodes)),
+        *("--threads", "1", "--no-progress", "--out", "."),
+        *("--set", *cfg.settings),
+    ]
+    spec = {"kind": "train", "key": key, "variant": variant, "risk": risk, "seed": seed}
+    spec["argv"] = argv
+    return Job(f"train {label(key)} seed {seed}", folder, spec, [folder / "result.csv"])
+
+
+def model_path(cfg: Config, key: str, seed: int) -> Path:
+    """The final model of a training run (learn_bingrasp's ``<out>/<name>/model.zip``)."""
+    return cfg.out / "train" / slug(key) / f"seed{seed}" / slug(key) / "model.zip"
+
+
+def env_kwargs(cfg: Config, split: str = "test") -> dict[str, Any]:
+    return {"image_size": cfg.image_size, "object_split": split, "obs_mode": cfg.obs_mode}
+
+
+def acting_job(cfg: Config, seed: int) -> Job:
+    """The neutral Q2F-Opt of ``seed`` evaluated under each distortion at acting time."""
+    folder = cfg.out / "acting" / f"seed{seed}"
+    model = model_path(cfg, "q2f", seed)
+    spec = {
+        "kind": "acting",
+        "model": os.path.relpath(model, folder),
+        "risks": cfg.risks,
+        "env": ENV_ID,
+        "env_kwargs": env_kwargs(cfg),
+        "episodes": cfg.test_episodes,
+        "seed": seed + 2,  # learn_bingrasp's test episodes: its neutral row is the trained score
+    }
+    outputs = [folder / f"{slug(r)}.csv" for r in cfg.risks]
+    return Job(f"acting-time distortions, Q2F-Opt seed {seed}", folder, spec, outputs, [model])
+
+
+def safety_policies(cfg: Config) -> list[str]:
+    """The policies experiment 3 evaluates: scripted, the risk-neutral variants, experiment 2's."""
+    extra = [v for v in cfg.variants if v != "q2f"]
+    return ["scripted", *extra, *(run_key("q2f", r) for r in cfg.risks)]
+
+
+def safety_job(cfg: Config, seed: int) -> Job:
+    folder = cfg.out / "safety" / f"seed{seed}"
+    policies = safety_policies(cfg)
+    models = {p: model_path(cfg, p, seed) for p in policies if p != "scripted"}
+    spec = {
+        "kind": "safety",
+        "policies": policies,
+        "models": {p: os.path.relpath(m, folder) for p, m in models.items()},
+        "env": ENV_ID,
+        "env_kwargs": env_kwargs(cfg),
+        "protocol": cfg.safety_settings(),
+        "policy_seed": seed,
+    }
+    outputs = [folder / f"{slug(p)}.csv" for p in policies]
+    return Job(f"safety protocol, seed {seed}", folder, spec, outputs, list(models.values()))
+
+
+def batch_job(cfg: Config, seed: int) -> Job:
+    folder = cfg.out / "batch_rl" / f"seed{seed}"
+    argv = [*cfg.batch_argv(), "--seed", str(seed), "--out", ".", "--no-progress"]
+    spec = {"kind": "batch_rl", "seed": seed, "argv": argv}
+    return Job(f"batch RL seed {seed}", folder, spec, [folder / "result.csv"])
+
+
+def plan(cfg: Config) -> list[list[Job]]:
+    """The jobs of ``cfg.experiment`` in phases (a phase starts when the one before is over)."""
+    seeds = cfg.seeds
+    if cfg.experiment == "variants":
+        return [[train_job(cfg, v, None, s) for v in cfg.variants for s in seeds]]
+    if cfg.experiment == "batch_rl":
+        return [[batch_job(cfg, s) for s in seeds]]
+    trained = [("q2f", r) for r in cfg.risks]
+    if "neutral" not in cfg.risks and cfg.experiment == "risk":
+        trained.insert(0, ("q2f", "neutral"))  # the acting-time table evaluates it
+    if cfg.experiment == "safety":
+        trained = [(v, None) for v in cfg.variants if v != "q2f"] + trained
+        return [
+            [train_job(cfg, v, r, s) for v, r in trained for s in seeds],
+            [safety_job(cfg, s) for s in seeds],
+        ]
+    return [
+        [train_job(cfg, v, r, s) for v, r in trained for s in seeds],
+        [acting_job(cfg, s) for s in seeds],
+    ]
+
+
+def _lock(folder: Path) -> bool:
+    """Take ``folder/running.pid``; False when another live process holds it."""
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "running.pid"
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                pid = int(path.read_text().strip() or 0)
+                os.kill(pid, 0)
+            except (ValueError, ProcessLookupError):
+                path.unlink(missing_ok=True)  # left by a process that died
+                continue
+            except PermissionError:
+                return False
+            return pid == os.getpid()
+        with os.fdopen(fd, "w") as fh:
+            fh.write(str(os.getpid()))
+        return True
+    return False
+
+
+def run_jobs(phases: list[list[Job]], parallel: int, out: Path, dry_run: bool = False) -> bool:
+    """Run every job that is not done, ``parallel`` at a time, phase after phase.
+
+    :return: whether every job is done at the end
+    """
+    all_jobs = [j for phase in phases for j in phase]
+    todo = [j for j in all_jobs if not j.done()]
+    print(
+        f"reproduce: {len(all_jobs)} jobs, {len(all_jobs) - len(todo)} done, {len(todo)} to run"
+        + ("" if dry_run else f", {parallel} at a time"),
+        flush=True,
+    )
+    for j in all_jobs:
+        if j.done():
+            print(f"  skip (done): {j.name}  [{_rel(j.folder)}]", flush=True)
+    if dry_run:
+        for j in todo:
+            print(f"  would run: {j.name}  [{_rel(j.folder)}]\n    {_shown(j)}", flush=True)
+        return not todo
+    ok = True
+    for phase in phases:
+        ok &= _run_phase([j for j in phase if not j.done()], parallel, out)
+    return ok and all(j.done() for j in all_jobs)
+
+
+def _shown(job: Job) -> str:
+    """The command a job runs, for ``--dry-run`` (the tool's own for training and batch RL)."""
+    tool = {"train": LEARN, "batch_rl": BATCH}.get(job.spec["kind"])
+    if tool is None:
+        return "python " + shlex.join([_rel(Path(__file__)), "_worker", _rel(job.folder)])
+    argv = [_rel(job.folder) if a == "." else a for a in job.spec["argv"]]  # it runs in there
+    return "python " + shlex.join([_rel(tool), *argv])
+
+
+def _rel(path: Path) -> str:
+    try:
+        return os.path.relpath(path)
+    except ValueError:
+        return str(path)
+
+
+def _run_phase(jobs: list[Job], parallel: int, out: Path) -> bool:
+    pending, running, ok = list(jobs), [], True
+    try:
+        while pending or running:
+            while pending and len(running) < parallel:
+                job = pending.pop(0)
+                missing = [p for p in job.needs if not p.is_file()]
+                if missing:
+                    print(f"  cannot start {job.name}: {_rel(missing[0])} is missing", flush=True)
+                    ok = False
+                    continue
+                if not _lock(job.folder):
+                    print(f"  skip (running in another process): {job.name}", flush=True)
+                    continue
+                _write_text(job.folder / "job.json", json.dumps(job.spec, indent=1) + "\n")
+                log = open(job.folder / "log.txt", "a")  # noqa: SIM115 - closed when it ends
+                log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {job.name}\n")
+                log.flush()
+                env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+                proc = subprocess.Popen(
+                    job.command(), stdout=log, stderr=subprocess.STDOUT, cwd=job.folder, env=env
+                )
+                running.append((job, proc, log, time.time()))
+                print(f"  start: {job.name}  [log: {_rel(job.folder / 'log.txt')}]", flush=True)
+            time.sleep(0.2)
+            for item in list(running):
+                job, proc, log, start = item
+                if proc.poll() is None:
+                    continue
+                running.remove(item)
+                log.close()
+                (job.folder / "running.pid").unlink(missing_ok=True)
+                wall = time.time() - start
+                status = "done" if proc.returncode == 0 and job.done() else "failed"
+                _log_job(out, job, status, wall)
+                if status == "done":
+                    print(f"  done in {wall:.0f} s: {job.name}", flush=True)
+                else:
+                    ok = False
+                    print(
+                        f"  FAILED (exit {proc.returncode}) after {wall:.0f} s: {job.name}: "
+                        f"{_last_line(job.folder / 'log.txt')}  [see {_rel(job.folder)}/log.txt]",
+                        flush=True,
+                    )
+    except KeyboardInterrupt:
+        for job, proc, log, _ in running:
+            proc.terminate()
+            proc.wait()
+            log.close()
+            (job.folder / "running.pid").unlink(missing_ok=True)
+        raise
+    return ok
+
+
+def _last_line(path: Path) -> str:
+    lines = [line.strip() for line in path.read_text(errors="replace").splitlines() if line.strip()]
+    return lines[-1] if lines else "(no output)"
+
+
+def _log_job(out: Path, job: Job, status: str, wall: float) -> None:
+    path = out / "jobs.csv"
+    new = not path.is_file()
+    with path.open("a", newline="") as fh:
+        w = csv.writer(fh)
+        if new:
+            w.writerow(["finished", "job", "folder", "status", "wall_s"])
+        w.writerow(
+            [
+                time.strftime("%Y-%m-%d %H:%M:%S"),
+                job.name,
+                os.path.relpath(job.folder, out),
+                status,
+                f"{wall:.1f}",
+            ]
+        )
+
+
+# ---------------------------------------------------------------------------------- workers
+
+
+def worker(folder: Path) -> None:
+    """Run the job described by ``folder/job.json`` (in a process of its own)."""
+    spec = json.loads((folder / "job.json").read_text())
+    os.chdir(folder)
+    {"train": work_train, "batch_rl": work_batch, "acting": work_acting, "safety": work_safety}[
+        spec["kind"]
+    ](spec)
+
+
+def _run_tool(tool: Path, argv: list[str]) -> None:
+    """Run a benchmark script; on failure exit with its status (its error is the log's end)."""
+    code = subprocess.run([sys.executable, str(tool), *argv]).returncode
+    if code:
+        sys.exit(code)
+
+
+def work_train(spec: dict[str, Any]) -> None:
+    """learn_bingrasp.py for one variant and seed, then its result as ``result.csv``."""
+    run = Path(slug(spec["key"]))
+    if run.exists():
+        shutil.rmtree(run)  # a run interrupted halfway starts again
+    start = time.time()
+    _run_tool(LEARN, spec["argv"])
+    saved = json.loads(Path("results.json").read_text())
+    r = saved["results"][0]
+    row = {
+        "key": spec["key"],
+        "variant": spec["variant"],
+        "risk": spec["risk"] or "neutral",
+        "seed": spec["seed"],
+        "test_success": r["test_success"],
+        "test_success_best": r.get("test_success_best", float("nan")),
+        "best_eval": r["best_eval"],
+        "scripted": saved["scripted"],
+        "empty_close": r.get("empty_close", float("nan")),
+        "regrasp": r.get("regrasp", float("nan")),
+        "mean_length": r.get("mean_length", float("nan")),
+        "train_s": r["train_s"],
+        "wall_s": time.time() - start,
+        "run": r["csv"].rsplit("/", 1)[0],
+    }
+    write_csv(Path("result.csv"), [row])
+
+
+def work_batch(spec: dict[str, Any]) -> None:
+    """batch_rl.py for one seed, then its results as ``result.csv``."""
+    start = time.time()
+    _run_tool(BATCH, spec["argv"])
+    summary = json.loads(Path("summary.json").read_text())
+    rows: list[dict[str, Any]] = []
+    for d, rate in summary["collected_success"].items():
+        steps = summary["dataset_steps"][d]
+        rows.append({"kind": "collected", "method": "", "dataset": d, "value": rate, "n": steps})
+    online = summary["online_success"]
+    rows.append({"kind": "online", "method": "qtopt", "dataset": "online", "value": online})
+    for name, value in summary["final"].items():
+        method, dataset = name.split("/")
+        rows.append({"kind": "final", "method": method, "dataset": dataset, "value": value})
+    rows.append({"kind": "wall_s", "method": "", "dataset": "", "value": time.time() - start})
+    write_csv(Path("result.csv"), rows, ["kind", "method", "dataset", "value", "n"])
+
+
+def _contacts(infos: Sequence[dict[str, Any]]) -> dict[str, float]:
+    """An episode's contact numbers from its step infos."""
+    forces = [float(i.get("max_contact_force", float("nan"))) for i in infos]
+    return {
+        "high_force_contacts": int(infos[-1].get("high_force_contacts", 0)) if infos else 0,
+        "peak_force": max(forces, default=float("nan")),
+        "mean_force": float(np.mean(forces)) if forces else float("nan"),
+    }
+
+
+def work_acting(spec: dict[str, Any]) -> None:
+    """One neutral Q2F-Opt, each distortion at acting time: a csv of episodes per distortion."""
+    import gymnasium as gym
+    import torch
+
+    import grasp_gym  # noqa: F401 - registers BinGrasp
+    from q2opt.evaluation import evaluate
+    from sb3_q2opt import Q2Opt
+
+    torch.set_num_threads(1)
+    env = gym.make(spec["env"], **spec["env_kwargs"])
+    for risk in spec["risks"]:
+        path = Path(f"{slug(risk)}.csv")
+        if path.is_file():
+            continue
+        model = Q2Opt.load(spec["model"], risk=None if risk == "neutral" else risk, device="cpu")
+        start = time.time()
+        episodes = evaluate(model, env, spec["episodes"], spec["seed"])
+        rows = [
+            {
+                "risk": risk,
+                "episode": k,
+                "reset_seed": ep.seed,
+                "success": int(bool(ep.success)),
+                "length": len(ep),
+                "return": ep.total_reward,
+                **_contacts(ep.infos[1:]),
+            }
+            for k, ep in enumerate(episodes)
+        ]
+        write_csv(path, rows)
+        print(
+            f"{risk}: success {np.mean([r['success'] for r in rows]):.3f} over {len(rows)} "
+            f"episodes, {time.time() - start:.0f} s",
+            flush=True,
+        )
+    env.close()
+
+
+def work_safety(spec: dict[str, Any]) -> None:
+    """The protocol of grasping without replacement for each policy: a csv of attempts each."""
+    import gymnasium as gym
+    import torch
+
+    import grasp_gym  # noqa: F401 - registers BinGrasp
+    from grasp_gym import evaluate_without_replacement
+    from sb3_q2opt import Q2Opt
+    from sb3_q2opt.protocol import make_named_policy
+
+    torch.set_num_threads(1)
+    protocol = spec["protocol"]
+    for name in spec["policies"]:
+        path = Path(f"{slug(name)}.csv")
+        if path.is_file():
+            continue
+        env = contact_log(gym.make(spec["env"], **spec["env_kwargs"]))
+        if name == "scripted":
+            policy = make_named_policy(env, "scripted", spec["policy_seed"])
+        else:
+            policy = Q2Opt.load(spec["models"][name], device="cpu")
+        start = time.time()
+        result = evaluate_without_replacement(
+            policy,
+            env,
+            objects=protocol["objects"],
+            attempts=protocol["attempts"],
+            rounds=protocol["rounds"],
+            seed=protocol["seed"],
+        )
+        rows = []
+        for (r, k), success in np.ndenumerate(result.successes):
+            episode = env.episodes[r * protocol["attempts"] + k]
+            rows.append(
+                {
+                    "policy": name,
+                    "round": r,
+                    "attempt": k,
+                    "objects_left": int(result.objects_left[r, k]),
+                    "success": int(success),
+                    **episode,
+                }
+            )
+        write_csv(path, rows)
+        env.close()
+        print(
+            f"{name}: success {result.success_rate:.3f}, high-force contacts per attempt "
+            f"{np.mean([r['high_force_contacts'] for r in rows]):.2f}, "
+            f"{time.time() - start:.0f} s",
+            flush=True,
+        )
+
+
+def contact_log(env: Any) -> Any:
+    """``env`` wrapped so that the wrapper's ``episodes`` list gets each finished episode's
+    length and contact numbers (``evaluate_without_replacement`` returns successes only)."""
+    import gymnasium as gym
+
+    class ContactLog(gym.Wrapper):
+        def __init__(self, env: Any) -> None:
+            super().__init__(env)
+            self.episodes: list[dict[str, float]] = []
+            self._infos: list[dict[str, Any]] = []
+
+        def reset(self, **kwargs: Any) -> Any:
+            self._infos = []
+            return self.env.reset(**kwargs)
+
+        def step(self, action: Any) -> Any:
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            self._infos.append(info)
+            if terminated or truncated:
+                self.episodes.append({"length": len(self._infos), **_contacts(self._infos)})
+            return obs, reward, terminated, truncated, info
+
+    return ContactLog(env)
+
+
+# ---------------------------------------------------------------------------------- results
+
+
+def write_csv(path: Path, rows: list[dict[str, Any]], fields: Sequence[str] | None = None) -> None:
+    """Write ``rows`` to ``path`` at once (a partial file never looks finished)."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with tmp.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(fields or rows[0]), extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, path)
+
+
+def _write_text(path: Path, text: str) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with path.open() as fh:
+        return list(csv.DictReader(fh))
+
+
+def _float(value: str | None) -> float:
+    try:
+        return float(value) if value not in (None, "") else float("nan")
+    except ValueError:
+        return float("nan")
+
+
+@dataclass
+class Stat:
+    """Mean, sample std and the t-based 95% CI half-width of per-seed values."""
+
+    values: list[float]
+
+    @property
+    def n(self) -> int:
+        return len(self.values)
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.values)) if self.values else float("nan")
+
+    @property
+    def std(self) -> float:
+        return float(np.std(self.values, ddof=1)) if self.n > 1 else float("nan")
+
+    @property
+    def median(self) -> float:
+        return float(np.median(self.values)) if self.values else float("nan")
+
+    @property
+    def half_width(self) -> float:
+        if self.n < 2:
+            return float("nan")
+        from scipy.stats import t
+
+        return float(t.ppf(0.975, self.n - 1) * self.std / math.sqrt(self.n))
+
+    def pm(self, digits: int = 3) -> str:
+        if not self.values:
+            return "—"
+        if self.n < 2:
+            return f"{self.mean:.{digits}f} (1 seed)"
+        return f"{self.mean:.{digits}f} ± {self.std:.{digits}f}"
+
+    def ci(self, digits: int = 3) -> str:
+        if self.n < 2:
+            return "—"
+        h = self.half_width
+        return f"[{self.mean - h:.{digits}f}, {self.mean + h:.{digits}f}]"
+
+
+def load_train(out: Path) -> dict[str, list[dict[str, Any]]]:
+    """Finished training runs by policy key, each run's result row plus its folder."""
+    runs: dict[str, list[dict[str, Any]]] = {}
+    for path in sorted((out / "train").glob("*/seed*/result.csv")):
+        for row in read_csv(path):
+            row = {**row, "folder": path.parent, "seed": int(row["seed"])}
+            runs.setdefault(row["key"], []).append(row)
+    for rows in runs.values():
+        rows.sort(key=lambda r: r["seed"])
+    return runs
+
+
+def load_episodes(root: Path) -> dict[str, dict[int, list[dict[str, str]]]]:
+    """``root/seed<S>/<name>.csv`` as {name from the rows' first column: {seed: rows}}."""
+    found: dict[str, dict[int, list[dict[str, str]]]] = {}
+    for path in sorted(root.glob("seed*/*.csv")):
+        rows = read_csv(path)
+        if not rows:
+            continue
+        seed = int(path.parent.name.removeprefix("seed"))
+        name = rows[0].get("risk") or rows[0].get("policy") or path.stem
+        found.setdefault(name, {})[seed] = rows
+    return found
+
+
+def load_batch(out: Path) -> dict[int, dict[str, Any]]:
+    """Per seed: its result rows and its curves.csv."""
+    found = {}
+    for path in sorted((out / "batch_rl").glob("seed*/result.csv")):
+        seed = int(path.parent.name.removeprefix("seed"))
+        curves = path.parent / "curves.csv"
+        found[seed] = {
+            "rows": read_csv(path),
+            "curves": read_csv(curves) if curves.is_file() else [],
+        }
+    return found
+
+
+def ordered(keys: Iterable[str], order: Sequence[str]) -> list[str]:
+    """``keys`` in ``order``, the others after them, sorted."""
+    keys = list(keys)
+    return [k for k in order if k in keys] + sorted(k for k in keys if k not in order)
+
+
+def _num(value: float, digits: int = 3) -> str:
+    return "—" if value is None or math.isnan(value) else f"{value:.{digits}f}"
+
+
+def saved_settings(out: Path) -> dict[str, Any]:
+    """``out/settings.json`` ({} when there is none)."""
+    path = out / "settings.json"
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def _settings_line(out: Path) -> str:
+    train = saved_settings(out).get("train")
+    if not train:
+        return ""
+    quick = " **--quick: a tiny budget, the numbers mean nothing.**" if train.get("quick") else ""
+    return (
+        f"{train['env']} {train['image_size']}×{train['image_size']}, obs {train['obs_mode']}, "
+        f"{train['timesteps']} env steps per run, learn_bingrasp.py --set "
+        f"{' '.join(train['set'])}; {train['test_episodes']} unseen-object test episodes per "
+        f"model (deterministic CEM).{quick}"
+    )
+
+
+CI_NOTE = (
+    "Mean ± std over seeds (sample std); 95% CI: Student's t over seeds, "
+    "mean ± t(0.975, n−1)·std/√n."
+)
+
+# ---------------------------------------------------------------------------------- tables
+
+
+def table_variants(out: Path, runs: dict[str, list[dict[str, Any]]]) -> str | None:
+    keys = [k for k in ordered(runs, VARIANTS) if k in VARIANTS]
+    if not keys:
+        return None
+    lines = [
+        "## Experiment 1: variants (paper: Table sim_success, top rows; Figs. sim_success, "
+        "sim_sample_success)",
+        "",
+        _settings_line(out),
+        CI_NOTE,
+        "",
+        "| method | seeds | test success | 95% CI (t) | median | best-eval checkpoint | "
+        "scripted, same episodes | paper, sim: success ± std (median) | paper, real robot |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for k in keys:
+        rows = runs[k]
+        s = Stat([_float(r["test_success"]) for r in rows])
+        best = Stat([_float(r["test_success_best"]) for r in rows])
+        scripted = Stat([_float(r["scripted"]) for r in rows])
+        paper = PAPER_SIM.get(k)
+        paper_text = f"{paper[0]:.3f} ± {paper[1]:.3f} ({paper[2]:.3f})" if paper else "—"
+        real = f"{PAPER_REAL[k]:.3f}" if k in PAPER_REAL else "—"
+        lines.append(
+            f"| {label(k)} | {s.n} | {s.pm()} | {s.ci()} | {_num(s.median)} | {best.pm()} | "
+            f"{scripted.pm()} | {paper_text} | {real} |"
+        )
+    return "\n".join(lines)
+
+
+def _risk_of(key: str) -> str:
+    return key.partition("-")[2] or "neutral"
+
+
+def _attitude(risk: str) -> str:
+    from sb3_q2opt.risk import distortion
+
+    return distortion(risk).risk_attitude
+
+
+def table_risk(out: Path, runs: dict[str, list[dict[str, Any]]]) -> str | None:
+    keys = ordered([k for k in runs if k.startswith("q2f")], [run_key("q2f", r) for r in RISKS])
+    if keys in ([], ["q2f"]):  # no distortion trained yet
+        return None
+    lines = [
+        "## Experiment 2: risk, trained with the distortion (paper: Table sim_success, "
+        "bottom rows; Fig. sim_risk_success)",
+        "",
+        _settings_line(out),
+        CI_NOTE,
+        "",
+        "| policy | attitude | seeds | test success | 95% CI (t) | median | test episode length "
+        "| paper, sim: success ± std (median) | paper, real robot |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for k in keys:
+        rows = runs[k]
+        s = Stat([_float(r["test_success"]) for r in rows])
+        length = Stat([_float(r["mean_length"]) for r in rows])
+        paper = PAPER_SIM.get(k)
+        paper_text = f"{paper[0]:.3f} ± {paper[1]:.3f} ({paper[2]:.3f})" if paper else "—"
+        real = f"{PAPER_REAL[k]:.3f}" if k in PAPER_REAL else "—"
+        name = label(k) + (" (neutral)" if k == "q2f" else "")
+        lines.append(
+            f"| {name} | {_attitude(_risk_of(k))} | {s.n} | {s.pm()} | {s.ci()} | "
+            f"{_num(s.median)} | {length.pm(1)} | {paper_text} | {real} |"
+        )
+    return "\n".join(lines)
+
+
+def table_acting(out: Path, runs: dict[str, list[dict[str, Any]]]) -> str | None:
+    found = load_episodes(out / "acting")
+    if not found:
+        return None
+    lines = [
+        "## Experiment 2b: risk at acting time only (not in the paper)",
+        "",
+        "Each seed's risk-neutral Q2F-Opt (trained without a distortion) acts with the "
+        "distortion (`Q2Opt.load(path, risk=spec)`), on the test episodes of its training run "
+        "(so its neutral row repeats experiment 2's neutral score). " + CI_NOTE,
+        "",
+        "| distortion at acting time | attitude | seeds | test success | 95% CI (t) | "
+        "episode length | high-force contacts / episode | trained with it (experiment 2) | "
+        "paper, sim, trained with it |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for risk in ordered(found, RISKS):
+        per_seed = found[risk]
+        s = Stat([np.mean([_float(r["success"]) for r in v]) for v in per_seed.values()])
+        length = Stat([np.mean([_float(r["length"]) for r in v]) for v in per_seed.values()])
+        hf = Stat(
+            [np.mean([_float(r["high_force_contacts"]) for r in v]) for v in per_seed.values()]
+        )
+        key = run_key("q2f", risk)
+        trained = Stat([_float(r["test_success"]) for r in runs.get(key, [])])
+        paper = PAPER_SIM.get(key)
+        lines.append(
+            f"| {risk} | {_attitude(risk)} | {s.n} | {s.pm()} | {s.ci()} | {length.pm(1)} | "
+            f"{hf.pm(2)} | {trained.pm()} | {_num(paper[0]) if paper else '—'} |"
+        )
+    return "\n".join(lines)
+
+
+def _safety_stats(rows_by_seed: dict[int, list[dict[str, str]]]) -> dict[str, Stat]:
+    def per_seed(column: str) -> Stat:
+        return Stat([np.mean([_float(r[column]) for r in v]) for v in rows_by_seed.values()])
+
+    return {
+        c: per_seed(c)
+        for c in ("high_force_contacts", "mean_force", "peak_force", "success", "length")
+    }
+
+
+def table_safety(out: Path) -> str | None:
+    found = load_episodes(out / "safety")
+    if not found:
+        return None
+    protocol = saved_settings(out).get("safety", {})
+    attempts = protocol.get("attempts", 0) * protocol.get("rounds", 0)
+    lines = [
+        "## Experiment 3: safety (paper: Fig. broken_fingers, real robot)",
+        "",
+        f"Grasping without replacement: {protocol.get('objects')} objects, "
+        f"{protocol.get('attempts')} attempts, {protocol.get('rounds')} round(s) "
+        f"({attempts} attempts per policy and seed), unseen objects, the same bins for every "
+        "policy. A high-force contact is a step whose largest robot contact force exceeds "
+        "50 N (`info['high_force_contacts']`, the sim's stand-in for a broken finger). " + CI_NOTE,
+        "",
+        "| policy | seeds | high-force contacts / attempt | 95% CI (t) | mean max_contact_force "
+        "per step (N) | peak force / attempt (N) | success | paper: detached fingers |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    order = list(dict.fromkeys(["scripted", *VARIANTS, *(run_key("q2f", r) for r in RISKS)]))
+    for name in ordered(found, order):
+        st = _safety_stats(found[name])
+        hf = st["high_force_contacts"]
+        lines.append(
+            f"| {label(name)} | {hf.n} | {hf.pm(2)} | {hf.ci(2)} | {st['mean_force'].pm(1)} | "
+            f"{st['peak_force'].pm(1)} | {st['success'].pm()} | {PAPER_FINGERS.get(name, '—')} |"
+        )
+    return "\n".join(lines)
+
+
+def _batch_values(found: dict[int, dict[str, Any]], kind: str, method: str, dataset: str) -> Stat:
+    values = []
+    for seed_data in found.values():
+        for r in seed_data["rows"]:
+            if (r["kind"], r["method"], r["dataset"]) == (kind, method, dataset):
+                values.append(_float(r["value"]))
+    return Stat(values)
+
+
+def table_batch(out: Path) -> str | None:
+    found = load_batch(out)
+    if not found:
+        return None
+    datasets = ["online", "scripted", "oracle"]
+    header = ""
+    settings = saved_settings(out).get("batch_rl")
+    if settings:
+        header = f"batch_rl.py {' '.join(settings)} (per seed: --seed S)."
+    lines = [
+        "## Experiment 4: batch RL (paper: Figs. sim_offp_train_success, sim_scripted, "
+        "sim_optimal)",
+        "",
+        header,
+        "Final success of each method trained offline, on unseen objects. " + CI_NOTE,
+        "",
+        "| dataset | its policy's success | steps (per seed) | QT-Opt | Q2R-Opt | Q2F-Opt "
+        "| paper |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    names = {
+        "online": "replay of the online QT-Opt run",
+        "scripted": "scripted exploration policy",
+        "oracle": "near-optimal (OracleGraspPolicy)",
+    }
+    for d in datasets:
+        collected = _batch_values(found, "collected", "", d)
+        if not collected.values:
+            continue
+        steps = []
+        for seed_data in found.values():
+            steps += [
+                r["n"] for r in seed_data["rows"] if (r["kind"], r["dataset"]) == ("collected", d)
+            ]
+        cells = [_batch_values(found, "final", m, d).pm() for m in ("qtopt", "q2r", "q2f")]
+        lines.append(
+            f"| {names[d]} | {collected.pm()} | {'/'.join(steps)} | {' | '.join(cells)} | "
+            f"{PAPER_BATCH[d]} |"
+        )
+    online = _batch_values(found, "online", "qtopt", "online")
+    if online.values:
+        lines.append(
+            f"| *the online QT-Opt policy itself* | | | {online.pm()} | | | 0.90 (QT-Opt) |"
+        )
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------- plots
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _band(ax: Any, xs: np.ndarray, ys: np.ndarray, name: str, **style: Any) -> None:
+    """Mean line and ± std band of ``ys`` (seeds, points) over ``xs``."""
+    mean = ys.mean(axis=0)
+    (line,) = ax.plot(xs, mean, lw=1.5, label=f"{name} (n={len(ys)})", **style)
+    if len(ys) > 1:
+        std = ys.std(axis=0, ddof=1)
+        ax.fill_between(xs, mean - std, mean + std, color=line.get_color(), alpha=0.2, lw=0)
+
+
+def _eval_curve(run: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    rows = read_csv(run["folder"] / run["run"] / "eval.csv")
+    return (
+        np.array([int(r["timesteps"]) for r in rows]),
+        np.array([float(r["success_rate"]) for r in rows]),
+    )
+
+
+def _progress(run: dict[str, Any], column: str) -> tuple[np.ndarray, np.ndarray]:
+    path = run["folder"] / run["run"] / "logs" / "progress.csv"
+    xs, ys = [], []
+    if path.is_file():
+        for r in read_csv(path):
+            if r.get(column) and r.get("time/total_timesteps"):
+                xs.append(float(r["time/total_timesteps"]))
+                ys.append(float(r[column]))
+    return np.array(xs), np.array(ys)
+
+
+def _by_steps(runs: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray] | None:
+    curves = [_eval_curve(r) for r in runs]
+    common = sorted(set.intersection(*(set(x.tolist()) for x, _ in curves)))
+    if not common:
+        return None
+    ys = np.array([[dict(zip(x.tolist(), y, strict=True))[c] for c in common] for x, y in curves])
+    return np.array(common), ys
+
+
+def _by_episodes(runs: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray] | None:
+    """Eval success against episodes added to the buffer: at each evaluation the seeds' mean
+    episode count (SB3's ``time/episodes``, logged every 4 episodes, interpolated)."""
+    steps = _by_steps(runs)
+    if steps is None:
+        return None
+    ts, ys = steps
+    counts = []
+    for r in runs:
+        px, episodes = _progress(r, "time/episodes")
+        counts.append(np.interp(ts, np.r_[0.0, px], np.r_[0.0, episodes]))
+    return np.mean(counts, axis=0), ys
+
+
+def plot_variants(runs: dict[str, list[dict[str, Any]]], path: Path) -> bool:
+    keys = [k for k in ordered(runs, VARIANTS) if k in VARIANTS]
+    if not keys:
+        return False
+    plt = _plt()
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 3.8), dpi=100, sharey=True)
+    for k in keys:
+        for axis, curve in ((ax, _by_steps(runs[k])), (ax2, _by_episodes(runs[k]))):
+            if curve is not None:
+                _band(axis, *curve, label(k), marker="o", ms=3)
+    scripted = np.nanmean([_float(r["scripted"]) for k in keys for r in runs[k]])
+    for a in (ax, ax2):
+        a.axhline(scripted, color="gray", ls="--", label=f"scripted, test objects ({scripted:.2f})")
+        a.set_ylim(-0.02, 1.02)
+        a.grid(alpha=0.3)
+    ax.set_xlabel("environment steps (paper: Fig. sim_success, global step)")
+    ax2.set_xlabel("episodes added to the buffer (paper: Fig. sim_sample_success)")
+    ax.set_ylabel("success, deterministic CEM (train objects)")
+    ax.legend(fontsize=8)
+    fig.suptitle("Experiment 1: variants, mean ± std over seeds", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return True
+
+
+def plot_risk(runs: dict[str, list[dict[str, Any]]], path: Path) -> bool:
+    keys = ordered([k for k in runs if k.startswith("q2f")], [run_key("q2f", r) for r in RISKS])
+    if len(keys) < 2:
+        return False
+    plt = _plt()
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 3.8), dpi=100)
+    for k in keys:
+        seeking = _attitude(_risk_of(k)) == "seeking"
+        style = {"ls": "--" if seeking else "-"}
+        curve = _by_steps(runs[k])
+        if curve is not None:
+            _band(ax, *curve, label(k), **style)
+        lengths = [_progress(r, "rollout/ep_len_mean") for r in runs[k]]
+        lengths = [(x, y) for x, y in lengths if len(x)]
+        if lengths:
+            top = min(x.max() for x, _ in lengths)
+            grid = np.linspace(0, top, 60)
+            _band(
+                ax2, grid, np.array([np.interp(grid, x, y) for x, y in lengths]), label(k), **style
+            )
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_ylabel("success, deterministic CEM (train objects)")
+    ax2.set_ylabel("training episode length (last 100)")
+    for a in (ax, ax2):
+        a.set_xlabel("environment steps")
+        a.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.suptitle(
+        "Experiment 2: Q2F-Opt trained with each distortion (paper: Fig. "
+        "sim_risk_success); short episodes = stopping at once",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return True
+
+
+def plot_safety(out: Path, path: Path) -> bool:
+    found = load_episodes(out / "safety")
+    if not found:
+        return False
+    order = list(dict.fromkeys(["scripted", *VARIANTS, *(run_key("q2f", r) for r in RISKS)]))
+    names = ordered(found, order)
+    stats = [_safety_stats(found[n]) for n in names]
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), dpi=100)
+    columns = (
+        ("high_force_contacts", "high-force contacts per attempt"),
+        ("mean_force", "mean max_contact_force per step (N)"),
+    )
+    for ax, (column, title) in zip(axes, columns, strict=True):
+        means = [s[column].mean for s in stats]
+        errs = [0.0 if math.isnan(s[column].std) else s[column].std for s in stats]
+        colors = [_attitude_color(n) for n in names]
+        ax.bar(range(len(names)), means, yerr=errs, color=colors, capsize=3)
+        ax.set_xticks(
+            range(len(names)), [label(n) for n in names], rotation=45, ha="right", fontsize=7
+        )
+        ax.set_title(title, fontsize=9)
+        ax.grid(alpha=0.3, axis="y")
+    fig.suptitle(
+        "Experiment 3: safety, grasping without replacement (mean ± std over seeds; "
+        "blue averse, red seeking, gray neutral/other)",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return True
+
+
+def _attitude_color(name: str) -> str:
+    if not name.startswith("q2f-"):
+        return "0.6"
+    return {"averse": "tab:blue", "seeking": "tab:red"}.get(_attitude(_risk_of(name)), "0.6")
+
+
+def plot_batch(out: Path, path: Path) -> bool:
+    found = load_batch(out)
+    if not found:
+        return False
+    datasets = [
+        d
+        for d in ("online", "scripted", "oracle")
+        if any(r["dataset"] == d for s in found.values() for r in s["curves"])
+    ]
+    if not datasets:
+        return False
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(datasets), figsize=(4 * len(datasets), 3.4), dpi=100)
+    axes = np.atleast_1d(axes)
+    online = _batch_values(found, "online", "qtopt", "online")
+    for ax, d in zip(axes, datasets, strict=True):
+        for m in ("qtopt", "q2r", "q2f"):
+            per_seed = []
+            for seed_data in found.values():
+                pts = [
+                    (int(r["gradient_steps"]), float(r["success_rate"]))
+                    for r in seed_data["curves"]
+                    if (r["method"], r["dataset"]) == (m, d)
+                ]
+                if pts:
+                    per_seed.append(dict(pts))
+            if not per_seed:
+                continue
+            common = sorted(set.intersection(*(set(p) for p in per_seed)))
+            ys = np.array([[p[c] for c in common] for p in per_seed])
+            _band(ax, np.array(common), ys, METHOD_NAMES[m], marker="o", ms=3)
+        if online.values:
+            ax.axhline(online.mean, color="gray", ls="--", label="online QT-Opt policy")
+        ax.set_title(f"dataset: {d}", fontsize=9)
+        ax.set_xlabel("offline gradient steps")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("success (test objects)")
+    axes[0].legend(fontsize=7)
+    fig.suptitle("Experiment 4: batch RL, mean ± std over seeds", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return True
+
+
+def report(out: Path) -> list[Path]:
+    """Every table and plot that the saved csvs allow; returns the files written."""
+    runs = load_train(out)
+    tables = {
+        "variants": table_variants(out, runs),
+        "risk": table_risk(out, runs),
+        "risk_acting": table_acting(out, runs),
+        "safety": table_safety(out),
+        "batch_rl": table_batch(out),
+    }
+    (out / "tables").mkdir(parents=True, exist_ok=True)
+    (out / "plots").mkdir(parents=True, exist_ok=True)
+    written = []
+    for name, text in tables.items():
+        if text is not None:
+            path = out / "tables" / f"{name}.md"
+            _write_text(path, text + "\n")
+            written.append(path)
+    plots = {
+        "variants": lambda p: plot_variants(runs, p),
+        "risk": lambda p: plot_risk(runs, p),
+        "safety": lambda p: plot_safety(out, p),
+        "batch_rl": lambda p: plot_batch(out, p),
+    }
+    pictures = []
+    for name, draw in plots.items():
+        path = out / "plots" / f"{name}.png"
+        if draw(path):
+            written.append(path)
+            pictures.append(path)
+    body = [t for t in tables.values() if t is not None]
+    body += [f"![{p.stem}](plots/{p.name})" for p in pictures]
+    _write_text(out / "report.md", "# Reproduction\n\n" + "\n\n".join(body) + "\n")
+    return [*written, out / "report.md"]
+
+
+# ---------------------------------------------------------------------------------- command
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise UserError(message)
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
+def parse_args(argv: Sequence[str] | None = None) -> Config:
+    parser = _Parser(
+        prog="reproduce.py",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = parser.add_subparsers(dest="experiment", metavar="EXPERIMENT")
+    common = _Parser(add_help=False)
+    common.add_argument(
+        "--out", default=None, help="default runs/repro (--quick: runs/repro_quick)"
+    )
+    common.add_argument("--quick", action="store_true", help="a tiny budget: checks the pipeline")
+    for name in EXPERIMENTS:
+        p = sub.add_parser(name, parents=[common], help=f"experiment {name}")
+        p.add_argument("--seeds", type=int, nargs="+", required=True, help="e.g. --seeds 0 1 2")
+        p.add_argument("--jobs", type=_positive, default=1, help="processes at a time (2 cores: 2)")
+        p.add_argument("--dry-run", action="store_true", help="list the jobs, run nothing")
+        p.add_argument(
+            "--obs-mode",
+            choices=OBS_MODES,
+            default=None,
+            help="learn_bingrasp.py's --obs-mode (rgb_proprio)",
+        )
+        p.add_argument("--timesteps", type=_positive, help="env steps per training run (50000)")
+        p.add_argument("--image-size", type=_positive, help="pixels (64)")
+        p.add_argument("--eval-freq", type=_positive, help="env steps between evaluations (2500)")
+        p.add_argument("--eval-episodes", type=_positive, help="episodes per evaluation (20)")
+        p.add_argument("--test-episodes", type=_positive, help="unseen-object test episodes (100)")
+        p.add_argument(
+            "--set",
+            nargs="+",
+            default=None,
+            metavar="KEY=VALUE",
+            help="Q2Opt settings on top of RECIPE",
+        )
+        p.add_argument(
+            "--variants",
+            nargs="+",
+            choices=VARIANTS,
+            default=None,
+            help="variants: which (all); safety: the risk-neutral ones (qtopt q2r)",
+        )
+        p.add_argument("--risks", nargs="+", default=None, help="distortions (the paper's 8)")
+        p.add_argument("--objects", type=_positive, help="safety: objects per bin (6)")
+        p.add_argument("--attempts", type=_positive, help="safety: attempts per round (6)")
+        p.add_argument("--rounds", type=_positive, help="safety: rounds (5)")
+        p.add_argument("--episodes", type=_positive, help="batch_rl: episodes per dataset (2000)")
+        p.add_argument(
+            "--gradient-steps",
+            type=_positive,
+            help="batch_rl: offline steps per method (--timesteps)",
+        )
+    sub.add_parser("plot", parents=[common], help="tables and plots from the saved csvs")
+    args = parser.parse_args(argv)
+    if args.experiment is None:
+        raise UserError(f"name an experiment: {', '.join(EXPERIMENTS)} or plot (see --help)")
+    budget = BUDGET["quick" if args.quick else "real"]
+    out = Path(args.out or ("runs/repro_quick" if args.quick else "runs/repro"))
+    if args.experiment == "plot":
+        return Config("plot", out, quick=args.quick)
+    # an --out that holds runs already: its settings are the defaults (one --out, one recipe)
+    saved = saved_settings(out)
+    saved = {**saved.get("safety", {}), **saved.get("train", {})}
+
+    def pick(name: str) -> Any:
+        value = getattr(args, name)
+        if value is not None:
+            return value
+        return saved[name] if name in saved else budget[name]
+
+    if args.experiment not in ("risk", "safety") and args.risks:
+        raise UserError(f"--risks is for the risk and safety experiments, not {args.experiment}")
+    if args.experiment not in ("variants", "safety") and args.variants:
+        raise UserError(
+            f"--variants is for the variants and safety experiments, not {args.experiment}"
+        )
+    if len(set(args.seeds)) != len(args.seeds) or min(args.seeds) < 0:
+        raise UserError(f"--seeds must be distinct integers >= 0, got {args.seeds}")
+    if args.experiment == "variants":
+        variants = args.variants or list(VARIANTS)
+    else:
+        variants = args.variants or ["qtopt", "q2r"]
+    risks = []
+    if args.experiment in ("risk", "safety"):
+        risks = [canonical_risk(r) for r in (args.risks or RISKS)]
+    if args.set is not None:
+        settings = recipe_settings([*budget["set"], *args.set])
+    else:
+        settings = saved.get("set") or recipe_settings(budget["set"])
+    return Config(
+        experiment=args.experiment,
+        out=out,
+        seeds=list(args.seeds),
+        quick=args.quick,
+        jobs=args.jobs,
+        dry_run=args.dry_run,
+        obs_mode=args.obs_mode or saved.get("obs_mode", "rgb_proprio"),
+        timesteps=pick("timesteps"),
+        image_size=pick("image_size"),
+        eval_freq=pick("eval_freq"),
+        eval_episodes=pick("eval_episodes"),
+        test_episodes=pick("test_episodes"),
+        objects=pick("objects"),
+        attempts=pick("attempts"),
+        rounds=pick("rounds"),
+        episodes=pick("episodes"),
+        gradient_steps=pick("gradient_steps"),
+        settings=settings,
+        variants=list(dict.fromkeys(variants)),
+        risks=list(dict.fromkeys(risks)),
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["_worker"]:
+        worker(Path(argv[1]).resolve())
+        return 0
+    try:
+        cfg = parse_args(argv)
+        if cfg.experiment == "plot":
+            if not cfg.out.is_dir() or not any(
+                (cfg.out / d).is_dir() for d in ("train", "acting", "safety", "batch_rl")
+            ):
+                raise UserError(f"no results under {cfg.out} (run an experiment first)")
+            for path in report(cfg.out):
+                print(f"wrote {_rel(path)}")
+            return 0
+        write = not cfg.dry_run
+        if cfg.experiment == "batch_rl":
+            check_settings(cfg.out, "batch_rl", cfg.batch_argv(), write)
+        else:
+            check_settings(cfg.out, "train", cfg.train_settings(), write)
+        if cfg.experiment == "safety":
+            check_settings(cfg.out, "safety", cfg.safety_settings(), write)
+    except UserError as exc:
+        print(f"reproduce.py: error: {exc}", file=sys.stderr)
+        return 2
+    ok = run_jobs(plan(cfg), cfg.jobs, cfg.out, cfg.dry_run)
+    if cfg.dry_run:
+        return 0
+    for path in report(cfg.out):
+        print(f"wrote {_rel(path)}")
+    if not ok:
+        print(
+            "reproduce.py: some jobs did not finish (see above); rerun the same command to "
+            "retry them",
+            file=sys.stderr,
+        )
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
