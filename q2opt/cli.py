@@ -14,8 +14,9 @@ Subcommands::
 
 Each command first prints a header line with its settings (``threads N`` among them). Progress:
 on a terminal a progress bar; otherwise (a pipe, a log file) a plain line every 500 env steps or
-30 s (``train``) or every 10 episodes or 30 s (``eval`` and the final evaluations);
-``--no-progress`` turns both off. ``--threads N`` sets torch's thread count (and
+30 s (``train``; ``train --distributed``: every 30 s, with gradient steps/s, samples per insert,
+weights lag and restarts too) or every 10 episodes or 30 s (``eval`` and the final
+evaluations); ``--no-progress`` turns both off. ``--threads N`` sets torch's thread count (and
 ``OMP_NUM_THREADS`` for worker processes); see :func:`default_threads`.
 
 Errors that a user can fix (a bad argument, an unknown or damaged dataset) are printed as one line
@@ -150,8 +151,8 @@ def _show_bar(args: argparse.Namespace) -> bool:
 def _line_writer(args: argparse.Namespace) -> Callable[[str], None] | None:
     """Where progress lines go: stdout when it is not a terminal; None on one or with
     ``--no-progress``."""
-    if args.no_progress or (sys.stdout.isatty() and not getattr(args, "distributed", False)):
-        return None  # (distributed runs print lines on a terminal too: no bar there)
+    if args.no_progress or sys.stdout.isatty():
+        return None
     return _print
 
 
@@ -277,15 +278,21 @@ def cmd_train(args: argparse.Namespace) -> int:
             name_prefix="q2opt",
         ),
     ]
-    if write is not None:
+    if write is not None and run is None:  # (a distributed run prints its own lines)
         callbacks.append(
             ProgressLogCallback(
                 args.timesteps, every=PROGRESS_STEPS, every_s=PROGRESS_SECONDS, write=write
             )
         )
     t0 = time.time()
-    if run is not None:
-        model = run.learn(args.timesteps, callback=callbacks, log_interval=PROGRESS_SECONDS)
+    if run is not None:  # its bar or lines: env and gradient steps/s, samples/insert, lags
+        model = run.learn(
+            args.timesteps,
+            callback=callbacks,
+            log_interval=PROGRESS_SECONDS,
+            progress_bar=_show_bar(args),
+            progress_lines=write,
+        )
         setattr(model, ENV_INFO_KEY, {"id": args.env, "kwargs": env_kwargs})
     else:
         model.learn(args.timesteps, callback=callbacks, progress_bar=_show_bar(args))
@@ -375,7 +382,11 @@ def _train_offline(args: argparse.Namespace, out: Path) -> int:
             run = distributed_run(args, env_kwargs, settings, out, env.observation_space)
             setattr(run._check.model, ENV_INFO_KEY, {"id": args.env, "kwargs": env_kwargs})
             model = run.learn_offline(
-                args.dataset, args.gradient_steps, callback=progress, log_interval=PROGRESS_SECONDS
+                args.dataset,
+                args.gradient_steps,
+                log_interval=PROGRESS_SECONDS,
+                progress_bar=_show_bar(args),
+                progress_lines=write,
             )
         else:
             model = Q2Opt(_policy_name(env.observation_space), env, **settings)

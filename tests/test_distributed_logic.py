@@ -18,6 +18,7 @@ from sb3_q2opt.distributed import (
     SampleToInsertRatio,
     Updater,
 )
+from sb3_q2opt.distributed.progress import RunProgress
 from sb3_q2opt.distributed.replay import to_samples
 
 SETTINGS = {k: v for k, v in FAST.items() if k != "seed"}
@@ -176,7 +177,7 @@ def test_bad_counts_get_one_clear_error():
 # ------------------------------------------------------------------ inline driver
 
 
-def _inline(seed):
+def _inline(seed, **learn_kwargs):
     run = DistributedQ2Opt(
         "MlpPolicy",
         REACH_ID,
@@ -187,7 +188,7 @@ def _inline(seed):
         seed=seed,
         **SETTINGS,
     )
-    return run, run.learn(300, log_interval=1e9)
+    return run, run.learn(300, log_interval=1e9, **learn_kwargs)
 
 
 def test_inline_run_is_reproducible_and_returns_an_ordinary_model(tmp_path):
@@ -206,6 +207,61 @@ def test_inline_run_is_reproducible_and_returns_an_ordinary_model(tmp_path):
         loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0]
     )
     assert loaded.buffer_size == SETTINGS["buffer_size"]
+
+
+# ------------------------------------------------------------------ live progress
+
+#: what every progress line names (the issue's live numbers)
+LINE_FIELDS = ("env steps/s", "gradient steps/s", "samples/insert", "weights lag", "restarts")
+VALUES = {
+    "env_steps_per_s": 12.3,
+    "gradient_steps_per_s": 9.8,
+    "samples_per_insert": 63.2,
+    "collector_weights_lag": 1,
+    "updater_weights_lag": 0.5,
+    "restarts": 2,
+    "episodes": 25,
+    "success_rate": 0.24,
+}
+
+
+def test_progress_lines_come_at_the_interval_and_at_the_end():
+    now = [0.0]
+    lines: list[str] = []
+    progress = RunProgress(
+        3000, "env steps", write=lines.append, every_s=30.0, clock=lambda: now[0]
+    )
+    assert not progress.due()
+    progress.update(100, VALUES)
+    assert lines == []  # not due yet
+    now[0] = 41.0
+    assert progress.due()
+    progress.update(500, VALUES)
+    assert lines == [
+        "DistributedQ2Opt: 500/3000 env steps (17%), 12.3 env steps/s, 9.8 gradient steps/s, "
+        "samples/insert 63.2, weights lag collectors 1 updaters 0.5, restarts 2, 25 episodes, "
+        "success 0.24, 41 s"
+    ]
+    progress.close({**VALUES, "restarts": 3})  # a last line at the end, whenever it comes
+    assert len(lines) == 2 and "restarts 3" in lines[1]
+
+
+def test_progress_bar_is_tqdm_rich_with_the_runs_numbers(capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "200")  # rich's width off a terminal
+    progress = RunProgress(100, "env steps", bar=True)
+    progress.update(40, VALUES)
+    progress.close()
+    out = capsys.readouterr().out
+    for part in ("9.8 grad/s", "spi 63.2", "lag 1/0.5", "restarts 2", "40/100", "step/s"):
+        assert part in out
+
+
+def test_inline_run_prints_progress_lines_with_the_named_numbers():
+    lines: list[str] = []
+    run, _ = _inline(0, progress_lines=lines.append)
+    assert lines and lines[-1].startswith(f"DistributedQ2Opt: {run.num_timesteps}/300 env steps")
+    for field in LINE_FIELDS:
+        assert field in lines[-1]
 
 
 def test_a_collector_rebuilds_its_env_every_n_episodes():

@@ -19,6 +19,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_q2opt import Q2Opt
 from sb3_q2opt.distributed import DistributedQ2Opt, EpisodeDatabase
+from sb3_q2opt.distributed.actors import checkpoint_path
 from sb3_q2opt.distributed.ray_driver import DATASET_ID, init_ray
 
 # one worker runs this module (pytest -n 2 --dist loadgroup): one local Ray instance for all of it
@@ -38,6 +39,10 @@ def local_ray():
     init_ray(None, num_cpus=6, object_store_memory=2 * 1024**3, log_to_driver=False)
     yield
     ray.shutdown()
+
+
+#: what every progress line names (as in test_distributed_logic.py)
+LINE_FIELDS = ("env steps/s", "gradient steps/s", "samples/insert", "weights lag", "restarts")
 
 
 def _run(tmp_path, **kwargs):
@@ -76,14 +81,21 @@ def _check_accounting(run):
 
 
 class KillAt(BaseCallback):
-    """Kill one actor of the running ``run`` once, after ``at`` env steps (Ray restarts it)."""
+    """Kill one actor of the running ``run`` once, after ``at`` env steps (Ray restarts it);
+    the learner once it has written a checkpoint too (it starts beside the collectors, which
+    may run ahead of it by the rate limiter's slack)."""
 
     def __init__(self, run, role: str, at: int = 150):
         super().__init__()
         self.run, self.role, self.at, self.killed_at = run, role, at, None
 
+    def _due(self) -> bool:
+        if self.run.num_timesteps < self.at:
+            return False
+        return self.role != "learner" or checkpoint_path(self.run.run_dir).is_file()
+
     def _on_step(self) -> bool:
-        if self.killed_at is None and self.run.num_timesteps >= self.at:
+        if self.killed_at is None and self._due():
             actor = self.run.actors[self.role]
             actor = actor[0] if isinstance(actor, list) else actor
             ray.kill(actor, no_restart=False)
@@ -93,7 +105,8 @@ class KillAt(BaseCallback):
 
 def test_smoke_two_collectors_accounting_and_an_ordinary_model(tmp_path):
     run = _run(tmp_path, collectors=2, bellman_updaters=1)
-    model = run.learn(400, log_interval=1e9)
+    lines: list[str] = []
+    model = run.learn(400, log_interval=1e9, progress_lines=lines.append)
     stats = run.stats
     assert run.num_timesteps >= 400 and model.num_timesteps == run.num_timesteps
     assert stats["gradient_steps"] > 50 and stats["weights_version"] > 3
@@ -107,6 +120,11 @@ def test_smoke_two_collectors_accounting_and_an_ordinary_model(tmp_path):
     np.testing.assert_array_equal(
         loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0]
     )
+    # the last progress line (at the end, whatever the interval) names the live numbers
+    last = lines[-1]
+    assert last.startswith(f"DistributedQ2Opt: {run.num_timesteps}/400 env steps")
+    for field in (*LINE_FIELDS, "collectors", "updaters", "episodes"):
+        assert field in last
 
 
 @pytest.mark.parametrize("role", ["collectors", "updaters", "learner", "replay"])
@@ -302,6 +320,9 @@ def test_q2opt_train_distributed_on_the_command_line(tmp_path):
     )
     assert out.returncode == 0, out.stderr[-3000:]
     assert "success rate" in out.stdout and (tmp_path / "out" / "model.zip").exists()
+    # not a terminal: progress lines (no bar) with the distributed numbers
+    progress = [line for line in out.stdout.splitlines() if line.startswith("DistributedQ2Opt:")]
+    assert progress and all(field in progress[-1] for field in LINE_FIELDS)
     assert (tmp_path / "out" / "run" / "run.json").exists()
     bad = subprocess.run(
         [*cmd[:6], "--collectors", "0"], capture_output=True, text=True, timeout=120

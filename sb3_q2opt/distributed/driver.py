@@ -9,6 +9,7 @@ against, and what a machine without Ray can run.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -16,6 +17,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.common.utils import configure_logger
 
 from sb3_q2opt.distributed.callbacks import as_callback, step_callbacks
+from sb3_q2opt.distributed.progress import RunProgress
 from sb3_q2opt.distributed.ratelimit import SampleToInsertRatio
 from sb3_q2opt.distributed.replay import EpisodeReplay
 from sb3_q2opt.distributed.roles import Collector, EnvSpec, Learner, Updater
@@ -153,6 +155,8 @@ class DistributedQ2Opt:
         total_timesteps: int,
         callback: MaybeCallback = None,
         log_interval: float = 30.0,
+        progress_bar: bool = False,
+        progress_lines: Callable[[str], None] | None = None,
     ) -> Q2Opt:
         """
         Train for ``total_timesteps`` env steps (counted over all collectors).
@@ -160,7 +164,14 @@ class DistributedQ2Opt:
         :param total_timesteps: env steps
         :param callback: SB3 callbacks, called after every inserted episode with the learner's
             model (e.g. ``EvalCallback``)
-        :param log_interval: seconds between log lines (the learner model's SB3 logger)
+        :param log_interval: seconds between log dumps (the learner model's SB3 logger) and
+            between progress lines
+        :param progress_bar: a progress bar (tqdm.rich, as SB3's ``learn(progress_bar=True)``)
+            showing env steps/s, gradient steps/s, the achieved samples per insert, the weights
+            lag of collectors and updaters, and restarts
+        :param progress_lines: where a progress line with the same numbers goes every
+            ``log_interval`` seconds and at the end (e.g. ``print``, for logs that are not a
+            terminal; None: no lines)
         :return: the learner's :class:`~sb3_q2opt.Q2Opt` model (``.save()``, ``Q2Opt.load``,
             ``evaluate_policy`` as usual; its env is None: ``set_env`` one to train on)
         """
@@ -168,8 +179,8 @@ class DistributedQ2Opt:
         if not self.inline:
             from sb3_q2opt.distributed.ray_driver import learn_with_ray  # needs q2opt[ray]
 
-            return learn_with_ray(self, total, callback, log_interval)
-        return self._learn_inline(total, callback, log_interval)
+            return learn_with_ray(self, total, callback, log_interval, progress_bar, progress_lines)
+        return self._learn_inline(total, callback, log_interval, progress_bar, progress_lines)
 
     def learn_offline(
         self,
@@ -178,6 +189,8 @@ class DistributedQ2Opt:
         callback: MaybeCallback = None,
         data_path: str | None = None,
         log_interval: float = 30.0,
+        progress_bar: bool = False,
+        progress_lines: Callable[[str], None] | None = None,
     ) -> Q2Opt:
         """
         Batch RL from a Minari dataset on Ray: its episodes in the replay, the Bellman updaters
@@ -187,6 +200,10 @@ class DistributedQ2Opt:
         :param gradient_steps: gradient steps
         :param callback: SB3 callbacks, once per gradient step
         :param data_path: datasets root (default: Minari's)
+        :param log_interval: seconds between log dumps and between progress lines
+        :param progress_bar: a progress bar with gradient steps/s, the updaters' weights lag
+            and restarts
+        :param progress_lines: where a progress line goes every ``log_interval`` seconds
         :return: the learner's :class:`~sb3_q2opt.Q2Opt` model
         :raises ValueError: inline mode (use ``Q2Opt.learn_offline`` in one process)
         """
@@ -195,9 +212,18 @@ class DistributedQ2Opt:
             raise ValueError("inline offline training is Q2Opt.learn_offline; leave inline off")
         from sb3_q2opt.distributed.ray_driver import learn_offline_with_ray  # needs q2opt[ray]
 
-        return learn_offline_with_ray(self, dataset, steps, data_path, callback, log_interval)
+        return learn_offline_with_ray(
+            self, dataset, steps, data_path, callback, log_interval, progress_bar, progress_lines
+        )
 
-    def _learn_inline(self, total: int, callback: MaybeCallback, log_interval: float) -> Q2Opt:
+    def _learn_inline(
+        self,
+        total: int,
+        callback: MaybeCallback,
+        log_interval: float,
+        progress_bar: bool = False,
+        progress_lines: Callable[[str], None] | None = None,
+    ) -> Q2Opt:
         learner = self._check
         model = learner.model
         seed = self.seed
@@ -229,6 +255,22 @@ class DistributedQ2Opt:
         cb = as_callback(callback, model)
         cb.on_training_start(locals(), globals())
         start, last_log = time.time(), time.time()
+        progress = RunProgress(
+            total, "env steps", bar=progress_bar, write=progress_lines, every_s=log_interval
+        )
+
+        def values() -> dict[str, Any]:
+            elapsed = max(time.time() - start, 1e-9)
+            return {
+                "env_steps_per_s": self.num_timesteps / elapsed,
+                "gradient_steps_per_s": learner.gradient_steps / elapsed,
+                "samples_per_insert": self.limiter.sampled / max(self.limiter.inserted, 1),
+                "collector_weights_lag": learner.published - collector.version,
+                "updater_weights_lag": learner.published - updater.version,
+                "restarts": 0,
+                "episodes": self.episodes,
+            }
+
         try:
             while self.num_timesteps < total:
                 if self.limiter.can_insert():
@@ -253,7 +295,12 @@ class DistributedQ2Opt:
                 if time.time() - last_log >= log_interval:
                     self._log(model, learner, start)
                     last_log = time.time()
+                progress.advance(self.num_timesteps)
+                if progress.due():
+                    progress.update(self.num_timesteps, values())
+            progress.close(values(), self.num_timesteps)
         finally:
+            progress.close()
             collector.close()
             cb.on_training_end()
         self._log(model, learner, start)

@@ -19,6 +19,7 @@ import tempfile
 import time
 import uuid
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -43,6 +44,7 @@ from sb3_q2opt.distributed.actors import (
 )
 from sb3_q2opt.distributed.callbacks import as_callback, step_callbacks
 from sb3_q2opt.distributed.database import EpisodeDatabase
+from sb3_q2opt.distributed.progress import RunProgress
 from sb3_q2opt.distributed.roles import Weights
 
 if TYPE_CHECKING:
@@ -105,32 +107,51 @@ def check_address(address: str | None) -> None:
         ) from None
 
 
-def _started(
-    actors: dict[str, Any], timeout: float, clock: float | None = None
-) -> dict[str, float]:
-    """Wait until every actor has started (all at once); a constructor that raised (an env that
-    cannot be built in a worker, a bad setting) is one clear error here, not a stall later.
+class _Startup:
+    """The actors' starts, watched without waiting for them: when each was ready, and a
+    constructor that raised (an env that cannot be built in a worker, a bad setting) or a start
+    longer than ``timeout`` is one clear error, not a stall later.
 
-    :param clock: a ``time.perf_counter()`` reading (None: this call's start)
-    :return: for each actor, the seconds from ``clock`` until it was ready
+    :param actors: the actors by a name for messages
+    :param clock: a ``time.perf_counter()`` reading the ready times count from
     """
-    clock = time.perf_counter() if clock is None else clock
-    pending = {actor.__ray_ready__.remote(): name for name, actor in actors.items()}
-    ready: dict[str, float] = {}
-    deadline = time.perf_counter() + timeout
-    while pending:
-        done, _ = ray.wait(list(pending), num_returns=1, timeout=deadline - time.perf_counter())
-        if not done:
-            late = ", ".join(pending.values())
-            raise RuntimeError(f"{late} did not start within {timeout:.0f} s")
-        for ref in done:
-            name = pending.pop(ref)
-            try:
-                ray.get(ref)
-            except ray.exceptions.RayActorError as err:
-                raise RuntimeError(f"{name} failed to start: {_first_line(err)}") from None
-            ready[name] = time.perf_counter() - clock
-    return ready
+
+    def __init__(self, actors: dict[str, Any], timeout: float, clock: float) -> None:
+        self.pending = {actor.__ray_ready__.remote(): name for name, actor in actors.items()}
+        self.ready: dict[str, float] = {}
+        self.clock, self.timeout = clock, float(timeout)
+        self.deadline = time.perf_counter() + self.timeout
+
+    def refs(self) -> list[Any]:
+        return list(self.pending)
+
+    def handle(self, ref: Any) -> bool:
+        """Take ``ref`` if it is an actor's start (then True)."""
+        name = self.pending.pop(ref, None)
+        if name is None:
+            return False
+        try:
+            ray.get(ref)
+        except ray.exceptions.RayActorError as err:
+            raise RuntimeError(f"{name} failed to start: {_first_line(err)}") from None
+        self.ready[name] = time.perf_counter() - self.clock
+        return True
+
+    def check(self) -> None:
+        if self.pending and time.perf_counter() > self.deadline:
+            late = ", ".join(self.pending.values())
+            raise RuntimeError(f"{late} did not start within {self.timeout:.0f} s")
+
+    def wait(self) -> dict[str, float]:
+        """Until every actor has started; the seconds each took (from ``clock``)."""
+        while self.pending:
+            left = max(self.deadline - time.perf_counter(), 0.0)
+            done, _ = ray.wait(self.refs(), num_returns=1, timeout=left)
+            for ref in done:
+                self.handle(ref)
+            if not done:
+                self.check()
+        return self.ready
 
 
 class _Actors:
@@ -277,7 +298,112 @@ class _Counters:
         self.updater_versions: deque[int] = deque(maxlen=50)
 
 
-def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interval: float) -> Q2Opt:
+class _Pipeline:
+    """Batches from the replay, labelled by the updaters, fitted by the learner: the part of the
+    driver's loop that online and offline runs share. The driver only passes references.
+
+    What is in flight is capped: ``max_in_flight`` batches sampled, labelled or queued for the
+    learner, ``2·M`` labels, two queued gradient steps. A batch whose updater died (or whose
+    sample the replay lost) is labelled again by the next updater, once; a gradient step lost
+    with the learner is not sent again (a restarted learner continues from its checkpoint).
+
+    :param seed: the first batch's sampling seed is the next one
+    :param num_timesteps: the run's env steps now (what the learner records with its steps)
+    """
+
+    def __init__(
+        self,
+        run: DistributedQ2Opt,
+        actors: _Actors,
+        seed: int,
+        counters: _Counters,
+        num_timesteps: Callable[[], int] = lambda: 0,
+    ) -> None:
+        self.replay, self.updaters, self.learner = actors.replay, actors.updaters, actors.learner
+        self.batch_size, self.max_in_flight = run.batch_size, run.max_batches_in_flight
+        self.seed, self.counters, self.num_timesteps = seed, counters, num_timesteps
+        self.labels: dict[Any, tuple[Any, Any, int]] = {}  # status -> (batch, labelled, tries)
+        self.ready: deque[Any] = deque()  # labelled batches waiting for the learner
+        self.fits: deque[Any] = deque()
+        self.next_updater = 0
+
+    def in_flight(self) -> int:
+        return len(self.labels) + len(self.ready) + len(self.fits)
+
+    def _label(self, batch_ref: Any, tries: int = 0) -> None:
+        updater = self.updaters[self.next_updater % len(self.updaters)]
+        self.next_updater += 1
+        status, labelled = updater.label.options(num_returns=2).remote(batch_ref)
+        self.labels[status] = (batch_ref, labelled, tries)
+
+    def refill(self) -> None:
+        """Send gradient steps and samples until the caps are reached."""
+        while self.in_flight() < self.max_in_flight:
+            if self.ready and len(self.fits) < 2:
+                self.fits.append(
+                    self.learner.fit.remote(self.ready.popleft(), self.num_timesteps())
+                )
+            elif len(self.labels) < 2 * len(self.updaters):
+                self.seed += 1
+                self._label(self.replay.sample.remote(self.batch_size, self.seed))
+            else:
+                break
+
+    def refs(self) -> list[Any]:
+        return [*self.labels, *self.fits]
+
+    def handle(self, ref: Any) -> dict[str, Any] | None:
+        """Take a finished label or gradient step; the learner's answer for a gradient step
+        that was taken, else None."""
+        if ref in self.labels:
+            batch_ref, labelled, tries = self.labels.pop(ref)
+            try:
+                status = ray.get(ref)
+            except (*_DIED, ray.exceptions.RayTaskError):
+                self.counters.restarts["updater"] += 1
+                if tries == 0:
+                    self.counters.relabelled += 1
+                    self._label(batch_ref, tries + 1)
+                return None
+            if status is not None:  # None: the sample timed out, or the replay restarted
+                self.counters.updater_versions.append(status)
+                self.ready.append(labelled)
+            return None
+        self.fits.remove(ref)
+        try:
+            out = ray.get(ref)
+        except _DIED:
+            self.counters.restarts["learner"] += 1
+            return None
+        except ray.exceptions.RayTaskError as err:
+            if isinstance(err.cause, _DIED):  # the replay died under the batch's sample
+                self.counters.restarts["replay"] += 1
+                return None
+            raise
+        self.counters.gradient_steps = max(self.counters.gradient_steps, out["gradient_steps"])
+        return out
+
+    def drain(self) -> None:
+        """Let the queued gradient steps finish (their count is kept)."""
+        for ref in list(self.fits):
+            try:
+                out = ray.get(ref)
+                self.counters.gradient_steps = max(
+                    self.counters.gradient_steps, out["gradient_steps"]
+                )
+            except (*_DIED, ray.exceptions.RayTaskError):
+                pass
+        self.fits.clear()
+
+
+def learn_with_ray(
+    run: DistributedQ2Opt,
+    total: int,
+    callback: Any,
+    log_interval: float,
+    progress_bar: bool = False,
+    progress_lines: Callable[[str], None] | None = None,
+) -> Q2Opt:
     """Train ``run`` for ``total`` env steps on Ray actors; returns the learner's model.
 
     ``run.stats["timeline"]`` says where the time to the first gradient step went: seconds from
@@ -325,8 +451,12 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
         incarnation_base,
         initial=run.initial_weights if fresh else None,
     )
-    store, replay, learner = actors.store, actors.replay, actors.learner
-    collectors, updaters = actors.collectors, actors.updaters
+    store, replay, learner, collectors = (
+        actors.store,
+        actors.replay,
+        actors.learner,
+        actors.collectors,
+    )
     # the live handles, for callbacks that watch or fault-inject (tests); cleared at the end
     run.actors = actors.handles()
     named = actors.named()
@@ -335,14 +465,12 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
     def submit_collect(i: int) -> None:
         collect[collectors[i].collect.remote(run.num_timesteps)] = i
 
-    up: dict[str, float] = {}
+    startup = _Startup(named, run.timeout * 4, t0)
     try:
         if saved is None:  # a new run: nothing inserted yet, the collectors act at once
             stats = {"inserted": 0, "episodes": 0}
         else:  # a resumed run's counts come from the replay (rebuilt from its database)
-            up = _started(
-                {n: named[n] for n in ("the weight store", "the replay")}, run.timeout * 4, t0
-            )
+            _Startup({n: named[n] for n in ("the replay",)}, run.timeout * 4, t0).wait()
             stats = ray.get(replay.stats.remote())
         run.num_timesteps = int(stats["inserted"])
         run.episodes = int(stats["episodes"])
@@ -365,43 +493,32 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
     total_timesteps = total  # noqa: F841 - in locals() for callbacks (SB3's ProgressBarCallback)
     cb.on_training_start(locals(), globals())
     counters = _Counters()
-    labels: dict[Any, tuple[Any, Any, int]] = {}  # status ref -> (batch ref, labelled, tries)
-    ready: deque[Any] = deque()  # labelled refs waiting for the learner
-    fits: deque[Any] = deque()
     sample_seed = 0 if seed is None else int(seed) * 1_000_003
-    next_updater = 0
+    pipe = _Pipeline(run, actors, sample_seed, counters, lambda: run.num_timesteps)
+    progress = None
     start = last_log = last_progress = time.time()
     version_seen = -1
-    batch = run.batch_size
     counted = run.num_timesteps  # env steps the callbacks have seen
     finished: list[bool | None] = []  # episodes since the callbacks last ran
 
-    def submit_label(batch_ref: Any, tries: int = 0) -> None:
-        nonlocal next_updater
-        j = next_updater % m
-        next_updater += 1
-        status, labelled = updaters[j].label.options(num_returns=2).remote(batch_ref)
-        labels[status] = (batch_ref, labelled, tries)
-
-    def in_flight() -> int:
-        return len(labels) + len(ready) + len(fits)
+    def snapshot() -> dict[str, Any]:
+        return _snapshot(run, replay, store, counters, start, counters.gradient_steps)
 
     try:
-        up.update(_started({n: a for n, a in named.items() if n not in up}, run.timeout * 4, t0))
-        timeline["actors_ready"] = up
+        progress = RunProgress(
+            total, "env steps", bar=progress_bar, write=progress_lines, every_s=log_interval
+        )
         while run.num_timesteps < total:
-            while in_flight() < run.max_batches_in_flight and len(fits) < 2:
-                if ready:
-                    fits.append(learner.fit.remote(ready.popleft(), run.num_timesteps))
-                elif len(labels) < 2 * m:
-                    sample_seed += 1
-                    submit_label(replay.sample.remote(batch, sample_seed))
-                else:
-                    break
+            pipe.refill()
             done, _ = ray.wait(
-                [*collect, *labels, *fits], num_returns=1, timeout=1.0, fetch_local=True
+                [*startup.refs(), *collect, *pipe.refs()],
+                num_returns=1,
+                timeout=1.0,
+                fetch_local=True,
             )
             for ref in done:
+                if startup.handle(ref):
+                    continue
                 if ref in collect:
                     i = collect.pop(ref)
                     try:
@@ -429,37 +546,10 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
                             last_progress = time.time()
                     if run.num_timesteps < total:
                         submit_collect(i)
-                elif ref in labels:
-                    batch_ref, labelled, tries = labels.pop(ref)
-                    try:
-                        status = ray.get(ref)
-                    except (*_DIED, ray.exceptions.RayTaskError):
-                        # an updater died (or the replay under the batch's sample): the same
-                        # batch is labelled again by the next updater, once
-                        counters.restarts["updater"] += 1
-                        if tries == 0:
-                            counters.relabelled += 1
-                            submit_label(batch_ref, tries + 1)
-                        continue
-                    if status is None:  # the replay's sample timed out, or it restarted
-                        continue
-                    counters.updater_versions.append(status)
-                    ready.append(labelled)
-                else:
-                    fits.remove(ref)
-                    try:
-                        out = ray.get(ref)
-                    except _DIED:
-                        counters.restarts["learner"] += 1
-                        continue
-                    except ray.exceptions.RayTaskError as err:
-                        if isinstance(err.cause, _DIED):  # the replay died under its sample
-                            counters.restarts["replay"] += 1
-                            continue
-                        raise
-                    counters.gradient_steps = max(counters.gradient_steps, out["gradient_steps"])
+                elif pipe.handle(ref) is not None:
                     timeline.setdefault("first_gradient_step", time.perf_counter() - t0)
                     last_progress = time.time()
+            startup.check()
             if run.num_timesteps > counted:
                 if callback is not None:  # callbacks (e.g. evaluations) see the newest weights
                     version_seen = _refresh(store, learner_model, version_seen)
@@ -476,17 +566,17 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
                     f"(env steps {run.num_timesteps}, gradient steps {counters.gradient_steps}); "
                     "see the Ray logs"
                 )
-            if now - last_log >= log_interval:
-                _log(run, learner_model, replay, learner, store, counters, start)
+            # numbers once every actor has started (until then a round trip would wait for it)
+            up = not startup.pending
+            if now - last_log >= log_interval and up:
+                _log(learner_model, run.num_timesteps, snapshot(), learner)
                 _write_record(run_dir, {**record, "num_timesteps": run.num_timesteps})
                 last_log = now
-        # the last steps: let the queued gradient steps finish, keep their result
-        for ref in list(fits):
-            try:
-                out = ray.get(ref)
-                counters.gradient_steps = max(counters.gradient_steps, out["gradient_steps"])
-            except (*_DIED, ray.exceptions.RayTaskError):
-                pass
+            progress.advance(run.num_timesteps)
+            if progress.due() and up:
+                progress.update(run.num_timesteps, snapshot())
+        timeline["actors_ready"] = startup.wait()  # (a short run may end before every start)
+        pipe.drain()  # the last steps: let the queued gradient steps finish, keep their result
         ray.get(learner.checkpoint.remote())
         final = ray.get(learner.state.remote())
         run._check.restore(final["learner"])
@@ -503,10 +593,14 @@ def learn_with_ray(run: DistributedQ2Opt, total: int, callback: Any, log_interva
             run_dir=str(run_dir),
             timeline=timeline,
         )
-        _log(run, learner_model, replay, learner, store, counters, start)
+        last = _snapshot(run, replay, store, counters, start, run._check.gradient_steps)
+        _log(learner_model, run.num_timesteps, last, learner)
+        progress.close(last, run.num_timesteps)
         _write_record(run_dir, {**record, "num_timesteps": run.num_timesteps})
         ray.get(replay.close.remote())
     finally:
+        if progress is not None:
+            progress.close()
         cb.on_training_end()
         run.actors = {}
         actors.kill()
@@ -526,35 +620,55 @@ def _refresh(store: Any, model: Q2Opt, seen: int) -> int:
     return weights.version
 
 
-def _log(run, model, replay, learner, store, counters: _Counters, start: float) -> None:
+def _snapshot(
+    run: DistributedQ2Opt,
+    replay: Any,
+    store: Any,
+    counters: _Counters,
+    start: float,
+    gradient_steps: int,
+) -> dict[str, Any]:
+    """The run's numbers now, as the SB3 logger (``distributed/...``) and the progress bar and
+    lines show them (two small round trips: the replay's counts, the store's version)."""
     elapsed = max(time.time() - start, 1e-9)
     stats = ray.get(replay.stats.remote())
-    train = ray.get(learner.stats.remote())
     version = ray.get(store.version.remote())
-    log = model.logger
-    log.record("time/total_timesteps", run.num_timesteps)
-    log.record("time/elapsed_s", elapsed)
-    log.record("distributed/env_steps_per_s", run.num_timesteps / elapsed)
-    log.record("distributed/gradient_steps", train["gradient_steps"])
-    log.record("distributed/gradient_steps_per_s", train["gradient_steps"] / elapsed)
-    log.record("distributed/samples_per_insert", stats["sampled"] / max(stats["inserted"], 1))
-    log.record("distributed/replay_size", stats["size"])
-    log.record("distributed/weights_version", version)
+    out: dict[str, Any] = {
+        "env_steps_per_s": run.num_timesteps / elapsed,
+        "gradient_steps": gradient_steps,
+        "gradient_steps_per_s": gradient_steps / elapsed,
+        "samples_per_insert": stats["sampled"] / max(stats["inserted"], 1),
+        "replay_size": stats["size"],
+        "weights_version": version,
+        "restarts": sum(counters.restarts.values()),
+        **{f"restarts_{key}": value for key, value in counters.restarts.items()},
+        "episodes": run.episodes,
+        "elapsed_s": elapsed,
+    }
     if counters.collector_versions:
-        lag = version - min(counters.collector_versions.values())
-        log.record("distributed/collector_weights_lag", lag)
+        out["collector_weights_lag"] = version - min(counters.collector_versions.values())
     if counters.updater_versions:
-        log.record(
-            "distributed/updater_weights_lag", version - float(np.mean(counters.updater_versions))
-        )
-    for key, value in counters.restarts.items():
-        log.record(f"distributed/restarts_{key}", value)
+        out["updater_weights_lag"] = version - float(np.mean(counters.updater_versions))
     if counters.successes:
-        log.record("rollout/success_rate", float(np.mean(counters.successes)))
+        out["success_rate"] = float(np.mean(counters.successes))
+    return out
+
+
+def _log(model: Q2Opt, step: int, values: dict[str, Any], learner: Any) -> None:
+    """``values`` (a :func:`_snapshot`) and the learner's mean losses into the SB3 logger."""
+    log = model.logger
+    log.record("time/total_timesteps", step)
+    log.record("time/elapsed_s", values["elapsed_s"])
+    for key, value in values.items():
+        if key == "success_rate":
+            log.record("rollout/success_rate", value)
+        elif key not in ("elapsed_s", "restarts", "episodes"):
+            log.record(f"distributed/{key}", value)
+    train = ray.get(learner.stats.remote())
     for key, value in train.items():
         if key not in ("gradient_steps", "time"):
             log.record(f"train/{key}", value)
-    log.dump(run.num_timesteps)
+    log.dump(step)
 
 
 def learn_offline_with_ray(
@@ -564,6 +678,8 @@ def learn_offline_with_ray(
     data_path: str | None = None,
     callback: Any = None,
     log_interval: float = 30.0,
+    progress_bar: bool = False,
+    progress_lines: Callable[[str], None] | None = None,
 ) -> Q2Opt:
     """Batch RL on Ray: a replay holding the dataset, M updaters labelling its batches, the
     learner; no collectors. Callbacks are called once per gradient step (as ``learn_offline``).
@@ -588,10 +704,11 @@ def learn_offline_with_ray(
         0,
         initial=run.initial_weights if fresh else None,
     )
-    store, replay, learner, updaters = actors.store, actors.replay, actors.learner, actors.updaters
+    store, replay, learner = actors.store, actors.replay, actors.learner
     run.actors = actors.handles()
+    progress = None
     try:
-        _started(actors.named(), run.timeout * 4)
+        _Startup(actors.named(), run.timeout * 4, time.perf_counter()).wait()
         if not learner_model._custom_logger:
             learner_model.set_logger(
                 configure_logger(settings.get("verbose", 0), None, "Ray", True)
@@ -599,64 +716,52 @@ def learn_offline_with_ray(
         cb = as_callback(callback, learner_model)
         cb.on_training_start(locals(), globals())
         counters = _Counters()
-        labels: dict[Any, tuple[Any, Any, int]] = {}
-        ready: deque[Any] = deque()
-        fits: deque[Any] = deque()
-        sample_seed, next_updater, done_steps = (0 if seed is None else int(seed)), 0, 0
+        pipe = _Pipeline(run, actors, 0 if seed is None else int(seed), counters)
+        done_steps = 0
         start = last_log = time.time()
+        progress = RunProgress(
+            gradient_steps,
+            "gradient steps",
+            bar=progress_bar,
+            write=progress_lines,
+            every_s=log_interval,
+        )
+
+        def snapshot() -> dict[str, Any]:
+            elapsed = max(time.time() - start, 1e-9)
+            version = ray.get(store.version.remote())
+            out = {
+                "gradient_steps": done_steps,
+                "gradient_steps_per_s": done_steps / elapsed,
+                "restarts": sum(counters.restarts.values()),
+            }
+            if counters.updater_versions:
+                out["updater_weights_lag"] = version - float(np.mean(counters.updater_versions))
+            return out
+
         stop = False
         while done_steps < gradient_steps and not stop:
-            while len(labels) + len(ready) + len(fits) < run.max_batches_in_flight:
-                if ready and len(fits) < 2:
-                    fits.append(learner.fit.remote(ready.popleft(), 0))
-                elif len(labels) < 2 * m:
-                    sample_seed += 1
-                    j = next_updater % m
-                    next_updater += 1
-                    batch_ref = replay.sample.remote(run.batch_size, sample_seed)
-                    status, labelled = updaters[j].label.options(num_returns=2).remote(batch_ref)
-                    labels[status] = (batch_ref, labelled, 0)
-                else:
-                    break
-            finished, _ = ray.wait([*labels, *fits], num_returns=1, timeout=1.0)
+            pipe.refill()
+            finished, _ = ray.wait(pipe.refs(), num_returns=1, timeout=1.0)
             for ref in finished:
-                if ref in labels:
-                    batch_ref, labelled, tries = labels.pop(ref)
-                    try:
-                        if ray.get(ref) is not None:
-                            ready.append(labelled)
-                    except (*_DIED, ray.exceptions.RayTaskError):
-                        counters.restarts["updater"] += 1
-                        if tries == 0:
-                            j = next_updater % m
-                            next_updater += 1
-                            status, again = (
-                                updaters[j].label.options(num_returns=2).remote(batch_ref)
-                            )
-                            labels[status] = (batch_ref, again, 1)
-                else:
-                    fits.remove(ref)
-                    try:
-                        out = ray.get(ref)
-                    except (*_DIED, ray.exceptions.RayTaskError):
-                        counters.restarts["learner"] += 1
-                        continue
-                    now_steps = int(out["gradient_steps"])
-                    while done_steps < now_steps and not stop:
-                        done_steps += 1
-                        stop = not cb.on_step()
+                out = pipe.handle(ref)
+                if out is None:
+                    continue
+                now_steps = int(out["gradient_steps"])
+                while done_steps < now_steps and not stop:
+                    done_steps += 1
+                    stop = not cb.on_step()
             if time.time() - last_log >= log_interval:
                 log = learner_model.logger
-                elapsed = time.time() - start
+                values = snapshot()
                 log.record("distributed/gradient_steps", done_steps)
-                log.record("distributed/gradient_steps_per_s", done_steps / max(elapsed, 1e-9))
+                log.record("distributed/gradient_steps_per_s", values["gradient_steps_per_s"])
                 log.dump(done_steps)
                 last_log = time.time()
-        for ref in list(fits):
-            try:
-                ray.get(ref)
-            except (*_DIED, ray.exceptions.RayTaskError):
-                pass
+            progress.advance(done_steps)
+            if progress.due():
+                progress.update(done_steps, snapshot())
+        pipe.drain()
         final = ray.get(learner.state.remote())
         run._check.restore(final["learner"])
         run.stats = {
@@ -664,8 +769,11 @@ def learn_offline_with_ray(
             "gradient_steps": run._check.gradient_steps,
             **{f"restarts_{key}": v for key, v in counters.restarts.items()},
         }
+        progress.close(snapshot(), done_steps)
         cb.on_training_end()
     finally:
+        if progress is not None:
+            progress.close()
         run.actors = {}
         actors.kill()
         if started:
