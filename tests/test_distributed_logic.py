@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 import pytest
 import torch as th
 from conftest import FAST, REACH_ID
+from gymnasium import spaces
 
 from sb3_q2opt import Q2Opt
 from sb3_q2opt.distributed import (
@@ -20,6 +23,7 @@ from sb3_q2opt.distributed import (
 )
 from sb3_q2opt.distributed.progress import RunProgress
 from sb3_q2opt.distributed.replay import to_samples
+from sb3_q2opt.distributed.wire import small
 
 SETTINGS = {k: v for k, v in FAST.items() if k != "seed"}
 
@@ -154,6 +158,23 @@ def test_collector_episodes_have_unique_ids_and_scaled_binary_actions():
         assert 1 <= len(e) <= 3 and e.dones[-1] == 1.0
         assert set(np.unique(e.actions[:, 2])) <= {-1.0, 1.0}  # the terminate dim as stored
         assert len(e.observations) == len(e) + 1
+
+
+def test_env_spec_and_replay_settings_pickle_small_at_472_px():
+    # Ray puts constructor arguments above 100 kB into the object store, where a restarting
+    # actor can lose them (ray-project/ray#53727): the spaces travel as descriptions
+    image = spaces.Box(0, 255, (472, 472, 3), np.uint8)
+    obs = spaces.Dict(image=image, state=spaces.Box(0.0, np.array([1, 1, 0.3, 20], np.float32)))
+    spec = EnvSpec("BinGrasp-v1", {"image_size": 472}, obs, spaces.Box(-1, 1, (6,)), (4, 5), 20)
+    assert len(pickle.dumps(image)) > 1_000_000  # what a space costs as it is
+    back = pickle.loads(pickle.dumps(spec))
+    assert len(pickle.dumps(spec)) < 10_000 and back == spec and back.observation_space == obs
+    transposed = spaces.Box(0, 255, (3, 472, 472), np.uint8)
+    replay_args = (100, {"database": {"spaces": [obs, transposed]}}, None)
+    again = pickle.loads(pickle.dumps(small(replay_args)))
+    assert len(pickle.dumps(small(replay_args))) < 10_000
+    assert again[2] is None and again[1]["database"]["spaces"] == [obs, transposed]
+    assert spec.observation_space is obs  # pickling changed nothing here
 
 
 def test_env_spec_refuses_an_unknown_id_at_the_start():

@@ -20,7 +20,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_q2opt import Q2Opt
 from sb3_q2opt.distributed import DistributedQ2Opt, EpisodeDatabase
 from sb3_q2opt.distributed.actors import checkpoint_path
-from sb3_q2opt.distributed.ray_driver import DATASET_ID, init_ray
+from sb3_q2opt.distributed.ray_driver import DATASET_ID, _Actors, _Startup, init_ray
 
 # one worker runs this module (pytest -n 2 --dist loadgroup): one local Ray instance for all of it
 pytestmark = pytest.mark.xdist_group("ray")
@@ -262,6 +262,27 @@ def test_bad_input_gets_one_line(tmp_path):
     with pytest.raises(ValueError, match="NoSuchEnv-v9"):
         DistributedQ2Opt("MlpPolicy", "NoSuchEnv-v9", **SETTINGS)
     assert not (tmp_path / "run").exists()
+
+
+def test_large_images_put_no_actor_argument_in_the_object_store(tmp_path, capfd):
+    # 136 px: one image space's bounds (2 x 55 kB) are above Ray's 100 kB, where it would put
+    # the argument in the object store and log that a restart could fail (ray#53727)
+    settings = {"learning_starts": 20, "exploration_steps": 50, "buffer_size": 300}
+    run = DistributedQ2Opt(
+        "CnnPolicy",
+        REACH_ID,
+        env_kwargs={"image": 136},
+        run_dir=str(tmp_path / "run"),
+        seed=0,
+        **{**SETTINGS, **settings},
+    )
+    actors = _Actors(run, 1, (run.buffer_size, None, None, run.timeout), None, 0)
+    try:
+        assert set(_Startup(actors.named(), 300, time.perf_counter()).wait()) == set(actors.named())
+    finally:
+        actors.kill()
+    err = capfd.readouterr().err
+    assert "constructor arguments in the object store" not in err
 
 
 def test_offline_bellman_updaters_label_a_dataset_for_the_learner(tmp_path):

@@ -46,6 +46,7 @@ from sb3_q2opt.distributed.callbacks import as_callback, step_callbacks
 from sb3_q2opt.distributed.database import EpisodeDatabase
 from sb3_q2opt.distributed.progress import RunProgress
 from sb3_q2opt.distributed.roles import Weights
+from sb3_q2opt.distributed.wire import small
 
 if TYPE_CHECKING:
     from sb3_q2opt.distributed.driver import DistributedQ2Opt
@@ -158,7 +159,8 @@ class _Actors:
     """The run's actors, created all at once (none waits for another to start: on a small
     machine their starts, each a Python process importing torch, are most of the time to the
     first gradient step). Every role but the store restarts when it dies; roles find the store
-    and the replay by name.
+    and the replay by name. Constructor arguments stay small at any image size (no argument
+    in the object store, whose loss would break a restart: ray-project/ray#53727).
 
     :param initial: weights the store holds before any actor starts (a new run: the driver's
         version 0, so collectors need not wait for the learner to start)
@@ -198,8 +200,9 @@ class _Actors:
             )
             for i in range(collectors)
         ]
+        # (its database's spaces pickle small, as the spec's: see sb3_q2opt.distributed.wire)
         self.replay = ReplayActor.options(num_cpus=0, name=names["replay"], **restart).remote(
-            *replay_args
+            *small(replay_args)
         )
         self.learner = LearnerActor.options(num_cpus=1, **restart).remote(
             self.spec,

@@ -30,6 +30,7 @@ from stable_baselines3.common.utils import update_learning_rate
 
 from sb3_q2opt.distributed.episodes import EpisodeRecord, EpisodeRecorder
 from sb3_q2opt.distributed.replay import to_samples
+from sb3_q2opt.distributed.wire import small
 from sb3_q2opt.protocol import binary_action_dims
 from sb3_q2opt.q2opt import Q2Opt
 
@@ -77,6 +78,10 @@ class EnvSpec:
     max_episode_steps: int | None = None
 
     entry_point: Any = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        # every actor's constructor argument: its spaces pickle small at any image size
+        return small(dict(self.__dict__))
 
     def make(self) -> gym.Env:
         """The env, in any process: where the id is not registered yet (a fresh Ray worker),
