@@ -284,6 +284,15 @@ def _check_resume(run_dir: Path, record: dict[str, Any]) -> dict[str, Any] | Non
     return saved
 
 
+def _dataset_spaces(run: DistributedQ2Opt) -> dict[str, Any]:
+    """The spaces a dataset of the run's env is in: the env's layout and the algorithm's."""
+    return {
+        "env_observation_space": run.spec.observation_space,
+        "action_space": run.spec.action_space,
+        "algorithm_observation_space": run._check.model.observation_space,
+    }
+
+
 def _write_record(run_dir: Path, record: dict[str, Any]) -> None:
     tmp = run_dir / f".{RUN_FILE}.tmp"
     tmp.write_text(json.dumps(record, indent=1, sort_keys=True))
@@ -426,9 +435,7 @@ def learn_with_ray(
     spec, settings, seed = run.spec, run.settings, run.seed
     db_kwargs = {
         "dataset_id": DATASET_ID,
-        "env_observation_space": spec.observation_space,
-        "action_space": spec.action_space,
-        "algorithm_observation_space": learner_model.observation_space,
+        **_dataset_spaces(run),
         "data_path": str(run_dir / "datasets"),
         "metadata": {"env_id": spec.env_id, "variant": record["variant"]},
     }
@@ -480,10 +487,7 @@ def learn_with_ray(
         for i in range(k):  # they act while the other actors are still starting
             submit_collect(i)
     except BaseException:
-        run.actors = {}
-        actors.kill()
-        if started:
-            ray.shutdown()
+        _stop(run, actors, started)
         raise
     _write_record(run_dir, {**record, "num_timesteps": run.num_timesteps})
     if not learner_model._custom_logger:  # the caller's logger (e.g. q2opt train's csv) stays
@@ -602,16 +606,24 @@ def learn_with_ray(
         _write_record(run_dir, {**record, "num_timesteps": run.num_timesteps})
         ray.get(replay.close.remote())
     finally:
-        if progress is not None:
-            progress.close()
         cb.on_training_end()
-        run.actors = {}
-        actors.kill()
-        if started:
-            ray.shutdown()
+        _stop(run, actors, started, progress)
     run.model = run._result(run._check)
     run.model.num_timesteps = run.num_timesteps
     return run.model
+
+
+def _stop(
+    run: DistributedQ2Opt, actors: _Actors, started: bool, progress: RunProgress | None = None
+) -> None:
+    """A run's end, however it ends: its bar closed, its actors gone, a Ray started here
+    shut down."""
+    if progress is not None:
+        progress.close()
+    run.actors = {}
+    actors.kill()
+    if started:
+        ray.shutdown()
 
 
 def _refresh(store: Any, model: Q2Opt, seen: int) -> int:
@@ -690,14 +702,8 @@ def learn_offline_with_ray(
     m = run.bellman_updaters
     started = init_ray(run.address, max(os.cpu_count() or 1, m + 2), 2 * 1024**3)
     learner_model = run._check.model
-    spec, settings, seed = run.spec, run.settings, run.seed
-    dataset = {
-        "dataset_id": dataset_id,
-        "env_observation_space": spec.observation_space,
-        "action_space": spec.action_space,
-        "algorithm_observation_space": learner_model.observation_space,
-        "data_path": data_path,
-    }
+    settings, seed = run.settings, run.seed
+    dataset = {"dataset_id": dataset_id, **_dataset_spaces(run), "data_path": data_path}
     fresh = run.run_dir is None or not checkpoint_path(run.run_dir).is_file()
     actors = _Actors(
         run,
@@ -775,11 +781,6 @@ def learn_offline_with_ray(
         progress.close(snapshot(), done_steps)
         cb.on_training_end()
     finally:
-        if progress is not None:
-            progress.close()
-        run.actors = {}
-        actors.kill()
-        if started:
-            ray.shutdown()
+        _stop(run, actors, started, progress)
     run.model = run._result(run._check)
     return run.model
