@@ -11,6 +11,10 @@ interrupted command, or the same command days later with more seeds, continues w
     python benchmarks/reproduce.py plot                   --out runs/repro
     python benchmarks/reproduce.py variants --seeds 0 1 --quick   # tiny budget: runs/repro_quick
 
+``--quick`` is a budget that checks the pipeline in about ten CPU-seconds a run (40 px, 60 env
+steps, 2 test episodes, 2 objects x 2 attempts x 1 round, batch_rl.py --quick, and three of the
+eight distortions unless ``--risks`` names them): its numbers mean nothing.
+
 Experiments (``docs/reproduction.md`` has the paper's claims and numbers beside each):
 
 - ``variants``: QT-Opt, Q2R-Opt, Q2F-Opt trained online (``benchmarks/learn_bingrasp.py``, one
@@ -46,6 +50,7 @@ import math
 import os
 import shlex
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -83,11 +88,12 @@ BUDGET: dict[str, dict[str, Any]] = {
         "episodes": 2000,  # batch_rl: episodes per collected dataset
         "gradient_steps": None,  # batch_rl: offline steps per method (None: --timesteps)
         "set": [],
+        "risks": None,  # RISKS
     },
     "quick": {
-        "timesteps": 100,
+        "timesteps": 60,
         "image_size": 40,
-        "eval_freq": 50,
+        "eval_freq": 30,
         "eval_episodes": 1,
         "test_episodes": 2,
         "objects": 2,
@@ -95,7 +101,8 @@ BUDGET: dict[str, dict[str, Any]] = {
         "rounds": 1,
         "episodes": None,  # batch_rl: its own --quick sizes
         "gradient_steps": None,
-        "set": ["exploration_steps=50", "learning_starts=30", "batch_size=8", "buffer_size=500"],
+        "set": ["exploration_steps=30", "learning_starts=20", "batch_size=8", "buffer_size=500"],
+        "risks": ("neutral", "cvar(0.4)", "wang(0.75)"),  # one averse, one seeking
     },
 }
 
@@ -382,16 +389,17 @@ def acting_job(cfg: Config, seed: int) -> Job:
     """The neutral Q2F-Opt of ``seed`` evaluated under each distortion at acting time."""
     folder = cfg.out / "acting" / f"seed{seed}"
     model = model_path(cfg, "q2f", seed)
+    risks = list(dict.fromkeys(["neutral", *cfg.risks]))  # neutral: the reference row
     spec = {
         "kind": "acting",
         "model": os.path.relpath(model, folder),
-        "risks": cfg.risks,
+        "risks": risks,
         "env": ENV_ID,
         "env_kwargs": env_kwargs(cfg),
         "episodes": cfg.test_episodes,
         "seed": seed + 2,  # learn_bingrasp's test episodes: its neutral row is the trained score
     }
-    outputs = [folder / f"{slug(r)}.csv" for r in cfg.risks]
+    outputs = [folder / f"{slug(r)}.csv" for r in risks]
     return Job(f"acting-time distortions, Q2F-Opt seed {seed}", folder, spec, outputs, [model])
 
 
@@ -457,6 +465,8 @@ def _lock(folder: Path) -> bool:
         except FileExistsError:
             try:
                 pid = int(path.read_text().strip() or 0)
+                if pid <= 0:
+                    raise ValueError(pid)
                 os.kill(pid, 0)
             except (ValueError, ProcessLookupError):
                 path.unlink(missing_ok=True)  # left by a process that died
@@ -530,8 +540,13 @@ def _run_phase(jobs: list[Job], parallel: int, out: Path) -> bool:
                 log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {job.name}\n")
                 log.flush()
                 env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-                proc = subprocess.Popen(
-                    job.command(), stdout=log, stderr=subprocess.STDOUT, cwd=job.folder, env=env
+                proc = subprocess.Popen(  # its own process group: stopped with all it started
+                    job.command(),
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                    cwd=job.folder,
+                    env=env,
+                    start_new_session=True,
                 )
                 running.append((job, proc, log, time.time()))
                 print(f"  start: {job.name}  [log: {_rel(job.folder / 'log.txt')}]", flush=True)
@@ -556,8 +571,12 @@ def _run_phase(jobs: list[Job], parallel: int, out: Path) -> bool:
                         flush=True,
                     )
     except KeyboardInterrupt:
+        print("reproduce: interrupted; stopping the running jobs (rerun to resume)", flush=True)
         for job, proc, log, _ in running:
-            proc.terminate()
+            try:
+                os.killpg(proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
             proc.wait()
             log.close()
             (job.folder / "running.pid").unlink(missing_ok=True)
@@ -1440,7 +1459,9 @@ def parse_args(argv: Sequence[str] | None = None) -> Config:
             default=None,
             help="variants: which (all); safety: the risk-neutral ones (qtopt q2r)",
         )
-        p.add_argument("--risks", nargs="+", default=None, help="distortions (the paper's 8)")
+        p.add_argument(
+            "--risks", nargs="+", default=None, help="distortions (the paper's 8; --quick: 3)"
+        )
         p.add_argument("--objects", type=_positive, help="safety: objects per bin (6)")
         p.add_argument("--attempts", type=_positive, help="safety: attempts per round (6)")
         p.add_argument("--rounds", type=_positive, help="safety: rounds (5)")
@@ -1482,7 +1503,7 @@ def parse_args(argv: Sequence[str] | None = None) -> Config:
         variants = args.variants or ["qtopt", "q2r"]
     risks = []
     if args.experiment in ("risk", "safety"):
-        risks = [canonical_risk(r) for r in (args.risks or RISKS)]
+        risks = [canonical_risk(r) for r in (args.risks or budget["risks"] or RISKS)]
     if args.set is not None:
         settings = recipe_settings([*budget["set"], *args.set])
     else:
@@ -1511,6 +1532,10 @@ def parse_args(argv: Sequence[str] | None = None) -> Config:
     )
 
 
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["_worker"]:
@@ -1536,7 +1561,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UserError as exc:
         print(f"reproduce.py: error: {exc}", file=sys.stderr)
         return 2
-    ok = run_jobs(plan(cfg), cfg.jobs, cfg.out, cfg.dry_run)
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # a kill stops the jobs, as Ctrl-C does
+    try:
+        ok = run_jobs(plan(cfg), cfg.jobs, cfg.out, cfg.dry_run)
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     if cfg.dry_run:
         return 0
     for path in report(cfg.out):
