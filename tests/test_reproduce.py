@@ -1,0 +1,291 @@
+"""benchmarks/reproduce.py: every experiment end to end with --quick, resuming, plot from csvs.
+
+One pipeline (module fixture, into a tmp dir) runs the four experiments at the --quick budget with
+two jobs at a time, sharing its training runs as the real runs do (risk's neutral Q2F-Opt is the
+variants run; safety evaluates risk's policies): about two CPU-minutes in all. Its tests are one
+xdist group so that the pipeline runs once. The rest are plain unit tests of the pieces.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "reproduce.py"
+_spec = importlib.util.spec_from_file_location("reproduce", _PATH)
+reproduce = importlib.util.module_from_spec(_spec)
+sys.modules["reproduce"] = reproduce  # its dataclasses look their module up
+_spec.loader.exec_module(reproduce)
+
+VARIANTS = ["qtopt", "q2f"]  # the table's rows; q2r is the same code path at another cost
+RISKS = ["neutral", "CVaR(0.4)"]  # spelled as a user might: the tables use "cvar(0.4)"
+COMMANDS = {
+    "variants": ["variants", "--seeds", "0", "1", "--variants", *VARIANTS],
+    "risk": ["risk", "--seeds", "0", "1", "--risks", *RISKS],
+    "safety": ["safety", "--seeds", "0", "1", "--risks", *RISKS, "--variants", "qtopt"],
+    "batch_rl": ["batch_rl", "--seeds", "0"],
+}
+TABLES = ("variants", "risk", "risk_acting", "safety", "batch_rl")
+PLOTS = ("variants", "risk", "safety", "batch_rl")
+
+
+def _run(capsys, argv: list[str]) -> tuple[int, str, str]:
+    code = reproduce.main(argv)
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def _table_rows(path: Path) -> list[list[str]]:
+    """The body rows of the markdown table in ``path``, as lists of cells."""
+    rows = [line for line in path.read_text().splitlines() if line.startswith("| ")]
+    return [[c.strip() for c in row.strip("|").split("|")] for row in rows[1:]]
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory):
+    """Run the four experiments with --quick; the out dir and each command's stdout."""
+    out = tmp_path_factory.mktemp("repro")
+    logs = {}
+    for name, argv in COMMANDS.items():
+        proc = subprocess.run(
+            [sys.executable, str(_PATH), *argv, "--quick", "--jobs", "2", "--out", str(out)],
+            capture_output=True,
+            text=True,
+            timeout=600,
+            env={**os.environ, "OMP_NUM_THREADS": "1"},
+        )
+        assert proc.returncode == 0, f"{name}:\n{proc.stdout}\n{proc.stderr}"
+        logs[name] = proc.stdout
+    return out, logs
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("reproduce")
+def test_quick_pipeline_writes_every_table_and_plot(pipeline):
+    out, logs = pipeline
+    for name in TABLES:
+        assert (out / "tables" / f"{name}.md").is_file(), name
+    for name in PLOTS:
+        png = out / "plots" / f"{name}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    report = (out / "report.md").read_text()
+    assert all(f"plots/{name}.png" in report for name in PLOTS)
+    assert "--quick: a tiny budget" in (out / "tables" / "variants.md").read_text()
+    # risk reused the variants' neutral Q2F-Opt runs instead of training them again
+    assert "skip (done): train Q2F-Opt seed 0" in logs["risk"]
+    assert "start: train Q2F-Opt CVaR(0.4) seed 1" in logs["risk"]
+    # every run kept its csv and its model
+    for run in ("qtopt", "q2f", "q2f-cvar0.4"):
+        for seed in (0, 1):
+            folder = out / "train" / run / f"seed{seed}"
+            assert (folder / "result.csv").is_file()
+            assert (folder / run / "eval.csv").is_file()
+            assert (folder / run / "model.zip").is_file()
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("reproduce")
+def test_quick_tables_hold_the_expected_rows_and_columns(pipeline):
+    out, _ = pipeline
+    tables = out / "tables"
+    header = (tables / "variants.md").read_text()
+    assert "| method | seeds | test success | 95% CI (t) |" in header
+    rows = _table_rows(tables / "variants.md")
+    assert [r[0] for r in rows] == ["QT-Opt", "Q2F-Opt"]
+    assert [r[1] for r in rows] == ["2", "2"]
+    assert rows[0][-2] == "0.903 ± 0.005 (0.903)"  # paper, Table sim_success
+    assert rows[1][-1] == "0.820"  # paper, Table real_results
+
+    rows = _table_rows(tables / "risk.md")
+    assert [r[0] for r in rows] == ["Q2F-Opt (neutral)", "Q2F-Opt CVaR(0.4)"]
+    assert [r[1] for r in rows] == ["neutral", "averse"]
+    assert rows[1][-2] == "0.938 ± 0.008 (0.938)"
+
+    rows = _table_rows(tables / "risk_acting.md")
+    assert [r[0] for r in rows] == ["neutral", "cvar(0.4)"]
+    # the neutral model acting neutrally on its own test episodes repeats its trained score
+    assert rows[0][3] == _table_rows(tables / "risk.md")[0][3]
+
+    rows = _table_rows(tables / "safety.md")
+    assert [r[0] for r in rows] == ["scripted", "QT-Opt", "Q2F-Opt", "Q2F-Opt CVaR(0.4)"]
+    assert rows[3][-1] == "1 among the three risk-averse"
+    for seed in (0, 1):  # 2 objects x 2 attempts x 1 round at --quick, one row per attempt
+        lines = (out / "safety" / f"seed{seed}" / "q2f-cvar0.4.csv").read_text().splitlines()
+        assert len(lines) == 1 + 2
+        assert lines[0].startswith("policy,round,attempt,objects_left,success,length,high_force")
+
+    rows = _table_rows(tables / "batch_rl.md")
+    assert [r[0].split()[0] for r in rows] == ["replay", "scripted", "near-optimal", "*the"]
+    assert rows[0][3].endswith("(1 seed)")  # one seed: no std, no interval
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("reproduce")
+def test_second_invocation_resumes(pipeline, capsys):
+    out, _ = pipeline
+    results = sorted(out.glob("*/**/result.csv")) + sorted(out.glob("*/seed*/*.csv"))
+    before = {p: p.stat().st_mtime_ns for p in results}
+    for name in ("variants", "risk", "safety"):
+        code, stdout, _ = _run(capsys, [*COMMANDS[name], "--quick", "--out", str(out)])
+        assert code == 0
+        assert " 0 to run" in stdout.splitlines()[0], stdout
+        assert "start:" not in stdout
+    assert {p: p.stat().st_mtime_ns for p in results} == before
+    # a new seed runs only what is missing: the dry run lists it and nothing else
+    argv = ["variants", "--seeds", "0", "1", "2", "--variants", *VARIANTS, "--quick", "--dry-run"]
+    code, stdout, _ = _run(capsys, [*argv, "--out", str(out)])
+    assert code == 0 and "2 to run" in stdout.splitlines()[0]
+    assert stdout.count("would run: train") == 2 and "seed 2" in stdout
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("reproduce")
+def test_plot_rebuilds_from_csvs_alone(pipeline, capsys, tmp_path):
+    out, _ = pipeline
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("*.zip", "datasets", "*.png"))
+    tables = {p.name: p.read_text() for p in (out / "tables").glob("*.md")}
+    shutil.rmtree(copy / "tables")
+    (copy / "report.md").unlink()
+    assert not list(copy.rglob("*.zip"))
+    code, stdout, _ = _run(capsys, ["plot", "--out", str(copy)])
+    assert code == 0, stdout
+    assert {p.name: p.read_text() for p in (copy / "tables").glob("*.md")} == tables
+    for name in PLOTS:
+        assert (copy / "plots" / f"{name}.png").stat().st_size > 1000
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("reproduce")
+def test_other_settings_in_the_same_out_are_refused(pipeline, capsys):
+    out, _ = pipeline
+    argv = [*COMMANDS["variants"], "--quick", "--timesteps", "300", "--out", str(out)]
+    code, stdout, err = _run(capsys, argv)
+    assert code == 2 and stdout == ""
+    assert err.count("\n") == 1 and "timesteps 60 there, 300 now" in err
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["replicate", "--seeds", "0"], "invalid choice: 'replicate'"),
+        (["risk", "--seeds", "0", "--risks", "cvar(2)"], "Invalid risk distortion spec 'cvar(2)'"),
+        (["risk", "--seeds", "0", "--risks", "wang"], "Invalid risk distortion spec 'wang'"),
+        (["variants"], "the following arguments are required: --seeds"),
+        (["variants", "--seeds"], "expected at least one argument"),
+        (["variants", "--seeds", "0", "0"], "--seeds must be distinct"),
+        (["variants", "--seeds", "0", "--risks", "cvar(0.4)"], "--risks is for the risk"),
+        (["variants", "--seeds", "0", "--set", "kappa"], "settings are KEY=VALUE"),
+        (["safety", "--seeds", "0", "--rounds", "0"], "expected an integer >= 1"),
+        ([], "name an experiment"),
+    ],
+)
+def test_bad_input_is_one_clear_line(argv, message, capsys, tmp_path):
+    code, stdout, err = _run(capsys, [*argv, "--out", str(tmp_path / "out")] if argv else argv)
+    assert code == 2 and stdout == ""
+    assert err.startswith("reproduce.py: error: ") and err.count("\n") == 1, err
+    assert message in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_plot_of_an_empty_out_is_one_line(capsys, tmp_path):
+    code, _, err = _run(capsys, ["plot", "--out", str(tmp_path)])
+    assert code == 2 and err == f"reproduce.py: error: no results under {tmp_path} (run an " + (
+        "experiment first)\n"
+    )
+
+
+def test_command_line_error_exit_status():
+    proc = subprocess.run(
+        [sys.executable, str(_PATH), "risk", "--seeds", "0", "--risks", "nonsense(1)"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr.startswith("reproduce.py: error: --risks: Invalid risk distortion spec")
+    assert proc.stderr.count("\n") == 1
+
+
+def test_recipe_and_obs_mode_reach_learn_bingrasp(tmp_path):
+    assert reproduce.RECIPE == {
+        "kappa": "1.0",
+        "learning_rate": "0.001",
+        "target_lag": "100",
+        "random_binary_probs": "(0.5,0.05)",
+        "exploration_epsilon": "0.2",
+        "exploration_mix": "0.2",
+    }
+    argv = ["risk", "--seeds", "3", "--risks", "Pow(-2.0)", "--out", str(tmp_path)]
+    cfg = reproduce.parse_args([*argv, "--obs-mode", "rgb_wrist_proprio", "--set", "kappa=0.5"])
+    trains, acting = reproduce.plan(cfg)
+    assert [j.name for j in trains] == ["train Q2F-Opt seed 3", "train Q2F-Opt Pow(-2) seed 3"]
+    job = trains[1]
+    assert job.folder == tmp_path / "train" / "q2f-pow-2" / "seed3"
+    a = job.spec["argv"]
+    assert a[a.index("--obs-mode") + 1] == "rgb_wrist_proprio"
+    assert a[a.index("--risk") + 1] == "pow(-2)" and a[a.index("--seed") + 1] == "3"
+    settings = a[a.index("--set") + 1 :]
+    assert "kappa=0.5" in settings and "kappa=1.0" not in settings
+    assert "random_binary_probs=(0.5,0.05)" in settings and "exploration_mix=0.2" in settings
+    assert a[a.index("--timesteps") + 1] == "50000" and a[a.index("--test-episodes") + 1] == "100"
+    assert "--risk" not in trains[0].spec["argv"]  # neutral: the variants run itself
+    assert acting[0].spec["env_kwargs"]["obs_mode"] == "rgb_wrist_proprio"
+    assert acting[0].spec["risks"] == ["neutral", "pow(-2)"]  # neutral: the reference row
+    safety = reproduce.parse_args(["safety", "--seeds", "0", "--out", str(tmp_path)])
+    assert safety.safety_settings() == {"objects": 6, "attempts": 6, "rounds": 5, "seed": 30_000}
+    assert reproduce.safety_policies(safety) == [
+        "scripted",
+        "qtopt",
+        "q2r",
+        *(reproduce.run_key("q2f", r) for r in reproduce.RISKS),
+    ]
+
+
+def test_stats_are_mean_std_and_a_t_interval():
+    s = reproduce.Stat([0.2, 0.4])
+    assert s.mean == pytest.approx(0.3) and s.std == pytest.approx(0.1414213562)
+    # t(0.975, 1) = 12.7062047
+    assert s.half_width == pytest.approx(12.7062047 * 0.1414213562 / 2**0.5)
+    assert s.pm() == "0.300 ± 0.141" and s.ci(2) == "[-0.97, 1.57]"
+    three = reproduce.Stat([0.1, 0.2, 0.3])
+    assert three.half_width == pytest.approx(4.30265273 * 0.1 / 3**0.5)
+    one = reproduce.Stat([0.5])
+    assert one.pm() == "0.500 (1 seed)" and one.ci() == "—"
+    assert reproduce.Stat([]).pm() == "—"
+
+
+def test_names_and_labels():
+    assert reproduce.canonical_risk(" CVaR(0.40) ") == "cvar(0.4)"
+    assert reproduce.run_key("q2f", "neutral") == "q2f"
+    assert reproduce.slug("q2f-wang(-0.75)") == "q2f-wang-0.75"
+    assert reproduce.label("q2f-wang(-0.75)") == "Q2F-Opt Wang(-0.75)"
+    assert reproduce.label("q2f-cpw(0.71)") == "Q2F-Opt CPW(0.71)"
+    assert reproduce.label("qtopt") == "QT-Opt"
+    # every paper row is one of the risks the experiment trains
+    keys = set(reproduce.VARIANTS) | {reproduce.run_key("q2f", r) for r in reproduce.RISKS}
+    assert set(reproduce.PAPER_SIM) <= keys and set(reproduce.PAPER_REAL) <= keys
+
+
+def test_a_stale_lock_is_taken_and_a_live_one_is_not(tmp_path):
+    folder = tmp_path / "job"
+    folder.mkdir()
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    ).stdout.strip()
+    (folder / "running.pid").write_text(dead)
+    assert reproduce._lock(folder)
+    assert (folder / "running.pid").read_text() == str(os.getpid())
+    alive = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        (folder / "running.pid").write_text(str(alive.pid))
+        assert not reproduce._lock(folder)
+    finally:
+        alive.kill()
+        alive.wait()
