@@ -109,6 +109,12 @@ def test_quick_tables_hold_the_expected_rows_and_columns(pipeline):
 
     rows = _table_rows(tables / "risk_acting.md")
     assert [r[0] for r in rows] == ["neutral", "cvar(0.4)"]
+    # what the acting-time job relies on: SB3's load sets risk before the policy is built
+    from sb3_q2opt import Q2Opt
+
+    model = Q2Opt.load(out / "train" / "q2f" / "seed0" / "q2f" / "model.zip", risk="cvar(0.4)")
+    assert model.policy.selector.distortion.spec == "cvar(0.4)"
+    assert Q2Opt.load(out / "train" / "q2f" / "seed0" / "q2f" / "model.zip").risk is None
     # the neutral model acting neutrally on its own test episodes repeats its trained score
     assert rows[0][3] == _table_rows(tables / "risk.md")[0][3]
 
