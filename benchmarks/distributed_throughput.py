@@ -16,7 +16,10 @@ printed:
 - the peak object-store bytes, sampled every 0.25 s from the raylet's store statistics (what
   ``ray memory --stats-only`` reads; Ray's own data benchmarks sample it the same way);
 - the driver's CPU seconds (the distributed driver only passes references; the anchor's process
-  does all the work).
+  does all the work), and the CPU seconds of all the run's processes (the driver and every Ray
+  process it started, sampled with the store): on a machine shared with other jobs a run of
+  many processes gets a larger share of the CPU than one process, so compare work per CPU
+  second too.
 
     python benchmarks/distributed_throughput.py --repeats 3            # 64 px, all five (K, M)
     python benchmarks/distributed_throughput.py --image-size 472 --steps 200 --batch-size 16 \\
@@ -62,18 +65,57 @@ class FirstUpdate(BaseCallback):
         return True
 
 
+def _descendants_cpu() -> dict[int, float]:
+    """CPU seconds (user + system) of each descendant of this process, from /proc (Linux;
+    elsewhere none)."""
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    parent, cpu = {}, {}
+    try:
+        entries = [e for e in os.listdir("/proc") if e.isdigit()]
+    except OSError:
+        return {}
+    for entry in entries:
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # gone meanwhile
+        pid = int(entry)
+        parent[pid] = int(fields[1])  # after "pid (name)": state, ppid, ...; utime, stime 11, 12
+        cpu[pid] = (int(fields[11]) + int(fields[12])) / tick
+    mine, out = {os.getpid()}, {}
+    for _ in range(8):  # driver -> raylet -> worker, a few levels at most
+        grown = {p for p, pp in parent.items() if pp in mine} - mine
+        if not grown:
+            break
+        mine |= grown
+    for pid in mine - {os.getpid()}:
+        out[pid] = cpu[pid]
+    return out
+
+
 class StorePeak:
-    """The most object-store bytes in use while it runs (a thread polling the raylet's store
-    statistics of whichever Ray instance this process is connected to at the time)."""
+    """While it runs, a thread samples the most object-store bytes in use (the raylet's store
+    statistics of whichever Ray instance this process is connected to) and the CPU seconds of
+    this process's descendants (a local Ray instance's processes, its workers among them)."""
 
     def __init__(self, every_s: float = 0.25) -> None:
         self.every_s, self.peak = every_s, 0
+        self.cpu: dict[int, float] = {}  # descendant pid -> its CPU seconds when last seen
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._poll, daemon=True)
+
+    @property
+    def children_cpu_s(self) -> float:
+        return sum(self.cpu.values())
+
+    def _sample_cpu(self) -> None:
+        self.cpu.update(_descendants_cpu())
 
     def _poll(self) -> None:
         state, address = None, None
         while not self._stop.is_set():
+            self._sample_cpu()
             try:
                 if ray.is_initialized():
                     now = ray.get_runtime_context().gcs_address
@@ -103,6 +145,7 @@ def single(settings: dict[str, Any], env_kwargs: dict[str, Any], steps: int) -> 
     wall = time.perf_counter() - t
     env.close()
     return {
+        "wall_s": wall,
         "env_steps_s": model.num_timesteps / wall,
         "grad_steps_s": model._n_updates / wall,
         "spi": model._n_updates * model.batch_size / model.num_timesteps,
@@ -112,6 +155,7 @@ def single(settings: dict[str, Any], env_kwargs: dict[str, Any], steps: int) -> 
         "learning_starts_s": float("nan"),
         "peak_store_mb": float("nan"),
         "driver_cpu_s": time.process_time() - cpu,
+        "all_cpu_s": time.process_time() - cpu,
     }
 
 
@@ -130,8 +174,10 @@ def distributed(
     with StorePeak() as store:
         run.learn(steps, log_interval=1e9)  # starts (and stops) its own local Ray instance
     wall = time.perf_counter() - t
+    driver_cpu = time.process_time() - cpu
     stats, timeline = run.stats, run.stats["timeline"]
     return {
+        "wall_s": wall,
         "env_steps_s": run.num_timesteps / wall,
         "grad_steps_s": stats["gradient_steps"] / wall,
         "spi": stats["sampled"] / max(stats["inserted"], 1),
@@ -140,7 +186,8 @@ def distributed(
         "actors_s": max(timeline["actors_ready"].values()),
         "learning_starts_s": timeline.get("learning_starts", float("nan")),
         "peak_store_mb": store.peak / 2**20,
-        "driver_cpu_s": time.process_time() - cpu,
+        "driver_cpu_s": driver_cpu,
+        "all_cpu_s": driver_cpu + store.children_cpu_s,
     }
 
 
@@ -152,8 +199,9 @@ def _table(results: dict[str, list[dict[str, float]]], anchor_name: str) -> list
     lines = [
         "| run | env steps/s | × anchor | gradient steps/s | × anchor | samples/insert "
         "| first gradient step (s) | Ray start / last actor up / learning_starts in (s) "
-        "| peak object store (MB) | driver CPU (s) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| peak object store (MB) | driver CPU (s) | all processes' CPU (s) "
+        "| gradient steps per CPU s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, rows in results.items():
         r = med(rows)
@@ -167,7 +215,8 @@ def _table(results: dict[str, list[dict[str, float]]], anchor_name: str) -> list
             f"| {name} | {r['env_steps_s']:.2f} | {r['env_steps_s'] / anchor['env_steps_s']:.2f} "
             f"| {r['grad_steps_s']:.2f} | {r['grad_steps_s'] / anchor['grad_steps_s']:.2f} "
             f"| {r['spi']:.1f} | {r['first_update_s']:.1f} | {split} | {peak} "
-            f"| {r['driver_cpu_s']:.1f} |"
+            f"| {r['driver_cpu_s']:.1f} | {r['all_cpu_s']:.0f} "
+            f"| {r['grad_steps_s'] * r['wall_s'] / r['all_cpu_s']:.2f} |"
         )
     return lines
 
@@ -191,6 +240,7 @@ def main() -> None:
     p.add_argument("--batch-size", type=int, default=None, help="default: Q2Opt's (64)")
     p.add_argument("--train-freq", type=int, default=None, help="env steps per gradient step")
     p.add_argument("--json", default=None, help="also write every run's numbers here")
+    p.add_argument("--out", default=None, help="also write the table (markdown) here")
     args = p.parse_args()
     if args.steps < 50 or args.repeats < 1:
         p.error("--steps must be at least 50 and --repeats at least 1")
@@ -199,6 +249,7 @@ def main() -> None:
     settings: dict[str, Any] = {
         "exploration_steps": args.steps // 3,
         "learning_starts": args.steps // 5,
+        "buffer_size": args.steps,  # holds the whole run (Q2Opt's 100000 at 472 px: 62 GiB)
         "seed": 0,
     }
     if args.batch_size is not None:
@@ -225,12 +276,17 @@ def main() -> None:
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"argv": sys.argv[1:], "settings": settings, "results": results}, f, indent=1)
-    print(
-        f"\nBinGrasp-v1 {args.image_size}px rgb_proprio, {args.steps} env steps per run, "
-        f"settings {settings}, {os.cpu_count()} CPUs, medians of {args.repeats}; "
-        "anchor: single-process Q2Opt.learn\n"
+    head = (
+        f"BinGrasp-v1 {args.image_size}px rgb_proprio, {args.steps} env steps per run, "
+        f"settings {settings}, {os.cpu_count()} CPUs (load average at the end "
+        f"{os.getloadavg()[0]:.1f}), medians of {args.repeats}; anchor: single-process "
+        "Q2Opt.learn"
     )
-    print("\n".join(_table(results, anchor_name)))
+    table = "\n".join([head, "", *_table(results, anchor_name)])
+    print("\n" + table)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(table + "\n")
 
 
 if __name__ == "__main__":
