@@ -206,9 +206,11 @@ def test_a_cluster_started_with_ray_start_is_reached_by_address(tmp_path):
     port = 6391
     # --block: this one head (and only it) stops with the process; `ray stop` would stop every
     # Ray instance of the machine, this module's own among them
+    # the ray command of this interpreter's environment, also when it is not activated
+    ray_cli = os.path.join(os.path.dirname(sys.executable), "ray")
     head = subprocess.Popen(
         [
-            "ray",
+            ray_cli if os.path.exists(ray_cli) else "ray",
             "start",
             "--head",
             f"--port={port}",
