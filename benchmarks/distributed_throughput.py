@@ -160,7 +160,12 @@ def single(settings: dict[str, Any], env_kwargs: dict[str, Any], steps: int) -> 
 
 
 def distributed(
-    settings: dict[str, Any], env_kwargs: dict[str, Any], steps: int, k: int, m: int
+    settings: dict[str, Any],
+    env_kwargs: dict[str, Any],
+    steps: int,
+    k: int,
+    m: int,
+    error_buffer: float | None = None,
 ) -> dict[str, float]:
     run = DistributedQ2Opt(
         "MultiInputPolicy",
@@ -168,6 +173,7 @@ def distributed(
         env_kwargs=env_kwargs,
         collectors=k,
         bellman_updaters=m,
+        error_buffer=error_buffer,
         **settings,
     )
     cpu, t = time.process_time(), time.perf_counter()
@@ -239,6 +245,13 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--batch-size", type=int, default=None, help="default: Q2Opt's (64)")
     p.add_argument("--train-freq", type=int, default=None, help="env steps per gradient step")
+    p.add_argument(
+        "--error-buffer",
+        type=float,
+        default=None,
+        help="the rate limiter's slack in transitions (default: DistributedQ2Opt's, which "
+        "allows 100-step episodes where the env registers no limit: BinGrasp-v1's are 20)",
+    )
     p.add_argument("--json", default=None, help="also write every run's numbers here")
     p.add_argument("--out", default=None, help="also write the table (markdown) here")
     args = p.parse_args()
@@ -264,7 +277,9 @@ def main() -> None:
             *[
                 (
                     f"distributed K={k} M={m}",
-                    lambda k=k, m=m: distributed(settings, env_kwargs, args.steps, k, m),
+                    lambda k=k, m=m: distributed(
+                        settings, env_kwargs, args.steps, k, m, args.error_buffer
+                    ),
                 )
                 for k, m in args.configs
             ],
@@ -278,7 +293,8 @@ def main() -> None:
             json.dump({"argv": sys.argv[1:], "settings": settings, "results": results}, f, indent=1)
     head = (
         f"BinGrasp-v1 {args.image_size}px rgb_proprio, {args.steps} env steps per run, "
-        f"settings {settings}, {os.cpu_count()} CPUs (load average at the end "
+        f"settings {settings}, error buffer {args.error_buffer or 'default'}, "
+        f"{os.cpu_count()} CPUs (load average at the end "
         f"{os.getloadavg()[0]:.1f}), medians of {args.repeats}; anchor: single-process "
         "Q2Opt.learn"
     )
