@@ -31,7 +31,16 @@ def _egl_available() -> bool:
 
 
 EGL = _egl_available()
-RENDERERS = ["tiny", pytest.param("egl", marks=pytest.mark.skipif(not EGL, reason="no EGL"))]
+RENDERERS = [
+    "tiny",
+    pytest.param(
+        "egl",
+        marks=pytest.mark.skipif(
+            not EGL,
+            reason="pybullet's EGL plugin does not load on this machine (TinyRenderer is tested)",
+        ),
+    ),
+]
 
 
 def make(**kwargs) -> BinGraspEnv:
@@ -464,7 +473,9 @@ def test_renderers_show_the_scene(renderer):
         env.close()
 
 
-@pytest.mark.skipif(not EGL, reason="no EGL")
+@pytest.mark.skipif(
+    not EGL, reason="pybullet's EGL plugin does not load on this machine (TinyRenderer is tested)"
+)
 def test_egl_env_prints_nothing(capfd):
     """pybullet's C-level noise (``argv[0]=``, the EGL plugin's GL strings) stays off fds 1, 2."""
     capfd.readouterr()
