@@ -81,6 +81,48 @@ def make_trunk(name: str, shape: tuple[int, int, int]) -> nn.Module:
     raise ValueError(f"unknown trunk {name!r}; expected 'nature' or 'small'")
 
 
+def fit_classifier(
+    train: tuple[np.ndarray, np.ndarray],
+    test: tuple[np.ndarray, np.ndarray],
+    trunk: str,
+    epochs: int,
+    lr: float = 1e-3,
+    batch_size: int = 64,
+    seed: int = 0,
+):
+    """Train trunk + linear layer with binary cross-entropy on ``train`` (images, labels); yield
+    (epoch, mean loss, train AUC, held-out AUC) after epoch 1 and every 5th."""
+    th.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    (x_train, y_train), (x_test, y_test) = train, test
+    net = make_trunk(trunk, tuple(x_train.shape[1:]))
+    model = nn.Sequential(net, nn.Linear(net.features_dim, 1))
+    opt = th.optim.Adam(model.parameters(), lr=lr)
+    loss_fn = nn.BCEWithLogitsLoss()
+
+    def auc(x: np.ndarray, y: np.ndarray) -> float:
+        model.eval()
+        with th.no_grad():
+            batches = [th.as_tensor(x[i : i + 256]).float() / 255.0 for i in range(0, len(x), 256)]
+            s = th.cat([model(b) for b in batches])[:, 0].numpy()
+        model.train()
+        return roc_auc(s[y > 0.5], s[y < 0.5])
+
+    for epoch in range(1, epochs + 1):
+        order = rng.permutation(len(x_train))
+        total = 0.0
+        for i in range(0, len(order), batch_size):
+            idx = order[i : i + batch_size]
+            logits = model(th.as_tensor(x_train[idx]).float() / 255.0)[:, 0]
+            loss = loss_fn(logits, th.as_tensor(y_train[idx]))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(idx)
+        if epoch % 5 == 0 or epoch == 1:
+            yield epoch, total / len(x_train), auc(x_train, y_train), auc(x_test, y_test)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--dataset", required=True, help="a cached dataset id (critic_probe.py's)")
@@ -93,7 +135,6 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args()
     th.set_num_threads(args.threads)
-    th.manual_seed(args.seed)
     episodes = list(datasets.load(args.dataset, data_path=args.cache).iterate_episodes())
     train, test = split_episodes(episodes, 0.25, args.seed)
     x_train, y_train = close_images(train)
@@ -104,40 +145,19 @@ def main() -> None:
         f"trunk {args.trunk}",
         flush=True,
     )
-    trunk = make_trunk(args.trunk, tuple(x_train.shape[1:]))
-    model = nn.Sequential(trunk, nn.Linear(trunk.features_dim, 1))
-    opt = th.optim.Adam(model.parameters(), lr=args.lr)
-    rng = np.random.default_rng(args.seed)
-
-    def scores(x: np.ndarray) -> np.ndarray:
-        model.eval()
-        with th.no_grad():
-            batches = [th.as_tensor(x[i : i + 256]).float() / 255.0 for i in range(0, len(x), 256)]
-            out = [model(b) for b in batches]
-        model.train()
-        return th.cat(out)[:, 0].numpy()
-
-    loss_fn = nn.BCEWithLogitsLoss()
-    for epoch in range(1, args.epochs + 1):
-        order = rng.permutation(len(x_train))
-        total = 0.0
-        for i in range(0, len(order), args.batch_size):
-            idx = order[i : i + args.batch_size]
-            logits = model(th.as_tensor(x_train[idx]).float() / 255.0)[:, 0]
-            loss = loss_fn(logits, th.as_tensor(y_train[idx]))
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            total += float(loss.detach()) * len(idx)
-        if epoch % 5 == 0 or epoch == 1:
-            s_train, s_test = scores(x_train), scores(x_test)
-            tr = roc_auc(s_train[y_train > 0.5], s_train[y_train < 0.5])
-            te = roc_auc(s_test[y_test > 0.5], s_test[y_test < 0.5])
-            print(
-                f"epoch {epoch:3d} | loss {total / len(x_train):.3f} | train AUC {tr:.3f} | "
-                f"held-out AUC {te:.3f}",
-                flush=True,
-            )
+    for epoch, loss, tr, te in fit_classifier(
+        (x_train, y_train),
+        (x_test, y_test),
+        args.trunk,
+        args.epochs,
+        args.lr,
+        args.batch_size,
+        args.seed,
+    ):
+        print(
+            f"epoch {epoch:3d} | loss {loss:.3f} | train AUC {tr:.3f} | held-out AUC {te:.3f}",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

@@ -26,7 +26,6 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch as th
-from torch import nn
 
 import grasp_gym  # noqa: F401 - registers BinGrasp
 from grasp_gym.envs.bin_grasp import CAMERA, wrist_camera
@@ -34,8 +33,7 @@ from grasp_gym.policies import ScriptedGraspPolicy
 from grasp_gym.sim import Camera
 
 sys.path.insert(0, str(Path(__file__).parent))
-from close_probe import make_trunk  # noqa: E402
-from critic_probe import roc_auc  # noqa: E402
+from close_probe import fit_classifier  # noqa: E402
 
 TIGHT = Camera(eye=CAMERA.eye, target=(0.0, 0.0, 0.02), fov=34.0)
 
@@ -82,41 +80,6 @@ def record(episodes: int, views: list[str], size: int, seed: int) -> dict[str, n
     return out
 
 
-def fit(x: np.ndarray, y: np.ndarray, trunk: str, epochs: int, seed: int) -> list[tuple]:
-    """Train the classifier on 75%, return (epoch, train AUC, held-out AUC) rows."""
-    th.manual_seed(seed)
-    rng = np.random.default_rng(seed)
-    order = rng.permutation(len(x))
-    n_test = len(x) // 4
-    test, train = order[:n_test], order[n_test:]
-    net = make_trunk(trunk, tuple(x.shape[1:]))
-    model = nn.Sequential(net, nn.Linear(net.features_dim, 1))
-    opt = th.optim.Adam(model.parameters(), lr=1e-3)
-    loss_fn = nn.BCEWithLogitsLoss()
-
-    def auc(idx: np.ndarray) -> float:
-        model.eval()
-        with th.no_grad():
-            chunks = [idx[i : i + 256] for i in range(0, len(idx), 256)]
-            s = th.cat([model(th.as_tensor(x[c]).float() / 255) for c in chunks])[:, 0].numpy()
-        model.train()
-        lab = y[idx] > 0.5
-        return roc_auc(s[lab], s[~lab])
-
-    rows = []
-    for epoch in range(1, epochs + 1):
-        for i in range(0, len(train), 64):
-            b = rng.permutation(train)[:64] if i == 0 else train[i : i + 64]
-            loss = loss_fn(model(th.as_tensor(x[b]).float() / 255)[:, 0], th.as_tensor(y[b]))
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-        rng.shuffle(train)
-        if epoch % 5 == 0:
-            rows.append((epoch, auc(train), auc(test)))
-    return rows
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=2000)
@@ -148,8 +111,14 @@ def main() -> None:
         Image.fromarray(grid).resize((grid.shape[1] * 3, grid.shape[0] * 3)).save(
             args.save_examples
         )
+    test = np.random.default_rng(args.seed).permutation(len(y))
+    test, train = test[: len(y) // 4], test[len(y) // 4 :]  # the same split for every view
     for v in args.views:
-        for epoch, tr, te in fit(data[v], y, args.trunk, args.epochs, args.seed):
+        x = data[v]
+        rows = fit_classifier(
+            (x[train], y[train]), (x[test], y[test]), args.trunk, args.epochs, seed=args.seed
+        )
+        for epoch, _, tr, te in rows:
             print(f"{v:9s} epoch {epoch:3d} | train AUC {tr:.3f} | held-out {te:.3f}", flush=True)
 
 

@@ -620,7 +620,8 @@ class BinGraspEnv(gym.Env, EzPickle):
         self._frame = self._require_sim().render(self.camera, self.image_size)
         if self.obs_mode == "rgb":
             return self._frame
-        height = float(self.robot.tcp()[2]) - BIN_FLOOR_Z
+        tcp = self.robot.tcp()
+        height = float(tcp[2]) - BIN_FLOOR_Z
         state = [float(self.robot.closed), self.robot.finger_closure(), height]
         if self.version == 0:
             del state[1]  # v0: no measured closure
@@ -629,9 +630,7 @@ class BinGraspEnv(gym.Env, EzPickle):
             state, self.observation_space["state"].low, self.observation_space["state"].high
         )
         if self.obs_mode == "rgb_wrist_proprio":
-            wrist = self._require_sim().render(
-                wrist_camera(self.robot.tcp()), self.image_size, cache=False
-            )
+            wrist = self._require_sim().render(wrist_camera(tcp), self.image_size, cache=False)
             return {"image": self._frame, "wrist": wrist, "state": state}
         return {"image": self._frame, "state": state}
 
