@@ -177,6 +177,17 @@ def test_env_spec_and_replay_settings_pickle_small_at_472_px():
     assert spec.observation_space is obs  # pickling changed nothing here
 
 
+def test_the_rate_limiter_slack_is_one_episode_of_the_envs_own_step_limit():
+    # Reach (like BinGrasp) registers no TimeLimit and ends its episodes itself at max_steps
+    spec = EnvSpec(REACH_ID, {"max_steps": 3}).probe()
+    assert spec.max_episode_steps is None and spec.episode_limit == 3
+    kwargs = {"max_steps": 3}
+    run = DistributedQ2Opt("MlpPolicy", REACH_ID, env_kwargs=kwargs, inline=True, **SETTINGS)
+    assert run.limiter.max_insert == 3
+    limited = EnvSpec(REACH_ID, {"max_steps": 30, "max_episode_steps": 5}).probe()
+    assert limited.max_episode_steps == 5 and limited.episode_limit == 5
+
+
 def test_env_spec_refuses_an_unknown_id_at_the_start():
     with pytest.raises(ValueError, match="NoSuchEnv-v0"):
         EnvSpec("NoSuchEnv-v0").probe()

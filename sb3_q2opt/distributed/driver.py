@@ -48,7 +48,8 @@ class DistributedQ2Opt:
     :param samples_per_insert: transitions sampled per transition inserted (None: as
         single-process Q2Opt, ``batch_size · gradient_steps / train_freq``)
     :param error_buffer: the rate limiter's slack in transitions (None: see
-        :class:`~sb3_q2opt.distributed.ratelimit.SampleToInsertRatio`)
+        :class:`~sb3_q2opt.distributed.ratelimit.SampleToInsertRatio`; one insert is an episode
+        of at most the env's TimeLimit, else its own ``max_steps``, else 100 steps)
     :param weight_sync_steps: gradient steps between weight publications; collectors and
         updaters act on the newest published version
     :param rebuild_env_every: a collector rebuilds its env every this many episodes (None: never)
@@ -131,7 +132,7 @@ class DistributedQ2Opt:
         self.spec = EnvSpec(env, dict(env_kwargs or {})).probe()
         # a Q2Opt built here checks every other setting now, with the messages Q2Opt gives
         self._check = Learner(self.spec, policy, self.settings, seed)
-        max_steps = self.spec.max_episode_steps or 100
+        max_steps = self.spec.episode_limit or 100
         self.limiter = SampleToInsertRatio(
             samples_per_insert,
             min_size_to_sample=max(self.learning_starts, 1),

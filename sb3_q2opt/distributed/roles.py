@@ -76,6 +76,9 @@ class EnvSpec:
     action_space: spaces.Space | None = None
     binary_dims: tuple[int, ...] = ()
     max_episode_steps: int | None = None
+    #: the longest episode: the registered TimeLimit, else an env's own ``max_steps`` or
+    #: ``max_episode_steps`` attribute (BinGrasp ends its episodes itself); None if neither
+    episode_limit: int | None = None
 
     entry_point: Any = None
 
@@ -112,6 +115,7 @@ class EnvSpec:
             self.observation_space, self.action_space = env.observation_space, env.action_space
             self.binary_dims = tuple(binary_action_dims(env))
             self.max_episode_steps = getattr(env.spec, "max_episode_steps", None)
+            self.episode_limit = self.max_episode_steps or _own_limit(env.unwrapped)
         finally:
             env.close()
         return self
@@ -120,6 +124,14 @@ class EnvSpec:
         if self.observation_space is None:
             self.probe()
         return SpacesEnv(self.observation_space, self.action_space, self.binary_dims)
+
+
+def _own_limit(env: gym.Env) -> int | None:
+    for name in ("max_episode_steps", "max_steps"):
+        value = getattr(env, name, None)
+        if isinstance(value, int | np.integer) and not isinstance(value, bool) and value > 0:
+            return int(value)
+    return None
 
 
 @dataclass
