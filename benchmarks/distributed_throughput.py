@@ -249,8 +249,8 @@ def main() -> None:
         "--error-buffer",
         type=float,
         default=None,
-        help="the rate limiter's slack in transitions (default: DistributedQ2Opt's, which "
-        "allows 100-step episodes where the env registers no limit: BinGrasp-v1's are 20)",
+        help="the rate limiter's slack in transitions (default: DistributedQ2Opt's, one "
+        "episode of the env's step limit: 20 steps for BinGrasp-v1)",
     )
     p.add_argument("--json", default=None, help="also write every run's numbers here")
     p.add_argument("--out", default=None, help="also write the table (markdown) here")
