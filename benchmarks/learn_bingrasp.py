@@ -99,6 +99,8 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
         **model_settings(args),
     )
     model.set_logger(configure(str(run_dir / "logs"), ["csv"]))
+    t0 = time.time()
+    pretrained = pretrain(model, args)
     rows = EvalCsvCallback(
         eval_env,
         run_dir / "eval.csv",
@@ -107,7 +109,6 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
         seed=args.seed + 1,
         callback_after_eval=KeepBestSuccess(run_dir / "best_model.zip"),
     )
-    t0 = time.time()
     model.learn(total_timesteps=args.timesteps, callback=rows, progress_bar=not args.no_progress)
     train_s = time.time() - t0
     model.save(run_dir / "model.zip")
@@ -135,7 +136,27 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
         "train_min_after": min(after, default=float("nan")),
         "train_s": train_s,
         "csv": run_dir / "eval.csv",
+        **pretrained,
     }
+
+
+def pretrain(model: Q2Opt, args: argparse.Namespace) -> dict[str, Any]:
+    """``--pretrain DATASET``: the dataset's transitions start the model's replay, and the critic
+    takes ``--pretrain-steps`` gradient steps on them before it learns online (the paper's
+    real-world recipe: offline data first). Returns what the table reports of it."""
+    if not args.pretrain:
+        return {}
+    from sb3_q2opt import datasets
+
+    ds = datasets.load(args.pretrain, data_path=args.data_path)
+    replay = datasets.DatasetReplay(ds, model.observation_space, model.action_space, device="cpu")
+    try:
+        added = replay.fill(model.replay_buffer)
+    finally:
+        replay.close()
+    if args.pretrain_steps:
+        model.learn_offline(ds, args.pretrain_steps)
+    return {"pretrain_episodes": int(ds.total_episodes), "pretrain_transitions": added}
 
 
 def model_settings(args: argparse.Namespace) -> dict[str, Any]:
@@ -288,6 +309,16 @@ def main() -> None:
     p.add_argument("--learning-rate", type=float, default=None, help="Adam; default: Q2Opt's")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="Q2Opt settings")
     p.add_argument(
+        "--pretrain",
+        metavar="DATASET",
+        default=None,
+        help="a Minari dataset id (e.g. critic_probe.py's scripted episodes): its transitions "
+        "start the replay, and the critic trains on them for --pretrain-steps first; the "
+        "table's env steps do not include the dataset's",
+    )
+    p.add_argument("--pretrain-steps", type=int, default=0, help="offline gradient steps")
+    p.add_argument("--data-path", default=None, help="datasets root of --pretrain")
+    p.add_argument(
         "--no-collapse-after",
         type=int,
         default=10_000,
@@ -310,6 +341,8 @@ def main() -> None:
     if args.combine:
         combine(args.combine, Path(args.out))
         return
+    if args.pretrain_steps < 0 or (args.pretrain_steps and not args.pretrain):
+        p.error("--pretrain-steps needs --pretrain DATASET and is an int >= 0")
     if args.threads:
         torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -325,6 +358,12 @@ def main() -> None:
         f"{args.obs_mode}, Q2Opt defaults + {model_settings(args) or 'nothing'}, seed "
         f"{args.seed}; test objects, {args.test_episodes} episodes"
     )
+    if args.pretrain:
+        n = results[0].get("pretrain_episodes")
+        header += (
+            f"; replay started with {n} episodes of {args.pretrain}, "
+            f"{args.pretrain_steps} offline gradient steps first"
+        )
     table = write_table(header, scripted, results, out)
     plot(results, scripted, out / "learning_curves.png")
     print(table)

@@ -776,6 +776,45 @@ def test_sampler_seeded_and_streaming_equals_cached(tiny_dataset):
     assert streamed.disk_reads > cached.disk_reads
 
 
+@pytest.mark.parametrize("optimize", [False, True])
+def test_fill_puts_every_transition_into_an_sb3_replay_buffer(tiny_dataset, optimize):
+    rb = DatasetReplay(tiny_dataset, device="cpu", seed=0)
+    buf = ReplayBuffer(
+        200,
+        rb.observation_space,
+        rb.action_space,
+        optimize_memory_usage=optimize,
+        handle_timeout_termination=not optimize,
+    )
+    n = rb.total_steps
+    assert rb.fill(buf) == n and buf.size() == n
+    want = rb.transitions(np.arange(n))
+    np.testing.assert_array_equal(buf.observations[:n, 0], want["observations"])
+    np.testing.assert_array_equal(buf.actions[:n, 0], want["actions"])
+    np.testing.assert_array_equal(buf.rewards[:n, 0], want["rewards"][:, 0])
+    ends = np.zeros(n, bool)
+    ends[np.cumsum([len(e) for e in _episodes(tiny_dataset)]) - 1] = True
+    np.testing.assert_array_equal(buf.dones[:n, 0], ends | (want["dones"][:, 0] > 0))
+    if not optimize:  # truncated ends bootstrap: timeout set where the episode was cut
+        truncated = ends & (want["dones"][:, 0] == 0)
+        assert truncated.any()
+        np.testing.assert_array_equal(buf.timeouts[:n, 0], truncated)
+        np.testing.assert_array_equal(buf.next_observations[:n, 0], want["next_observations"])
+    else:  # within an episode the next frame is the buffer's next row
+        inside = ~ends
+        np.testing.assert_array_equal(
+            buf.observations[1 : n + 1, 0][inside], want["next_observations"][inside]
+        )
+    small = ReplayBuffer(200, rb.observation_space, rb.action_space)
+    assert rb.fill(small, max_transitions=3) == 3 and small.size() == 3
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="max_transitions"):
+            rb.fill(small, max_transitions=bad)
+    two = ReplayBuffer(200, rb.observation_space, rb.action_space, n_envs=2)
+    with pytest.raises(ValueError, match="n_envs=2"):
+        rb.fill(two)
+
+
 def test_sampler_channel_first_and_action_scaling():
     box = datasets.collect(
         BOX_ID, policy="random", episodes=2, dataset_id="tiny/box-v0", progress_bar=False

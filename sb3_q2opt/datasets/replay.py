@@ -231,6 +231,8 @@ class DatasetReplay:
         self._actions = actions.astype(np.float32)
         self._rewards = np.concatenate(rews).astype(np.float32).reshape(-1, 1)
         self._dones = np.concatenate(dones).astype(np.float32).reshape(-1, 1)
+        self._episode_end = np.zeros(self.total_steps, dtype=bool)
+        self._episode_end[np.cumsum(lengths_arr) - 1] = True
 
         ds_leaves = _space_leaves(self.dataset.observation_space)
         want_leaves = _space_leaves(self.observation_space)
@@ -332,6 +334,56 @@ class DatasetReplay:
             dones=to_torch(t["dones"]),
             rewards=to_torch(rewards),
         )
+
+    def fill(self, buffer: Any, max_transitions: int | None = None, chunk_size: int = 512) -> int:
+        """Add the dataset's transitions, episodes in order, to an SB3 replay buffer (e.g. a
+        model's ``replay_buffer`` before it learns online: the replay then starts with them).
+
+        Each transition goes through ``buffer.add`` as one env's step, so the buffer's own rules
+        apply (a full buffer overwrites its oldest). Every episode end is added with
+        ``done = 1``; a truncated one also with ``infos = [{"TimeLimit.truncated": True}]``,
+        which a buffer with ``handle_timeout_termination`` bootstraps from (one without it, as
+        ``optimize_memory_usage`` requires, counts it as a termination, as SB3 does online).
+
+        :param buffer: an SB3 ``ReplayBuffer`` / ``DictReplayBuffer`` with ``n_envs == 1`` whose
+            spaces are this sampler's (``observation_space`` / ``action_space`` given here)
+        :param max_transitions: add at most this many, the dataset's first (None: all)
+        :param chunk_size: transitions read from disk at a time
+        :return: the number of transitions added
+        :raises ValueError: a buffer with ``n_envs != 1`` or a bad ``max_transitions``
+        """
+        if getattr(buffer, "n_envs", 1) != 1:
+            raise ValueError(f"fill() adds one env's steps; the buffer has n_envs={buffer.n_envs}")
+        n = self.total_steps
+        if max_transitions is not None:
+            if isinstance(max_transitions, bool) or not isinstance(
+                max_transitions, (int, np.integer)
+            ):
+                raise ValueError(f"max_transitions must be an int >= 0, got {max_transitions!r}")
+            if max_transitions < 0:
+                raise ValueError(f"max_transitions must be an int >= 0, got {max_transitions!r}")
+            n = min(n, int(max_transitions))
+        for start in range(0, n, max(1, int(chunk_size))):
+            idx = np.arange(start, min(start + chunk_size, n))
+            t = self.transitions(idx)
+            for j, k in enumerate(idx):
+                end = bool(self._episode_end[k])
+                done = bool(t["dones"][j, 0]) or end
+                truncated = end and not bool(t["dones"][j, 0])
+                if self._is_dict:
+                    obs = {key: v[j : j + 1] for key, v in t["observations"].items()}
+                    nxt = {key: v[j : j + 1] for key, v in t["next_observations"].items()}
+                else:
+                    obs, nxt = t["observations"][j : j + 1], t["next_observations"][j : j + 1]
+                buffer.add(
+                    obs,
+                    nxt,
+                    t["actions"][j : j + 1],
+                    t["rewards"][j],
+                    np.array([done]),
+                    [{"TimeLimit.truncated": True} if truncated else {}],
+                )
+        return n
 
     def close(self) -> None:
         """Close the dataset's files."""
