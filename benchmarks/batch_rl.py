@@ -15,6 +15,12 @@ seeded episodes for every model), and writes ``<out>/results.md`` (the table), `
 and ``<out>/batch_rl.png`` (learning curves). The paper's finding: no method reaches the online
 policy, and nothing learns from near-optimal data alone.
 
+Every model is kept (``<out>/models/<method>_<dataset>.zip``, the online run's as
+``online_qtopt.zip``). A rerun with the same ``--out`` reuses the datasets that are complete
+(the same episode count; the online one with its model) and rebuilds the others; ``--fresh``
+rebuilds all. ``--obs-mode`` and ``--set KEY=VALUE`` give every model the observation and the
+``Q2Opt`` settings of a recipe (``benchmarks/reproduce.py batch_rl`` passes its own).
+
     python benchmarks/batch_rl.py --quick                     # smoke test, about a minute
     python benchmarks/batch_rl.py                             # the run in docs/batch_rl.md
 """
@@ -35,12 +41,27 @@ from stable_baselines3.common.env_util import make_vec_env
 from tqdm.auto import tqdm
 
 import grasp_gym  # noqa: F401  (registers BinGrasp-v1)
+from q2opt.recipe import parse_settings
 from sb3_q2opt import Q2Opt, datasets
 from sb3_q2opt.protocol import make_named_policy
 from sb3_q2opt.rollout import run_episodes
 
 METHODS = ("qtopt", "q2r", "q2f")
 DATASETS = ("online", "scripted", "oracle")
+#: the settings a dataset depends on: a rerun with other values rebuilds every dataset
+DATA_SETTINGS = (
+    "image_size",
+    "obs_mode",
+    "seed",
+    "episodes",
+    "oracle_epsilon",
+    "online_steps",
+    "exploration_steps",
+    "learning_starts",
+    "train_freq",
+    "batch_size",
+    "set",
+)
 PAPER = {  # the paper's batch-RL table is qualitative here: the collecting policies' success
     "scripted": 0.46,
     "oracle": 0.89,
@@ -48,7 +69,7 @@ PAPER = {  # the paper's batch-RL table is qualitative here: the collecting poli
 
 
 def _env_kwargs(args: argparse.Namespace, split: str) -> dict[str, Any]:
-    return {"image_size": args.image_size, "object_split": split}
+    return {"image_size": args.image_size, "object_split": split, "obs_mode": args.obs_mode}
 
 
 def _make_vec(args: argparse.Namespace, split: str, seed: int):
@@ -89,19 +110,43 @@ def evaluate(model: Any, args: argparse.Namespace, episodes: int, desc: str = "e
 
 
 def _new_model(variant: str, env: Any, args: argparse.Namespace, **kwargs: Any) -> Q2Opt:
+    """A model with this run's sizes, then ``--set``'s settings (which win over ``kwargs``)."""
     return Q2Opt(
-        "CnnPolicy",
+        "CnnPolicy" if args.obs_mode == "rgb" else "MultiInputPolicy",
         env,
         variant=variant,
-        batch_size=args.batch_size,
         seed=args.seed,
         verbose=0,
-        **kwargs,
+        **{"batch_size": args.batch_size, **kwargs, **parse_settings(args.set)},
     )
+
+
+def _reuse(dataset_id: str, data_path: Path, episodes: int | None) -> Any:
+    """The dataset if a finished earlier run left it complete (``episodes`` of them, when
+    given), else None, with what was there removed."""
+    try:
+        ds = datasets.load(dataset_id, data_path=data_path)
+    except datasets.DatasetError:
+        ds = None
+    if ds is not None and (episodes is None or ds.total_episodes == episodes):
+        print(f"reusing {dataset_id} ({ds.total_episodes} episodes, {ds.total_steps} steps)")
+        return ds
+    folder = data_path / dataset_id
+    if folder.exists():
+        shutil.rmtree(folder)
+    return None
 
 
 def build_online(args: argparse.Namespace, data_path: Path) -> tuple[Any, float]:
     """Train QT-Opt online, export its replay buffer; return it and the online policy's success."""
+    models = Path(args.out) / "models"
+    saved = models / "online_qtopt.json"
+    if saved.is_file() and (models / "online_qtopt.zip").is_file():
+        dataset = _reuse("bingrasp/online-v0", data_path, None)
+        if dataset is not None:
+            return dataset, float(json.loads(saved.read_text())["success"])
+    else:  # a dataset without its model: rebuild both
+        _reuse("bingrasp/online-v0", data_path, episodes=-1)
     env = _make_vec(args, "train", args.seed)
     model = _new_model(
         "qtopt",
@@ -120,16 +165,23 @@ def build_online(args: argparse.Namespace, data_path: Path) -> tuple[Any, float]
         description=f"all transitions of an online QT-Opt run ({args.online_steps} env steps)",
     )
     success = evaluate(model, args, args.eval_episodes, desc="eval online policy")
+    models.mkdir(parents=True, exist_ok=True)
+    model.save(models / "online_qtopt.zip")
+    saved.write_text(json.dumps({"success": success}))
     env.close()
     return dataset, success
 
 
 def build_collected(args: argparse.Namespace, data_path: Path, policy: str) -> Any:
     """A dataset of ``policy``'s episodes ("scripted" or "oracle"), recorded with ``collect``."""
+    dataset = _reuse(f"bingrasp/{policy}-v0", data_path, args.episodes)
+    if dataset is not None:
+        return dataset
     return datasets.collect(
         "BinGrasp-v1",
         env_kwargs=_env_kwargs(args, "train"),
         policy=policy,
+        epsilon=args.oracle_epsilon if policy == "oracle" else 0.0,
         episodes=args.episodes,
         dataset_id=f"bingrasp/{policy}-v0",
         seed=args.seed,
@@ -162,6 +214,9 @@ def train_offline(
         success = evaluate(model, args, episodes, desc=f"eval {variant}/{name}@{done}")
         curve.append((done, success))
         print(f"  {variant:5s} on {name:8s}: {done:5d} gradient steps -> {success:.2f}", flush=True)
+    models = Path(args.out) / "models"
+    models.mkdir(parents=True, exist_ok=True)
+    model.save(models / f"{variant}_{name}.zip")
     env.close()
     return curve
 
@@ -233,6 +288,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--image-size", type=int, default=64)
+    p.add_argument(
+        "--obs-mode",
+        choices=["rgb", "rgb_proprio", "rgb_wrist_proprio"],
+        default="rgb_proprio",
+        help="BinGrasp's observation for every dataset and model (default: the recipe's)",
+    )
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="Q2Opt settings")
+    p.add_argument(
+        "--oracle-epsilon",
+        type=float,
+        default=0.0,
+        help="share of random actions in the oracle's dataset (the paper's is 89%% successful)",
+    )
+    p.add_argument("--fresh", action="store_true", help="rebuild the datasets of an earlier run")
     p.add_argument("--episodes", type=int, default=120, help="episodes per collected dataset")
     p.add_argument("--online-steps", type=int, default=600, help="env steps of the online run")
     p.add_argument("--exploration-steps", type=int, default=300, help="scripted steps, online")
@@ -267,6 +336,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     for name in ("episodes", "online_steps", "gradient_steps", "eval_every", "eval_episodes"):
         if getattr(args, name) < 1:
             raise SystemExit(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if not 0.0 <= args.oracle_epsilon <= 1.0:
+        raise SystemExit(f"--oracle-epsilon must be in [0, 1], got {args.oracle_epsilon}")
+    try:
+        parse_settings(args.set)
+    except ValueError as err:
+        raise SystemExit(f"--set: {err}") from None
     return args
 
 
@@ -279,9 +354,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         return {"oracle_success": rates}
     out = Path(args.out)
     data_path = out / "datasets"
-    if data_path.exists():
-        shutil.rmtree(data_path)  # a fresh run: the dataset ids must not exist yet
-    data_path.mkdir(parents=True)
+    made_with = {k: vars(args)[k] for k in DATA_SETTINGS}
+    record = data_path / "settings.json"
+    if data_path.exists() and (
+        args.fresh or not record.is_file() or json.loads(record.read_text()) != made_with
+    ):
+        shutil.rmtree(data_path)  # other settings (or --fresh): no dataset of it is reused
+        (out / "models" / "online_qtopt.json").unlink(missing_ok=True)
+    data_path.mkdir(parents=True, exist_ok=True)
+    record.write_text(json.dumps(made_with, indent=1))
     t0 = time.time()
     timings: dict[str, float] = {}
     datasets: dict[str, Any] = {}
@@ -329,7 +410,8 @@ def write_results(
     final = {k: c[-1][1] for k, c in curves.items()}
     table = results_table(args, collected, online_success, final)
     header = (
-        f"BinGrasp-v1 {args.image_size}x{args.image_size}; datasets on train objects "
+        f"BinGrasp-v1 {args.image_size}x{args.image_size} {args.obs_mode}, Q2Opt defaults + "
+        f"{parse_settings(args.set) or 'nothing'}; datasets on train objects "
         f"({args.episodes} episodes each; online run {args.online_steps} env steps); "
         f"{args.gradient_steps} offline gradient steps per method, batch {args.batch_size}; "
         f"success on test objects over {args.eval_episodes} seeded episodes (deterministic CEM); "

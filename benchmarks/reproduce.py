@@ -267,15 +267,17 @@ class Config:
 
     def batch_argv(self) -> list[str]:
         """batch_rl.py's flags (but ``--seed`` and ``--out``)."""
+        shared = ["--obs-mode", self.obs_mode, "--set", *self.settings]
         if self.quick:
             argv = ["--quick"]
             if self.episodes:
                 argv += ["--episodes", str(self.episodes)]
             if self.gradient_steps:
                 argv += ["--gradient-steps", str(self.gradient_steps)]
-            return argv
+            return argv + shared
         steps = self.gradient_steps or self.timesteps
         return [
+            *shared,
             *("--image-size", str(self.image_size)),
             *("--episodes", str(self.episodes)),
             *("--online-steps", str(self.timesteps)),

@@ -38,10 +38,43 @@ def test_oracle_dataset_round_trip_and_offline_step(args, tmp_path):
     for episode in again.iterate_episodes():
         actions = np.asarray(episode.actions)
         assert actions[-1, 5] == 1.0 and np.all(actions[:-1, 5] == -1.0)  # it terminated itself
-        assert np.asarray(episode.observations).dtype == np.uint8
+        obs = episode.observations  # the recipe's rgb_proprio by default: image and state
+        assert isinstance(obs, dict) and np.asarray(obs["image"]).dtype == np.uint8
     args.gradient_steps, args.eval_every, args.eval_episodes = 1, 1, 1
     curve = batch_rl.train_offline("q2f", ds, "oracle", args)
     assert len(curve) == 1 and curve[0][0] == 1 and curve[0][1] in (0.0, 1.0)
+    kept = Path(args.out) / "models" / "q2f_oracle.zip"
+    assert kept.is_file()  # every offline model is kept
+
+
+def test_a_complete_dataset_is_reused_and_an_incomplete_one_rebuilt(args, tmp_path, monkeypatch):
+    args.episodes = 2
+    root = tmp_path / "datasets"
+    first = batch_rl.build_collected(args, root, "scripted")
+
+    def no_collect(*a, **k):
+        raise AssertionError("collected again")
+
+    monkeypatch.setattr(batch_rl.datasets, "collect", no_collect)
+    again = batch_rl.build_collected(args, root, "scripted")
+    assert again.total_episodes == first.total_episodes == 2
+    args.episodes = 3  # another size: the old one is removed and collected anew
+    with pytest.raises(AssertionError, match="collected again"):
+        batch_rl.build_collected(args, root, "scripted")
+    assert not (root / "bingrasp" / "scripted-v0").exists()
+
+
+def test_settings_and_observation_reach_every_model(tmp_path):
+    a = batch_rl.parse_args(["--quick", "--obs-mode", "rgb", "--set", "kappa=0.5", "tau=0.01"])
+    env = batch_rl._make_vec(a, "train", 0)
+    model = batch_rl._new_model("q2r", env, a, learning_starts=0)
+    assert model.kappa == 0.5 and model.tau == 0.01 and model.batch_size == a.batch_size
+    assert len(model.observation_space.shape) == 3  # rgb: one image, CnnPolicy
+    env.close()
+    with pytest.raises(SystemExit, match="--set"):
+        batch_rl.parse_args(["--set", "kappa"])
+    with pytest.raises(SystemExit, match="--oracle-epsilon"):
+        batch_rl.parse_args(["--oracle-epsilon", "1.5"])
 
 
 def test_oracle_success_runs_the_envs_oracle(args):
