@@ -12,6 +12,11 @@ Usage::
 
     python benchmarks/env_memory.py                      # 300 resets at 64x64
     python benchmarks/env_memory.py --image-size 472 --steps 5
+    python benchmarks/env_memory.py --image-size 472 --resets 900 --rebuild-every 100
+
+``--rebuild-every N`` closes the env and makes a new one (a new pybullet client, in the same
+process) every N resets, as a distributed collector's ``rebuild_env_every`` does: does that give
+the renderer's memory back?
 """
 
 from __future__ import annotations
@@ -55,24 +60,42 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--every", type=int, default=50, help="print the RSS every N resets")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--quick", action="store_true", help="--resets 100 --warmup 10")
+    parser.add_argument(
+        "--rebuild-every",
+        type=int,
+        default=0,
+        help="close the env and make a new one every N resets (0: never)",
+    )
     args = parser.parse_args(argv)
     if args.quick:
         args.resets, args.warmup = 100, 10
     if args.resets < 2 or args.warmup < 0 or args.steps < 0 or args.every < 1:
         parser.error("need --resets >= 2, --warmup >= 0, --steps >= 0, --every >= 1")
+    if args.rebuild_every < 0:
+        parser.error("need --rebuild-every >= 0")
+
+    def make() -> gym.Env:
+        return gym.make(
+            ENV_ID,
+            image_size=args.image_size,
+            num_objects=args.num_objects,
+            renderer=args.renderer,
+            object_split=args.object_split,
+        )
 
     start_rss = rss_mb()
-    env = gym.make(
-        ENV_ID,
-        image_size=args.image_size,
-        num_objects=args.num_objects,
-        renderer=args.renderer,
-        object_split=args.object_split,
-    )
+    env = make()
     rng = np.random.default_rng(args.seed)
     env.reset(seed=args.seed)
+    done = 0
 
     def one_reset() -> None:
+        nonlocal env, done
+        done += 1
+        if args.rebuild_every and done % args.rebuild_every == 0:
+            env.close()
+            env = make()
+            env.reset(seed=args.seed + done)
         env.reset()
         for _ in range(args.steps):
             action = rng.uniform(-1.0, 1.0, size=6).astype(np.float32)
@@ -87,7 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     renderer = getattr(env.unwrapped, "renderer", "?")
     print(
         f"BinGrasp-v1 {args.image_size}x{args.image_size}, {args.num_objects} objects, renderer "
-        f"{renderer}, {args.object_split} objects, {args.steps} steps per reset; "
+        f"{renderer}, {args.object_split} objects, {args.steps} steps per reset, "
+        f"{f'a new env every {args.rebuild_every} resets' if args.rebuild_every else 'one env'}; "
         f"RSS before the env {start_rss:.1f} MB, "
         f"after {args.warmup} warm-up resets {base:.1f} MB"
     )

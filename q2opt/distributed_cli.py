@@ -52,6 +52,14 @@ def add_distributed_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--checkpoint-every", type=_count, default=500, help="gradient steps between checkpoints"
     )
+    group.add_argument(
+        "--restart-collectors-every",
+        type=_count,
+        default=None,
+        metavar="N",
+        help="restart each collector's process after N episodes (bounds pybullet's memory in "
+        "long runs; default: never)",
+    )
 
 
 def _policy(space: spaces.Space) -> str:
@@ -85,5 +93,6 @@ def distributed_run(
         run_dir=args.resume or str(out / "run"),
         weight_sync_steps=args.weight_sync_steps,
         checkpoint_every=args.checkpoint_every,
+        restart_collectors_every=args.restart_collectors_every,
         **model_kwargs,
     )

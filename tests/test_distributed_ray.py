@@ -156,6 +156,23 @@ def test_a_crashing_env_inside_a_collector_is_rebuilt(tmp_path):
     _check_accounting(run)
 
 
+def test_collectors_restarted_every_n_episodes_are_new_processes_and_lose_nothing(tmp_path):
+    run = _run(tmp_path, restart_collectors_every=40)
+    run.learn(300, log_interval=1e9)
+    stats = run.stats
+    _check_accounting(run)  # every acknowledged episode exactly once
+    assert stats["collector_recycles"] >= 2 and stats["restarts_collector"] == 0
+    ids = _database(run).episode_ids()
+    incarnations = sorted({inc for _, inc, _ in ids})
+    assert len(incarnations) >= 3 and stats["incarnations"]["collector-0"] >= 2
+    per_process = {inc: sum(1 for _, i, _ in ids if i == inc) for inc in incarnations}
+    assert max(per_process.values()) <= 40 + 1  # at most one call's episodes past N
+    with pytest.raises(ValueError, match="restart_collectors_every"):
+        _run(tmp_path, inline=True, restart_collectors_every=10)
+    with pytest.raises(ValueError, match="restart_collectors_every"):
+        _run(tmp_path, restart_collectors_every=0)
+
+
 def test_resume_continues_counts_weights_and_replay(tmp_path):
     first = _run(tmp_path)
     first.learn(200, log_interval=1e9)

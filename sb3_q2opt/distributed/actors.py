@@ -271,6 +271,7 @@ class CollectorActor:
             "incarnation": self.role.incarnation,
             "env_error": env_error,
             "successes": [],
+            "episodes_acted": self.role.recorder.count,  # in this incarnation (process)
         }
         if not self.pending:
             return out

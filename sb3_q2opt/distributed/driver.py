@@ -52,7 +52,11 @@ class DistributedQ2Opt:
         of at most the env's TimeLimit, else its own ``max_steps``, else 100 steps)
     :param weight_sync_steps: gradient steps between weight publications; collectors and
         updaters act on the newest published version
-    :param rebuild_env_every: a collector rebuilds its env every this many episodes (None: never)
+    :param rebuild_env_every: a collector rebuilds its env every this many episodes (None: never),
+        in its own process (for envs whose memory a new instance frees)
+    :param restart_collectors_every: a collector's process is restarted (Ray's actor restart, a
+        new incarnation) after this many episodes (None: never): what gives back memory that
+        only the process's end frees, as pybullet's per-body share (docs/distributed.md)
     :param seed: the run's seed
     :param address: a Ray cluster ("auto", "HOST:PORT", "ray://..."); None starts a local Ray
         instance sized for this machine (or uses one this process already started)
@@ -81,6 +85,7 @@ class DistributedQ2Opt:
         error_buffer: float | None = None,
         weight_sync_steps: int = 20,
         rebuild_env_every: int | None = None,
+        restart_collectors_every: int | None = None,
         seed: int | None = None,
         address: str | None = None,
         run_dir: str | None = None,
@@ -100,6 +105,14 @@ class DistributedQ2Opt:
         self.address, self.run_dir = address, run_dir
         if rebuild_env_every is not None:
             _count("rebuild_env_every", rebuild_env_every)
+        if restart_collectors_every is not None:
+            _count("restart_collectors_every", restart_collectors_every)
+            if inline:
+                raise ValueError(
+                    "restart_collectors_every restarts collector processes: an inline run has "
+                    "none (use rebuild_env_every, or leave inline off)"
+                )
+        self.restart_collectors_every = restart_collectors_every
         if inline and (self.collectors > 1 or self.bellman_updaters > 1):
             raise ValueError(
                 f"inline runs one collector and one updater; got collectors={collectors}, "

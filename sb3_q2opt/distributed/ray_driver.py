@@ -299,9 +299,23 @@ def _write_record(run_dir: Path, record: dict[str, Any]) -> None:
     os.replace(tmp, run_dir / RUN_FILE)
 
 
+def _recycle(run: Any, counters: _Counters, collectors: list[Any], i: int, out: dict) -> None:
+    """``restart_collectors_every``: once collector ``i``'s process has acted that many episodes
+    and the replay acknowledged them all, kill it for Ray to restart (a new process and
+    incarnation; nothing unacknowledged is lost). Its next call waits for the new process."""
+    every = getattr(run, "restart_collectors_every", None)
+    counters.recycling.discard(i)  # it answered: a planned restart of it is over
+    if every and out["episodes_acted"] >= every and out["inserted"] is not None:
+        ray.kill(collectors[i], no_restart=False)
+        counters.recycling.add(i)
+        counters.collector_recycles += 1
+
+
 class _Counters:
     def __init__(self) -> None:
         self.restarts = {"collector": 0, "updater": 0, "learner": 0, "replay": 0}
+        self.collector_recycles = 0  # planned restarts (restart_collectors_every): not faults
+        self.recycling: set[int] = set()
         self.env_errors = 0
         self.relabelled = 0
         self.gradient_steps = 0
@@ -531,7 +545,10 @@ def learn_with_ray(
                     try:
                         out = ray.get(ref)
                     except _DIED:
-                        counters.restarts["collector"] += 1
+                        if i in counters.recycling:  # the planned restart, not a fault:
+                            time.sleep(0.05)  # calls fail until the new process is up
+                        else:
+                            counters.restarts["collector"] += 1
                         out = None
                     except ray.exceptions.RayTaskError as err:
                         raise RuntimeError(
@@ -551,6 +568,7 @@ def learn_with_ray(
                             finished.extend(out["successes"])
                             run.episodes += len(out["successes"])
                             last_progress = time.time()
+                        _recycle(run, counters, collectors, i, out)
                     if run.num_timesteps < total:
                         submit_collect(i)
                 elif pipe.handle(ref) is not None:
@@ -596,6 +614,7 @@ def learn_with_ray(
             restored_at=final["restored_at"],
             env_errors=counters.env_errors,
             relabelled=counters.relabelled,
+            collector_recycles=counters.collector_recycles,
             incarnations=ray.get(store.restarts.remote()),
             run_dir=str(run_dir),
             timeline=timeline,

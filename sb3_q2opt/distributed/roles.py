@@ -255,8 +255,10 @@ class Collector(_Role):
     :param index: the collector's index (episode ids start with it)
     :param incarnation: how many times this collector was started before
     :param seed: the run's seed (the env's is derived from it, index and incarnation)
-    :param rebuild_every: close and rebuild the env every this many episodes (None: never);
-        pybullet's EGL plugin keeps memory per reset that only a new env frees (docs/env.md)
+    :param rebuild_every: close and rebuild the env every this many episodes (None: never),
+        for envs whose memory a new instance frees; not BinGrasp's: pybullet keeps every shape
+        it built for the life of the process, so a new env in the same process builds them again
+        and grows faster (docs/distributed.md, "Memory of a long-running collector")
     """
 
     def __init__(
