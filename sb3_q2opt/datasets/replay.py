@@ -356,11 +356,11 @@ class DatasetReplay:
             raise ValueError(f"fill() adds one env's steps; the buffer has n_envs={buffer.n_envs}")
         n = self.total_steps
         if max_transitions is not None:
-            if isinstance(max_transitions, bool) or not isinstance(
-                max_transitions, (int, np.integer)
+            if (
+                isinstance(max_transitions, bool)
+                or not isinstance(max_transitions, (int, np.integer))
+                or max_transitions < 0
             ):
-                raise ValueError(f"max_transitions must be an int >= 0, got {max_transitions!r}")
-            if max_transitions < 0:
                 raise ValueError(f"max_transitions must be an int >= 0, got {max_transitions!r}")
             n = min(n, int(max_transitions))
         for start in range(0, n, max(1, int(chunk_size))):

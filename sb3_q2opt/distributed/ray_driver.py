@@ -303,7 +303,7 @@ def _recycle(run: Any, counters: _Counters, collectors: list[Any], i: int, out: 
     """``restart_collectors_every``: once collector ``i``'s process has acted that many episodes
     and the replay acknowledged them all, kill it for Ray to restart (a new process and
     incarnation; nothing unacknowledged is lost). Its next call waits for the new process."""
-    every = getattr(run, "restart_collectors_every", None)
+    every = run.restart_collectors_every
     counters.recycling.discard(i)  # it answered: a planned restart of it is over
     if every and out["episodes_acted"] >= every and out["inserted"] is not None:
         ray.kill(collectors[i], no_restart=False)
