@@ -354,10 +354,15 @@ class Q2OptPolicy(BasePolicy):
         generator.manual_seed(seed)
         return generator
 
+    @property
+    def acting_critic(self) -> QuantileCritic:
+        """The network the policy acts with: θ, or θ̄1 with ``acting_critic="average"``."""
+        return self.critic_target1 if self.cem_config.acting_critic == "average" else self.critic
+
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         generator = self._deterministic_generator(observation) if deterministic else None
         with th.no_grad():
-            actions, _ = self.select_actions(self.critic, observation, generator)
+            actions, _ = self.select_actions(self.acting_critic, observation, generator)
         return actions
 
     def canonical(self, scaled: np.ndarray) -> np.ndarray:
@@ -370,12 +375,12 @@ class Q2OptPolicy(BasePolicy):
 
     def score_actions(self, observation: Any, actions: Any) -> np.ndarray:
         """
-        The online critic's score ψ(q(s, a, β(τ''))) of given actions: the quantity CEM
-        maximises, for looking into a policy's choices ("how much better than terminating now
-        does it think this move is?"). q2f scores with the levels τ'' of
-        ``predict(deterministic=True)``, so the action that call returns gets the score CEM found
-        for it. Binary dimensions count as on when above the middle of their bounds (the env's
-        ``> 0`` for [−1, 1]).
+        The acting critic's score ψ(q(s, a, β(τ''))) of given actions (θ, or θ̄1 with
+        ``acting_critic="average"``): the quantity CEM maximises, for looking into a policy's
+        choices ("how much better than terminating now does it think this move is?"). q2f scores
+        with the levels τ'' of ``predict(deterministic=True)``, so the action that call returns
+        gets the score CEM found for it. Binary dimensions count as on when above the middle of
+        their bounds (the env's ``> 0`` for [−1, 1]).
 
         :param observation: one observation or a batch of B, as for ``predict``
         :param actions: actions in the env's action space: (A,) one for every state, (S, A)
@@ -396,8 +401,9 @@ class Q2OptPolicy(BasePolicy):
             )
         if not np.all(np.isfinite(arr)):
             raise ValueError("score_actions: actions must be finite")
+        critic = self.acting_critic
         with th.no_grad():
-            emb = self.critic.embed_state(obs_tensor)
+            emb = critic.embed_state(obs_tensor)
             batch = emb.shape[0]
             if arr.ndim < 3:
                 arr = arr.reshape(1, -1, action_dim).repeat(batch, axis=0)
@@ -407,7 +413,7 @@ class Q2OptPolicy(BasePolicy):
                 )
             scaled = th.as_tensor(self.canonical(self.scale_action(arr)), device=emb.device)
             generator = self._deterministic_generator(obs_tensor)
-            score = self.selector.scorer(self.critic, emb, generator)
+            score = self.selector.scorer(critic, emb, generator)
             scores = score(scaled).cpu().numpy()
         return scores if vectorized else scores[0]
 

@@ -23,10 +23,20 @@ import torch as th
 from sb3_q2opt.cem import CEM
 from sb3_q2opt.variants import Variant, check_tau_sampling, get_variant
 
-__all__ = ["Critic", "CEMConfig", "CEMActionSelector", "SEEDINGS", "observation_seed"]
+__all__ = [
+    "Critic",
+    "CEMConfig",
+    "CEMActionSelector",
+    "SEEDINGS",
+    "ACTING_CRITICS",
+    "observation_seed",
+]
 
 #: Ways ``predict(deterministic=True)`` seeds its generator (:class:`CEMConfig`).
 SEEDINGS = ("observation", "fixed")
+
+#: The networks the policy can act with (:class:`CEMConfig`): θ, or its Polyak average θ̄1.
+ACTING_CRITICS = ("online", "average")
 
 
 def observation_seed(obs: th.Tensor | Mapping[str, th.Tensor], seed: int) -> int:
@@ -71,6 +81,11 @@ class CEMConfig:
         same state always gets the same action and different states get different first
         candidates) or "fixed" (the policy's seed alone: every call starts from the same
         candidates; models saved before this setting existed act this way)
+    :param acting_critic: the network CEM maximises when the policy acts (``predict``, the
+        ε-greedy steps of training, a distributed collector): "online" (θ, the one trained every
+        gradient step; the paper's agents pull θ from the parameter server) or "average" (θ̄1,
+        the Polyak average of θ that the Bellman targets use: steadier from one gradient step to
+        the next; docs/results.md 1f). Models saved before this setting existed act with θ
     """
 
     iterations: int = 2
@@ -79,6 +94,7 @@ class CEMConfig:
     n_policy_quantiles: int = 8
     policy_tau_sampling: str = "stratified"
     deterministic_seeding: str = "observation"
+    acting_critic: str = "online"
 
     def __post_init__(self) -> None:
         check_tau_sampling(self.policy_tau_sampling)
@@ -86,6 +102,10 @@ class CEMConfig:
             raise ValueError(
                 f"unknown deterministic_seeding {self.deterministic_seeding!r}; expected one of "
                 f"{SEEDINGS}"
+            )
+        if self.acting_critic not in ACTING_CRITICS:
+            raise ValueError(
+                f"unknown acting_critic {self.acting_critic!r}; expected one of {ACTING_CRITICS}"
             )
         k = self.n_policy_quantiles
         if isinstance(k, bool) or not isinstance(k, int) or k < 1:
@@ -99,6 +119,7 @@ class CEMConfig:
         "n_policy_quantiles": "n_policy_quantiles",
         "policy_tau_sampling": "policy_tau_sampling",
         "deterministic_seeding": "deterministic_seeding",
+        "acting_critic": "acting_critic",
     }
 
     @classmethod

@@ -316,3 +316,21 @@ def test_without_ray_the_distributed_mode_says_how_to_install_it(monkeypatch):
         DistributedQ2Opt("MlpPolicy", REACH_ID, **SETTINGS)
     # inline needs no Ray
     DistributedQ2Opt("MlpPolicy", REACH_ID, inline=True, **SETTINGS)
+
+
+@pytest.mark.parametrize("acting", ["online", "average"])
+def test_a_collector_acts_with_the_published_network_its_acting_critic_names(acting):
+    spec = EnvSpec(REACH_ID, {"max_steps": 3}).probe()
+    settings = {**SETTINGS, "variant": "qtopt", "acting_critic": acting}
+    learner = Learner(spec, "MlpPolicy", settings, seed=0)
+    collector = Collector(spec, "MlpPolicy", settings, seed=1)
+    with th.no_grad():  # θ and θ̄1 of the learner differ, as after training
+        for p in learner.model.policy.critic_target1.parameters():
+            p.add_(1.0)
+    assert collector.set_weights(learner.weights())
+    held = collector.model.policy.acting_critic.state_dict()
+    source = (
+        learner.model.policy.critic_target1 if acting == "average" else learner.model.policy.critic
+    )
+    for key, value in source.state_dict().items():
+        assert th.equal(held[key], value)

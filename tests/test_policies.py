@@ -253,3 +253,27 @@ def test_the_image_trunk_can_be_chosen_by_name():
     assert out.shape == (2, 256 + 4)
     with pytest.raises(ValueError, match="unknown image trunk 'resnet'"):
         AutoCNN(image, trunk="resnet")
+
+
+def test_the_policy_acts_with_the_critic_acting_critic_names():
+    from sb3_q2opt.selector import CEMConfig
+
+    obs = np.random.default_rng(4).uniform(-1, 1, (3, 3)).astype(np.float32)
+    actions = np.random.default_rng(5).uniform(-1, 1, (6, 4)).astype(np.float32)
+    results = {}
+    for acting in ("online", "average"):
+        policy = make("qtopt", cem=CEMConfig(acting_critic=acting))
+        with th.no_grad():  # θ̄1 drifts away from θ, as after training
+            for p in policy.critic_target1.parameters():
+                p.add_(0.5 * th.randn_like(p))
+        chosen = policy.critic_target1 if acting == "average" else policy.critic
+        assert policy.acting_critic is chosen
+        a, _ = policy.predict(obs, deterministic=True)
+        generator = policy._deterministic_generator(th.as_tensor(obs))
+        expected, _ = policy.select_actions(chosen, th.as_tensor(obs), generator)
+        np.testing.assert_array_equal(a, policy.unscale_action(expected.numpy()))
+        results[acting] = (a, policy.score_actions(obs, actions))
+    # the same initial θ, another θ̄1: the two settings act and score differently
+    assert not np.array_equal(results["online"][1], results["average"][1])
+    with pytest.raises(ValueError, match="acting_critic"):
+        CEMConfig(acting_critic="target2")

@@ -143,3 +143,25 @@ def test_exploration_settings_survive_save_load(tmp_path, reach_env, fast):
     loaded = Q2Opt.load(tmp_path / "m.zip", env=reach_env())
     assert tuple(loaded.random_binary_probs) == (0.05,) and loaded.exploration_mix == 0.25
     assert loaded._exploration.mix == 0.25 and loaded._exploration.binary_probs.tolist() == [0.05]
+
+
+def test_acting_critic_survives_save_load_and_older_models_act_with_theta(
+    tmp_path, reach_env, fast
+):
+    from sb3_q2opt.q2opt import _settle_policy_kwargs
+
+    model = Q2Opt("MlpPolicy", reach_env(), acting_critic="average", **fast)
+    model.learn(40)  # θ̄1 moves away from θ
+    obs = np.random.default_rng(0).uniform(-1, 1, (4, 3)).astype(np.float32)
+    before, _ = model.predict(obs, deterministic=True)
+    model.save(tmp_path / "a.zip")
+    loaded = Q2Opt.load(tmp_path / "a.zip")
+    assert loaded.acting_critic == "average" and loaded.policy.acting_critic is not None
+    assert loaded.policy.acting_critic is loaded.policy.critic_target1
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], before)
+    # a model whose CEM settings were saved before the field existed acted with θ, and still does
+    object.__delattr__(loaded.cem, "acting_critic")
+    _settle_policy_kwargs(loaded)
+    assert loaded.cem.acting_critic == "online"
+    for name in OLD_MODELS[:1]:
+        assert Q2Opt.load(FIXTURES / f"{name}.zip", device="cpu").cem.acting_critic == "online"

@@ -281,8 +281,10 @@ class Collector(_Role):
         _, self._callback = self.model._setup_learn(_NEVER, None, True, "collector", False)
 
     def set_weights(self, weights: Weights) -> bool:
-        """Act with ``weights.critic`` from now on (if newer than what is held)."""
-        changed = self.load(weights, ("critic",))
+        """Act with ``weights.critic`` (``weights.target1`` with ``acting_critic="average"``)
+        from now on, if newer than what is held."""
+        average = self.model.policy.cem_config.acting_critic == "average"
+        changed = self.load(weights, ("target1",) if average else ("critic",))
         self.recorder.weights_version = self.version
         return changed
 
