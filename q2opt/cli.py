@@ -53,7 +53,7 @@ from q2opt.evaluation import (
     success_rate,
 )
 from q2opt.progress import ProgressLine, ProgressLogCallback
-from q2opt.recipe import env_recipe, parse_settings
+from q2opt.recipe import env_recipe, parse_settings, positive_int
 from sb3_q2opt import Q2Opt, datasets
 from sb3_q2opt.presets import PRESETS
 from sb3_q2opt.rollout import Episode
@@ -505,16 +505,6 @@ def cmd_collect(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------------- #
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The ``q2opt`` argument parser (its subcommands: train, eval, collect)."""
     parser = argparse.ArgumentParser(
@@ -526,7 +516,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     def env_args(p: argparse.ArgumentParser, default_env: str | None = "BinGrasp-v1") -> None:
         p.add_argument("--env", default=default_env, help="Gymnasium env id (default %(default)s)")
-        p.add_argument("--image-size", type=_positive_int, default=None, help="square image size")
+        p.add_argument("--image-size", type=positive_int, default=None, help="square image size")
         p.add_argument("--object-split", choices=["train", "test"], default=None)
         p.add_argument("--object-set", choices=["procedural", "random_urdfs"], default=None)
         p.add_argument(
@@ -539,7 +529,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--device", default="auto")
         p.add_argument(
             "--threads",
-            type=_positive_int,
+            type=positive_int,
             default=None,
             help=f"torch threads (default: half the CPUs, 1 to 4; here {default_threads()})",
         )
@@ -561,15 +551,15 @@ def build_parser() -> argparse.ArgumentParser:
         "rgb_proprio observation); paper: the paper's settings (batch 4096, kappa 0.002, "
         "Adam 1e-4)",
     )
-    t.add_argument("--timesteps", type=_positive_int, default=MAIN_JOB["timesteps"])
+    t.add_argument("--timesteps", type=positive_int, default=MAIN_JOB["timesteps"])
     t.add_argument(
         "--exploration-steps",
         type=int,
         default=None,
         help="steps of the scripted exploration policy (algorithm default: 5000)",
     )
-    t.add_argument("--batch-size", type=_positive_int, default=None)
-    t.add_argument("--buffer-size", type=_positive_int, default=None)
+    t.add_argument("--batch-size", type=positive_int, default=None)
+    t.add_argument("--buffer-size", type=positive_int, default=None)
     t.add_argument(
         "--learning-starts",
         type=int,
@@ -583,14 +573,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="any other Q2Opt setting, e.g. --set kappa=0.002 'random_binary_probs=(0.5, 0.05)'",
     )
-    t.add_argument("--n-envs", type=_positive_int, default=1)
-    t.add_argument("--eval-freq", type=_positive_int, default=MAIN_JOB["eval_freq"])
-    t.add_argument("--eval-episodes", type=_positive_int, default=MAIN_JOB["eval_episodes"])
-    t.add_argument("--final-episodes", type=_positive_int, default=50)
-    t.add_argument("--checkpoint-freq", type=_positive_int, default=10_000)
+    t.add_argument("--n-envs", type=positive_int, default=1)
+    t.add_argument("--eval-freq", type=positive_int, default=MAIN_JOB["eval_freq"])
+    t.add_argument("--eval-episodes", type=positive_int, default=MAIN_JOB["eval_episodes"])
+    t.add_argument("--final-episodes", type=positive_int, default=50)
+    t.add_argument("--checkpoint-freq", type=positive_int, default=10_000)
     t.add_argument("--out", default=MAIN_JOB["out"])
     t.add_argument("--dataset", default=None, help="train offline from this Minari dataset id")
-    t.add_argument("--gradient-steps", type=_positive_int, default=1000)
+    t.add_argument("--gradient-steps", type=positive_int, default=1000)
     t.add_argument("--verbose", action="store_true", help="also print SB3's logger to stdout")
     add_distributed_arguments(t)
     t.set_defaults(func=cmd_train)
@@ -598,19 +588,19 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("eval", help="print a saved model's success rate")
     e.add_argument("model", help="MODEL.zip saved by q2opt train or Q2Opt.save")
     env_args(e, default_env=None)
-    e.add_argument("--episodes", type=_positive_int, default=50)
+    e.add_argument("--episodes", type=positive_int, default=50)
     e.add_argument("--protocol", choices=["episodes", "without-replacement"], default="episodes")
-    e.add_argument("--objects", type=_positive_int, default=6, help="without-replacement: bin size")
-    e.add_argument("--rounds", type=_positive_int, default=5, help="without-replacement: rounds")
+    e.add_argument("--objects", type=positive_int, default=6, help="without-replacement: bin size")
+    e.add_argument("--rounds", type=positive_int, default=5, help="without-replacement: rounds")
     e.set_defaults(func=cmd_eval)
 
     c = sub.add_parser("collect", help="record an episode dataset (Minari)")
     env_args(c)
     c.add_argument("--policy", default="scripted", help="scripted | oracle | random | MODEL.zip")
     c.add_argument("--epsilon", type=float, default=0.0)
-    c.add_argument("--episodes", type=_positive_int, required=True)
+    c.add_argument("--episodes", type=positive_int, required=True)
     c.add_argument("--dataset-id", required=True, help="e.g. bingrasp/scripted-v0")
-    c.add_argument("--workers", type=_positive_int, default=1)
+    c.add_argument("--workers", type=positive_int, default=1)
     c.set_defaults(func=cmd_collect)
     return parser
 

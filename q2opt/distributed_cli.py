@@ -18,26 +18,21 @@ from typing import Any
 from gymnasium import spaces
 from stable_baselines3.common.preprocessing import is_image_space
 
+from q2opt.recipe import positive_int
 from sb3_q2opt.distributed import DistributedQ2Opt  # Ray itself is imported when a run needs it
 
 __all__ = ["add_distributed_arguments", "distributed_run"]
 
 
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
-
-
 def add_distributed_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("distributed (Ray; pip install 'q2opt[ray]')")
     group.add_argument("--distributed", action="store_true", help="train on Ray actors")
-    group.add_argument("--collectors", type=_count, default=1, help="K collectors (one env each)")
-    group.add_argument("--bellman-updaters", type=_count, default=1, help="M Bellman updaters")
+    group.add_argument(
+        "--collectors", type=positive_int, default=1, help="K collectors (one env each)"
+    )
+    group.add_argument(
+        "--bellman-updaters", type=positive_int, default=1, help="M Bellman updaters"
+    )
     group.add_argument(
         "--address",
         default=None,
@@ -47,14 +42,17 @@ def add_distributed_arguments(parser: argparse.ArgumentParser) -> None:
         "--resume", default=None, metavar="DIR", help="continue the run in this run folder"
     )
     group.add_argument(
-        "--weight-sync-steps", type=_count, default=20, help="gradient steps between weights"
+        "--weight-sync-steps", type=positive_int, default=20, help="gradient steps between weights"
     )
     group.add_argument(
-        "--checkpoint-every", type=_count, default=500, help="gradient steps between checkpoints"
+        "--checkpoint-every",
+        type=positive_int,
+        default=500,
+        help="gradient steps between checkpoints",
     )
     group.add_argument(
         "--restart-collectors-every",
-        type=_count,
+        type=positive_int,
         default=None,
         metavar="N",
         help="restart each collector's process after N episodes (bounds pybullet's memory in "

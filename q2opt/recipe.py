@@ -8,11 +8,12 @@ tells a held object from an empty close). docs/results.md has the measurements b
 
 from __future__ import annotations
 
+import argparse
 import ast
 from collections.abc import Iterable
 from typing import Any
 
-__all__ = ["env_recipe", "parse_settings"]
+__all__ = ["env_recipe", "parse_settings", "positive_int"]
 
 #: By env family (the id without its version): env kwargs, then Q2Opt settings.
 _RECIPES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
@@ -47,3 +48,14 @@ def parse_settings(pairs: Iterable[str]) -> dict[str, Any]:
         except (ValueError, SyntaxError):
             out[key] = value
     return out
+
+
+def positive_int(text: str) -> int:
+    """An argparse ``type``: an integer >= 1 (counts, steps, sizes), else one line that says so."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value

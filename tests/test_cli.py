@@ -152,7 +152,7 @@ def test_argparse_rejects_bad_numbers(capsys, flag):
     with pytest.raises(SystemExit) as exc:
         cli.main(["train", flag, "0"])
     assert exc.value.code == 2
-    assert "positive integer" in capsys.readouterr().err
+    assert "expected an integer >= 1" in capsys.readouterr().err
 
 
 # --------------------------------------------------------------------------------------------- #

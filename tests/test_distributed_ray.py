@@ -367,4 +367,4 @@ def test_q2opt_train_distributed_on_the_command_line(tmp_path):
     bad = subprocess.run(
         [*cmd[:6], "--collectors", "0"], capture_output=True, text=True, timeout=120
     )
-    assert bad.returncode == 2 and "--collectors: must be at least 1" in bad.stderr
+    assert bad.returncode == 2 and "--collectors: expected an integer >= 1" in bad.stderr
