@@ -8,10 +8,13 @@ the next (docs/results.md 1a). If the swings are the critic's step-to-step noise
 over ~1/τ = 200 gradient steps) acts more steadily and scores higher on the same episodes.
 
     python benchmarks/acting_critic.py --obs-mode rgb_wrist_proprio runs/.../qtopt/model.zip ...
+    # with a larger CEM budget at acting time (the model's own: 2 iterations x 64, 6 elites)
+    python benchmarks/acting_critic.py --cem-iterations 3 --cem-samples 128 --cem-elites 10 ...
 """
 
 import argparse
 import copy
+from dataclasses import replace
 
 import gymnasium as gym
 import torch
@@ -29,7 +32,22 @@ def main() -> None:
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--critics", nargs="+", choices=["online", "average"], default=["online", "average"]
+    )
+    parser.add_argument("--cem-iterations", type=int, help="CEM at acting time (default: model's)")
+    parser.add_argument("--cem-samples", type=int)
+    parser.add_argument("--cem-elites", type=int)
     args = parser.parse_args()
+    cem = {
+        k: v
+        for k, v in {
+            "iterations": args.cem_iterations,
+            "samples": args.cem_samples,
+            "elites": args.cem_elites,
+        }.items()
+        if v is not None
+    }
     torch.set_num_threads(args.threads)
     env = gym.make(
         args.env, image_size=args.image_size, obs_mode=args.obs_mode, object_split="test"
@@ -37,8 +55,16 @@ def main() -> None:
     print("model | critic | test success | episode length | closed on nothing / re-opened")
     for path in args.models:
         model = Q2Opt.load(path, device="cpu")
-        online = copy.deepcopy(model.policy.critic.state_dict())
-        for name, weights in (("θ", online), ("θ̄1", model.policy.critic_target1.state_dict())):
+        if cem:  # the policy's selector is built from its config: rebuild both
+            model.policy.cem_config = replace(model.policy.cem_config, **cem)
+            model.policy.selector.cem = model.policy.cem_config.cem(
+                model.policy.selector.cem.action_dim, model.policy.binary_action_dims
+            )
+        networks = {
+            "online": ("θ", copy.deepcopy(model.policy.critic.state_dict())),
+            "average": ("θ̄1", model.policy.critic_target1.state_dict()),
+        }
+        for name, weights in (networks[c] for c in args.critics):
             model.policy.critic.load_state_dict(weights)
             eps = evaluate(model, env, args.episodes, seed=(model.seed or 0) + 2)
             empty, regrasp = regrasp_after_empty_close(eps)
