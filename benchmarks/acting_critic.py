@@ -13,7 +13,6 @@ over ~1/τ = 200 gradient steps) acts more steadily and scores higher on the sam
 """
 
 import argparse
-import copy
 from dataclasses import replace
 
 import gymnasium as gym
@@ -60,12 +59,9 @@ def main() -> None:
             model.policy.selector.cem = model.policy.cem_config.cem(
                 model.policy.selector.cem.action_dim, model.policy.binary_action_dims
             )
-        networks = {
-            "online": ("θ", copy.deepcopy(model.policy.critic.state_dict())),
-            "average": ("θ̄1", model.policy.critic_target1.state_dict()),
-        }
-        for name, weights in (networks[c] for c in args.critics):
-            model.policy.critic.load_state_dict(weights)
+        for critic in args.critics:
+            model.policy.cem_config = replace(model.policy.cem_config, acting_critic=critic)
+            name = {"online": "θ", "average": "θ̄1"}[critic]
             eps = evaluate(model, env, args.episodes, seed=(model.seed or 0) + 2)
             empty, regrasp = regrasp_after_empty_close(eps)
             length = sum(len(e) for e in eps) / len(eps)

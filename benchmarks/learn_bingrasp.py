@@ -33,6 +33,7 @@ import json
 import math
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -116,6 +117,15 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
     test_seed = args.seed + 2  # the scripted policy's test episodes too (see main)
     test_episodes = evaluate(model, test_env, args.test_episodes, test_seed)
     test = success_rate(test_episodes)
+    # the same weights acting through the other network (θ or θ̄1; docs/results.md 1f)
+    acting = model.policy.cem_config.acting_critic
+    other = "average" if acting == "online" else "online"
+    model.policy.cem_config = replace(model.policy.cem_config, acting_critic=other)
+    by_critic = {
+        acting: test,
+        other: success_rate(evaluate(model, test_env, args.test_episodes, test_seed)),
+    }
+    model.policy.cem_config = replace(model.policy.cem_config, acting_critic=acting)
     empty_close, regrasp = regrasp_after_empty_close(test_episodes)
     steps, train_success = _rollout_curve(run_dir)
     after = [y for x, y in zip(steps, train_success, strict=True) if x >= args.no_collapse_after]
@@ -129,6 +139,8 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
         "name": name,
         "test_success": test,
         "test_success_best": test_best,
+        "test_success_online": by_critic["online"],
+        "test_success_average": by_critic["average"],
         "best_eval": max((r["success_rate"] for r in rows.rows), default=float("nan")),
         "empty_close": empty_close,
         "regrasp": regrasp,
@@ -188,11 +200,11 @@ def write_table(header: str, scripted: float, results: list[dict], out: Path) ->
     lines = [
         header,
         "",
-        "| policy | test success, final model | best eval (train objects) | test success, "
-        "best-eval checkpoint | closed on nothing / re-opened after | episode length | "
-        "training success, lowest after 10k | train time (s) |",
-        "|---|---|---|---|---|---|---|---|",
-        f"| scripted exploration | {scripted:.2f} | | | | | | |",
+        "| policy | test success, final model | the same acting with θ / θ̄1 | best eval (train "
+        "objects) | test success, best-eval checkpoint | closed on nothing / re-opened after | "
+        "episode length | training success, lowest after 10k | train time (s) |",
+        "|---|---|---|---|---|---|---|---|---|",
+        f"| scripted exploration | {scripted:.2f} | | | | | | | |",
     ]
 
     def num(r: dict, key: str) -> str:  # keys absent in older results.json, or nan
@@ -201,7 +213,9 @@ def write_table(header: str, scripted: float, results: list[dict], out: Path) ->
 
     for r in results:
         lines.append(
-            f"| {r['name']} | {r['test_success']:.2f} | {r['best_eval']:.2f} | "
+            f"| {r['name']} | {r['test_success']:.2f} | "
+            f"{num(r, 'test_success_online')} / {num(r, 'test_success_average')} | "
+            f"{r['best_eval']:.2f} | "
             f"{num(r, 'test_success_best')} | {num(r, 'empty_close')} / {num(r, 'regrasp')} | "
             f"{num(r, 'mean_length')} | {num(r, 'train_min_after')} | {r['train_s']:.0f} |"
         )
