@@ -37,8 +37,11 @@ def one_thread():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("variant", ["qtopt", "q2r", "q2f"])
-def test_variant_beats_random(variant, reach_env):
+@pytest.mark.parametrize(
+    "variant, acting_critic",
+    [("qtopt", "online"), ("q2r", "online"), ("q2f", "online"), ("q2f", "average")],
+)
+def test_variant_beats_random(variant, acting_critic, reach_env):
     # Reach the 2-D target shown in the observation within ±0.4 and press terminate, in at most
     # 2 steps: random acting succeeds ~16% of the time (0.5·0.16 at step 1 + 0.5·0.16 at step 2).
     env = reach_env(max_steps=2)
@@ -52,10 +55,11 @@ def test_variant_beats_random(variant, reach_env):
         learning_starts=100,
         exploration_steps=100,
         exploration_policy="random",
+        acting_critic=acting_critic,  # "average": acting (and exploring) with θ̄1
         seed=0,
     )
     model.learn(500)
     learned = _success(model, reach_env, seed=123)
     random = _success(RandomPolicy(env.action_space, 0), reach_env, seed=123)
     assert random < 0.3
-    assert learned > max(0.6, random + 0.35), (variant, learned, random)
+    assert learned > max(0.6, random + 0.35), (variant, acting_critic, learned, random)
