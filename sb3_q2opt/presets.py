@@ -1,12 +1,13 @@
 """Named sets of ``Q2Opt`` settings: ``Q2Opt("CnnPolicy", env, **PAPER)``.
 
 ``Q2Opt``'s own defaults are the CPU recipe, chosen by measurement at batch 64 (docs/results.md,
-sections 0 and 1): κ = 1, Adam 1e-3, θ̄2 ← θ̄1 every 100 gradient steps. :data:`PAPER` is the
-paper's exact setting where the paper gives one (Bodnar et al., "Experimental Setup" and
-"Quantile Regression QT-Opt"): κ = 0.002 "across all of our experiments", Adam 1e-4, batch 4096,
-5000 scripted steps, then ε = 0.2, two CEM iterations of 64 samples, γ = 0.9. The paper does not
-give the target networks' schedule; :data:`PAPER` keeps the first release's (Polyak 0.005,
-θ̄2 lag 1000 gradient steps).
+sections 0, 1 and 1f): κ = 1, Adam 1e-3, θ̄2 ← θ̄1 every 100 gradient steps, acting with θ̄1.
+:data:`PAPER` is the paper's exact setting where the paper gives one (Bodnar et al.,
+"Experimental Setup" and "Quantile Regression QT-Opt"): κ = 0.002 "across all of our
+experiments", Adam 1e-4, batch 4096, 5000 scripted steps, then ε = 0.2, two CEM iterations of 64
+samples, γ = 0.9, agents acting with θ (the parameter server's weights). The paper does not give
+the target networks' schedule; :data:`PAPER` keeps the first release's (Polyak 0.005, θ̄2 lag 1000
+gradient steps).
 """
 
 from __future__ import annotations
@@ -29,12 +30,19 @@ PAPER: MappingProxyType[str, Any] = MappingProxyType(
         "gamma": 0.9,
         "tau": 0.005,
         "target_lag": 1000,
+        "acting_critic": "online",
     }
 )
 
 #: ``Q2Opt``'s defaults, spelled out (the CPU recipe).
 CPU: MappingProxyType[str, Any] = MappingProxyType(
-    {"kappa": 1.0, "learning_rate": 1e-3, "batch_size": 64, "target_lag": 100}
+    {
+        "kappa": 1.0,
+        "learning_rate": 1e-3,
+        "batch_size": 64,
+        "target_lag": 100,
+        "acting_critic": "average",
+    }
 )
 
 #: By name, for ``q2opt train --preset NAME``.

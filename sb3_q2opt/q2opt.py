@@ -70,7 +70,7 @@ def _settle_policy_kwargs(model: Q2Opt) -> None:
     legacy = {k: model.__dict__.pop(k) for k in CEMConfig.KEYWORDS if k in model.__dict__}
     if legacy:
         legacy.setdefault("deterministic_seeding", "fixed")
-    if "acting_critic" not in vars(model.cem):  # saved before the setting existed: θ acted
+    if legacy or "acting_critic" not in vars(model.cem):  # saved before the setting: θ acted
         legacy.setdefault("acting_critic", "online")
     model.cem = CEMConfig.from_keywords({**model.cem.keywords(), **legacy})
     for key in _POLICY_SETTINGS + tuple(CEMConfig.KEYWORDS):
@@ -145,8 +145,9 @@ class Q2Opt(OffPolicyAlgorithm):
     :param policy_tau_sampling: q2f: "stratified" (default) or "uniform" τ''
     :param deterministic_seeding: "observation" (default) or "fixed": how deterministic CEM is
         seeded
-    :param acting_critic: "online" (default: θ, as the paper's agents) or "average" (θ̄1, the
-        Polyak average): the network the policy acts with (:class:`~sb3_q2opt.selector.CEMConfig`)
+    :param acting_critic: "average" (default: θ̄1, the Polyak average; docs/results.md 1f) or
+        "online" (θ, as the paper's agents): the network the policy acts with
+        (:class:`~sb3_q2opt.selector.CEMConfig`)
     :param kappa: Huber threshold κ: 1 (Dopamine's IQN); the paper's 0.002 barely learns at batch
         64 (docs/results.md). ``sb3_q2opt.presets.PAPER`` holds the paper's settings
     :param cem_iterations: CEM iterations (paper: 2)
@@ -205,7 +206,7 @@ class Q2Opt(OffPolicyAlgorithm):
         n_policy_quantiles: int = 8,
         policy_tau_sampling: str = "stratified",
         deterministic_seeding: str = "observation",
-        acting_critic: str = "online",
+        acting_critic: str = "average",
         kappa: float = 1.0,
         cem_iterations: int = 2,
         cem_samples: int = 64,

@@ -82,10 +82,11 @@ class CEMConfig:
         candidates) or "fixed" (the policy's seed alone: every call starts from the same
         candidates; models saved before this setting existed act this way)
     :param acting_critic: the network CEM maximises when the policy acts (``predict``, the
-        ε-greedy steps of training, a distributed collector): "online" (θ, the one trained every
-        gradient step; the paper's agents pull θ from the parameter server) or "average" (θ̄1,
-        the Polyak average of θ that the Bellman targets use: steadier from one gradient step to
-        the next; docs/results.md 1f). Models saved before this setting existed act with θ
+        ε-greedy steps of training, a distributed collector): "average" (default: θ̄1, the
+        Polyak average of θ that the Bellman targets use, steadier from one gradient step to the
+        next; it grasped more unseen objects with the same weights, docs/results.md 1f) or
+        "online" (θ, the one trained every gradient step; the paper's agents pull θ from the
+        parameter server). Models saved before this setting existed act with θ
     """
 
     iterations: int = 2
@@ -94,7 +95,7 @@ class CEMConfig:
     n_policy_quantiles: int = 8
     policy_tau_sampling: str = "stratified"
     deterministic_seeding: str = "observation"
-    acting_critic: str = "online"
+    acting_critic: str = "average"
 
     def __post_init__(self) -> None:
         check_tau_sampling(self.policy_tau_sampling)

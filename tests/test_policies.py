@@ -65,7 +65,8 @@ def test_q2f_needs_taus():
 def test_trunk_runs_once_per_state_in_cem():
     policy = make("q2f", cem_iterations=3)
     calls = []
-    policy.critic.features_extractor.register_forward_hook(lambda m, i, o: calls.append(i[0].shape))
+    trunk = policy.acting_critic.features_extractor
+    trunk.register_forward_hook(lambda m, i, o: calls.append(i[0].shape))
     policy.predict(np.zeros((4, 3), np.float32), deterministic=True)
     assert calls == [th.Size([4, 3])]
 
