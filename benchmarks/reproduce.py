@@ -240,6 +240,9 @@ class Config:
     episodes: int | None = None
     gradient_steps: int | None = None
     settings: list[str] = field(default_factory=list)
+    pretrain: str | None = None
+    data_path: str | None = None
+    pretrain_steps: int = 1000
     variants: list[str] = field(default_factory=list)
     risks: list[str] = field(default_factory=list)
 
@@ -255,7 +258,16 @@ class Config:
             "test_episodes": self.test_episodes,
             "set": self.settings,
             "quick": self.quick,
+            # only when given, so that folders made before the flag existed still match
+            **({"pretrain": self.pretrain_argv()} if self.pretrain else {}),
         }
+
+    def pretrain_argv(self) -> list[str]:
+        """learn_bingrasp.py's ``--pretrain`` flags: the replay starts with a dataset (none: [])."""
+        if not self.pretrain:
+            return []
+        argv = ["--pretrain", self.pretrain, "--pretrain-steps", str(self.pretrain_steps)]
+        return argv + (["--data-path", self.data_path] if self.data_path else [])
 
     def safety_settings(self) -> dict[str, Any]:
         return {
@@ -371,6 +383,7 @@ def train_job(cfg: Config, variant: str, risk: str | None, seed: int) -> Job:
         *("--eval-freq", str(cfg.eval_freq), "--eval-episodes", str(cfg.eval_episodes)),
         *("--test-episodes", str(cfg.test_episodes)),
         *("--threads", "1", "--no-progress", "--out", "."),
+        *cfg.pretrain_argv(),
         *("--set", *cfg.settings),
     ]
     spec = {"kind": "train", "key": key, "variant": variant, "risk": risk, "seed": seed}
@@ -1419,6 +1432,24 @@ def _positive(text: str) -> int:
     return value
 
 
+def _pretrain_config(args: argparse.Namespace, saved: dict[str, Any]) -> dict[str, Any]:
+    """Config's pretrain fields: the flags, else what the ``--out``'s runs were made with."""
+    if args.pretrain is None and (args.data_path or args.pretrain_steps):
+        raise UserError("--data-path and --pretrain-steps need --pretrain DATASET")
+    if args.pretrain is not None:
+        steps = 1000 if args.pretrain_steps is None else args.pretrain_steps
+        return {"pretrain": args.pretrain, "data_path": args.data_path, "pretrain_steps": steps}
+    flags = saved.get("pretrain") or []
+    given = dict(zip(flags[::2], flags[1::2], strict=True))
+    if not given:
+        return {}
+    return {
+        "pretrain": given["--pretrain"],
+        "data_path": given.get("--data-path"),
+        "pretrain_steps": int(given["--pretrain-steps"]),
+    }
+
+
 def parse_args(argv: Sequence[str] | None = None) -> Config:
     parser = _Parser(
         prog="reproduce.py",
@@ -1463,6 +1494,17 @@ def parse_args(argv: Sequence[str] | None = None) -> Config:
         )
         p.add_argument(
             "--risks", nargs="+", default=None, help="distortions (the paper's 8; --quick: 3)"
+        )
+        p.add_argument(
+            "--pretrain",
+            default=None,
+            metavar="DATASET",
+            help="training runs start their replay with this Minari dataset and train on it "
+            "first (learn_bingrasp.py --pretrain)",
+        )
+        p.add_argument("--data-path", default=None, help="where --pretrain's dataset lives")
+        p.add_argument(
+            "--pretrain-steps", type=_positive, default=None, help="offline steps first (1000)"
         )
         p.add_argument("--objects", type=_positive, help="safety: objects per bin (6)")
         p.add_argument("--attempts", type=_positive, help="safety: attempts per round (6)")
@@ -1529,6 +1571,7 @@ def parse_args(argv: Sequence[str] | None = None) -> Config:
         episodes=pick("episodes"),
         gradient_steps=pick("gradient_steps"),
         settings=settings,
+        **_pretrain_config(args, saved),
         variants=list(dict.fromkeys(variants)),
         risks=list(dict.fromkeys(risks)),
     )

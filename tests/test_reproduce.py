@@ -189,6 +189,7 @@ def test_other_settings_in_the_same_out_are_refused(pipeline, capsys):
         (["variants", "--seeds", "0", "--risks", "cvar(0.4)"], "--risks is for the risk"),
         (["variants", "--seeds", "0", "--set", "kappa"], "settings are KEY=VALUE"),
         (["safety", "--seeds", "0", "--rounds", "0"], "expected an integer >= 1"),
+        (["variants", "--seeds", "0", "--data-path", "d"], "need --pretrain DATASET"),
         ([], "name an experiment"),
     ],
 )
@@ -295,3 +296,20 @@ def test_a_stale_lock_is_taken_and_a_live_one_is_not(tmp_path):
     finally:
         alive.kill()
         alive.wait()
+
+
+def test_pretrain_flags_reach_every_training_run_and_are_remembered_by_the_out(tmp_path):
+    argv = ["variants", "--seeds", "0", "--variants", "q2f", "--out", str(tmp_path)]
+    flags = ["--pretrain", "probe/x-v0", "--data-path", "runs/cache", "--pretrain-steps", "500"]
+    cfg = reproduce.parse_args([*argv, *flags])
+    ((job,),) = reproduce.plan(cfg)  # variants: one stage, one training run
+    a = job.spec["argv"]
+    assert a[a.index("--pretrain") + 1] == "probe/x-v0"
+    assert a[a.index("--data-path") + 1] == "runs/cache"
+    assert a[a.index("--pretrain-steps") + 1] == "500" and a.index("--pretrain") < a.index("--set")
+    reproduce.check_settings(tmp_path, "train", cfg.train_settings())
+    again = reproduce.parse_args(argv)  # the --out's runs were made with them
+    assert again.pretrain_argv() == cfg.pretrain_argv() and again.pretrain_steps == 500
+    plain = reproduce.parse_args(["variants", "--seeds", "0", "--out", str(tmp_path / "new")])
+    assert plain.pretrain_argv() == [] and "pretrain" not in plain.train_settings()
+    assert "--pretrain" not in reproduce.plan(plain)[0][0].spec["argv"]
