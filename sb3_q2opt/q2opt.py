@@ -67,12 +67,14 @@ def _settle_policy_kwargs(model: Q2Opt) -> None:
     Models saved before :class:`CEMConfig` existed hold the CEM settings as plain attributes
     (and in their ``policy_kwargs``) and acted deterministically from a fixed seed.
     """
-    legacy = {k: model.__dict__.pop(k) for k in CEMConfig.KEYWORDS if k in model.__dict__}
-    if legacy:
-        legacy.setdefault("deterministic_seeding", "fixed")
-    if legacy or "acting_critic" not in vars(model.cem):  # saved before the setting: θ acted
-        legacy.setdefault("acting_critic", "online")
-    model.cem = CEMConfig.from_keywords({**model.cem.keywords(), **legacy})
+    # as attributes: an old layout's saved settings, or ``Q2Opt.load(path, cem_samples=...)``
+    given = {k: model.__dict__.pop(k) for k in CEMConfig.KEYWORDS if k in model.__dict__}
+    if given and any(k in model.policy_kwargs for k in CEMConfig.KEYWORDS):  # the old layout
+        given.setdefault("deterministic_seeding", "fixed")
+        given.setdefault("acting_critic", "online")
+    elif "acting_critic" not in vars(model.cem):  # saved before the setting existed: θ acted
+        given.setdefault("acting_critic", "online")
+    model.cem = CEMConfig.from_keywords({**model.cem.keywords(), **given})
     for key in _POLICY_SETTINGS + tuple(CEMConfig.KEYWORDS):
         model.policy_kwargs.pop(key, None)
     model.policy_kwargs.update(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -159,6 +160,10 @@ def test_acting_critic_survives_save_load_and_older_models_act_with_theta(
     assert loaded.acting_critic == "average" and loaded.policy.acting_critic is not None
     assert loaded.policy.acting_critic is loaded.policy.critic_target1
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], before)
+    # chosen at load time, the rest of the CEM settings as saved
+    theta = Q2Opt.load(tmp_path / "a.zip", acting_critic="online")
+    assert theta.policy.acting_critic is theta.policy.critic
+    assert theta.cem == replace(loaded.cem, acting_critic="online")
     # a model whose CEM settings were saved before the field existed acted with θ, and still does
     object.__delattr__(loaded.cem, "acting_critic")
     _settle_policy_kwargs(loaded)
