@@ -10,7 +10,10 @@ targets and losses as online) and scores it after every ``--checkpoints`` count 
 steps on ``learn_bingrasp.py``'s test episodes (reset seeds seed + 2, ...), acting through θ̄1
 and θ, beside the scripted policy on the same episodes.
 
-    python benchmarks/offline_start.py --pretrain probe/bingrasp_v1_rgb_wrist_proprio_64px_scripted2000_eps20_s0-v0 --data-path runs/probe_cache --obs-mode rgb_wrist_proprio --seeds 0 1 --checkpoints 1000 2000 4000 8000 --set kappa=1.0 learning_rate=0.001 target_lag=100
+    python benchmarks/offline_start.py \
+        --pretrain probe/bingrasp_v1_rgb_wrist_proprio_64px_scripted2000_eps20_s0-v0 \
+        --data-path runs/probe_cache --obs-mode rgb_wrist_proprio --seeds 0 1 \
+        --checkpoints 1000 2000 4000 8000 --set kappa=1.0 learning_rate=0.001 target_lag=100
 
 Prints one line per (seed, checkpoint); ``--out DIR`` also keeps each checkpoint's model and a
 csv of the lines.

@@ -1,0 +1,143 @@
+"""Where does a policy close, and why do its episodes fail?  Privileged facts at every close.
+
+A probe for issue 11: the weak seeds of the wrist + scripted-data protocol close on nothing in
+0.6-0.8 of their test episodes (docs/results.md 1e/1f). Either they close where nothing is (the
+*where* of the grasp: far from every object, or in mid-air) or they close next to an object and
+miss it (the *judgement* of the close). This runs each saved model (and the scripted policy) on
+``learn_bingrasp.py``'s unseen-object test episodes (reset seeds model seed + 2, ...) and, at
+every step that closes an open gripper, reads what the simulator knows: the horizontal distance
+from the tool centre point to the nearest object centre and the height above the bin floor.
+Prints per policy: success; failed episodes by kind (never closed / every close on nothing /
+held something, then opened again / held to the end and lost it in the lift); and the closes:
+how many, share on nothing, share in mid-air (above 5 cm), median distance of closes that held
+and of closes on nothing.
+
+    python benchmarks/close_anatomy.py --obs-mode rgb_wrist_proprio runs/.../qtopt/model.zip ...
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import grasp_gym  # noqa: F401 - registers BinGrasp-v1
+from grasp_gym.envs.bin_grasp import BIN_FLOOR_Z
+from q2opt.evaluation import EMPTY_CLOSURE, GRIPPER_DIM, evaluate, success_rate
+from sb3_q2opt import Q2Opt
+from sb3_q2opt.protocol import make_named_policy
+
+#: A close above this height (m above the bin floor) cannot reach a resting object.
+MID_AIR = 0.05
+
+
+class CloseFacts(gym.Wrapper):
+    """Adds ``info["close"] = (distance_m, height_m)`` to every step whose action closes an open
+    gripper (read before the step moves anything)."""
+
+    def step(self, action: Any):
+        base = self.env.unwrapped
+        facts = None
+        if np.asarray(action).reshape(-1)[GRIPPER_DIM] > 0 and not base.robot.closed:
+            tcp = base.robot.tcp()
+            centres = np.array([base.sim.base_pose(n)[0] for n in base.object_names])
+            d = np.linalg.norm(centres[:, :2] - tcp[:2], axis=1) if len(centres) else [np.inf]
+            height = float(tcp[2]) - BIN_FLOOR_Z  # as the state's height
+            facts = (float(np.min(d)), height)
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if facts is not None:
+            info = {**info, "close": facts}
+        return obs, reward, terminated, truncated, info
+
+
+def anatomy(episodes: list) -> dict[str, float]:
+    """Failure kinds and close statistics of finished episodes (see the module docstring)."""
+    kinds = {
+        "never closed": 0,
+        "closed only on nothing": 0,
+        "held, re-opened": 0,
+        "held to the end, lost": 0,
+    }
+    held_d, empty_d, heights, n_empty = [], [], [], 0
+    for ep in episodes:
+        closes, last_held = [], None
+        for t, info in enumerate(ep.infos[1:]):
+            if "close" in info:
+                d, h = info["close"]
+                empty = info.get("finger_closure", 0.0) > EMPTY_CLOSURE
+                closes.append(empty)
+                last_held = last_held if empty else t
+                heights.append(h)
+                (empty_d if empty else held_d).append(d)
+                n_empty += empty
+        if ep.success:
+            continue
+        if not closes:
+            kinds["never closed"] += 1
+        elif all(closes):
+            kinds["closed only on nothing"] += 1
+        elif (np.asarray(ep.actions)[last_held + 1 :, GRIPPER_DIM] <= 0).any():
+            kinds["held, re-opened"] += 1  # let go of what it held
+        else:
+            kinds["held to the end, lost"] += 1  # closed at the end: slipped out in the lift
+    n = len(episodes)
+    n_closes = len(heights)
+    return {
+        "success": success_rate(episodes),
+        **{k: v / n for k, v in kinds.items()},
+        "closes per episode": n_closes / n,
+        "on nothing": n_empty / n_closes if n_closes else float("nan"),
+        "mid-air": float(np.mean(np.array(heights) > MID_AIR)) if n_closes else float("nan"),
+        "distance held (cm)": float(np.median(held_d)) * 100 if held_d else float("nan"),
+        "distance on nothing (cm)": float(np.median(empty_d)) * 100 if empty_d else float("nan"),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("models", nargs="*", help="saved Q2Opt models (.zip)")
+    parser.add_argument("--env", default="BinGrasp-v1")
+    parser.add_argument("--obs-mode", default="rgb_wrist_proprio")
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument(
+        "--scripted-seeds",
+        type=int,
+        nargs="*",
+        default=[0, 1],
+        help="the scripted policy on the test episodes of these model seeds",
+    )
+    parser.add_argument(
+        "--acting-critic", choices=["online", "average"], help="default: each model's own"
+    )
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    env = CloseFacts(
+        gym.make(args.env, image_size=args.image_size, obs_mode=args.obs_mode, object_split="test")
+    )
+    rows = []
+    for seed in args.scripted_seeds:
+        policy = make_named_policy(env, "scripted", seed + 2)
+        rows.append(
+            (
+                f"scripted (seed {seed}'s episodes)",
+                anatomy(evaluate(policy, env, args.episodes, seed + 2)),
+            )
+        )
+    for path in args.models:
+        overrides = {"acting_critic": args.acting_critic} if args.acting_critic else {}
+        model = Q2Opt.load(path, device="cpu", **overrides)
+        rows.append((path, anatomy(evaluate(model, env, args.episodes, (model.seed or 0) + 2))))
+    keys = list(rows[0][1]) if rows else []
+    print("policy | " + " | ".join(keys))
+    for name, row in rows:
+        print(name + " | " + " | ".join(f"{row[k]:.2f}" for k in keys), flush=True)
+    env.close()
+
+
+if __name__ == "__main__":
+    main()
