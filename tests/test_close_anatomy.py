@@ -1,0 +1,80 @@
+"""benchmarks/close_anatomy.py: failed episodes sorted by kind, close statistics, and the
+wrapper's privileged facts on a real BinGrasp step."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from sb3_q2opt.rollout import Episode
+
+_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "close_anatomy.py"
+_spec = importlib.util.spec_from_file_location("close_anatomy", _PATH)
+close_anatomy = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(close_anatomy)
+
+OPEN, CLOSE = -1.0, 1.0
+
+
+def episode(steps, success):
+    """steps: (gripper command, close facts or None, closure after the step) per step."""
+    actions = np.zeros((len(steps), 6), np.float32)
+    infos = [{}]
+    for t, (grip, facts, closure) in enumerate(steps):
+        actions[t, 4] = grip
+        info = {"finger_closure": closure}
+        if facts is not None:
+            info["close"] = facts
+        infos.append(info)
+    infos[-1]["is_success"] = success
+    n = len(steps)
+    return Episode(actions, np.zeros(n), np.zeros(n, bool), np.zeros(n, bool), infos)
+
+
+def test_failures_are_sorted_by_kind_and_closes_counted():
+    eps = [
+        # success: a close 1 cm from an object at the floor that held
+        episode([(OPEN, None, 0.0), (CLOSE, (0.01, 0.01), 0.5)], True),
+        # never closed
+        episode([(OPEN, None, 0.0)], False),
+        # closed on nothing in mid-air, re-opened, closed on nothing at the floor
+        episode([(CLOSE, (0.06, 0.10), 1.0), (OPEN, None, 0.0), (CLOSE, (0.04, 0.0), 1.0)], False),
+        # held something, then let go
+        episode([(CLOSE, (0.03, 0.0), 0.6), (OPEN, None, 0.0)], False),
+        # held to the end and lost it in the lift
+        episode([(CLOSE, (0.05, 0.0), 0.7), (CLOSE, None, 0.7)], False),
+    ]
+    row = close_anatomy.anatomy(eps)
+    assert row["success"] == pytest.approx(0.2)
+    for kind in ("never closed", "closed only on nothing", "held, re-opened"):
+        assert row[kind] == pytest.approx(0.2), kind
+    assert row["held to the end, lost"] == pytest.approx(0.2)
+    assert row["closes per episode"] == pytest.approx(5 / 5)
+    assert row["on nothing"] == pytest.approx(2 / 5)
+    assert row["mid-air"] == pytest.approx(1 / 5)
+    assert row["distance held (cm)"] == pytest.approx(3.0)  # median of 1, 3, 5 cm
+    assert row["distance on nothing (cm)"] == pytest.approx(5.0)  # median of 6, 4 cm
+
+
+def test_wrapper_reads_the_distance_and_height_at_a_close_only():
+    import grasp_gym  # noqa: F401 - registers BinGrasp-v1
+
+    env = close_anatomy.CloseFacts(gym.make("BinGrasp-v1", image_size=32, obs_mode="rgb_proprio"))
+    env.reset(seed=3)
+    base = env.unwrapped
+    _, _, _, _, info = env.step(np.array([0, 0, -1, 0, OPEN, -1], np.float32))
+    assert "close" not in info
+    tcp = base.robot.tcp()
+    centres = np.array([base.sim.base_pose(n)[0] for n in base.object_names])
+    expected = np.min(np.linalg.norm(centres[:, :2] - tcp[:2], axis=1))
+    _, _, _, _, info = env.step(np.array([0, 0, 0, 0, CLOSE, -1], np.float32))
+    distance, height = info["close"]
+    assert distance == pytest.approx(expected)
+    assert 0.0 <= height < 0.3
+    _, _, _, _, info = env.step(np.array([0, 0, 0, 0, CLOSE, -1], np.float32))
+    assert "close" not in info  # already closed: not a new close
+    env.close()
