@@ -62,6 +62,7 @@ def anatomy(episodes: list) -> dict[str, float]:
         "held to the end, lost": 0,
     }
     held_d, empty_d, heights, n_empty = [], [], [], 0
+    after = {True: ([], []), False: ([], [])}  # success: (steps, mean |xy| after the last hold)
     for ep in episodes:
         closes, last_held = [], None
         for t, info in enumerate(ep.infos[1:]):
@@ -73,13 +74,21 @@ def anatomy(episodes: list) -> dict[str, float]:
                 heights.append(h)
                 (empty_d if empty else held_d).append(d)
                 n_empty += empty
+        actions = np.asarray(ep.actions)
+        kept = last_held is not None and not (actions[last_held + 1 :, GRIPPER_DIM] <= 0).any()
+        if kept:  # held to the end: what the policy did with it, by outcome
+            moves = actions[last_held + 1 :, :2]
+            after[bool(ep.success)][0].append(len(moves))
+            after[bool(ep.success)][1].append(
+                np.linalg.norm(moves, axis=1).mean() if len(moves) else 0.0
+            )
         if ep.success:
             continue
         if not closes:
             kinds["never closed"] += 1
         elif all(closes):
             kinds["closed only on nothing"] += 1
-        elif (np.asarray(ep.actions)[last_held + 1 :, GRIPPER_DIM] <= 0).any():
+        elif not kept:
             kinds["held, re-opened"] += 1  # let go of what it held
         else:
             kinds["held to the end, lost"] += 1  # closed at the end: slipped out in the lift
@@ -93,7 +102,19 @@ def anatomy(episodes: list) -> dict[str, float]:
         "mid-air": float(np.mean(np.array(heights) > MID_AIR)) if n_closes else float("nan"),
         "distance held (cm)": float(np.median(held_d)) * 100 if held_d else float("nan"),
         "distance on nothing (cm)": float(np.median(empty_d)) * 100 if empty_d else float("nan"),
+        **{
+            f"steps after the hold, {name}": _mean(after[ok][0])
+            for ok, name in ((True, "success"), (False, "lost"))
+        },
+        **{
+            f"|xy| after the hold, {name}": _mean(after[ok][1])
+            for ok, name in ((True, "success"), (False, "lost"))
+        },
     }
+
+
+def _mean(values: list) -> float:
+    return float(np.mean(values)) if values else float("nan")
 
 
 def main() -> None:

@@ -48,6 +48,7 @@ def test_failures_are_sorted_by_kind_and_closes_counted():
         # held to the end and lost it in the lift
         episode([(CLOSE, (0.05, 0.0), 0.7), (CLOSE, None, 0.7)], False),
     ]
+    eps[-1].actions[1, :2] = (0.6, 0.8)  # dragged what it held 1 step of max_translation
     row = close_anatomy.anatomy(eps)
     assert row["success"] == pytest.approx(0.2)
     for kind in ("never closed", "closed only on nothing", "held, re-opened"):
@@ -58,6 +59,10 @@ def test_failures_are_sorted_by_kind_and_closes_counted():
     assert row["mid-air"] == pytest.approx(1 / 5)
     assert row["distance held (cm)"] == pytest.approx(3.0)  # median of 1, 3, 5 cm
     assert row["distance on nothing (cm)"] == pytest.approx(5.0)  # median of 6, 4 cm
+    assert row["steps after the hold, success"] == 0  # the close was its last step
+    assert row["steps after the hold, lost"] == 1
+    assert row["|xy| after the hold, success"] == 0
+    assert row["|xy| after the hold, lost"] == pytest.approx(1.0)
 
 
 def test_wrapper_reads_the_distance_and_height_at_a_close_only():
