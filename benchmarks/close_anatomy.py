@@ -129,7 +129,8 @@ def main() -> None:
         type=int,
         nargs="*",
         default=[0, 1],
-        help="the scripted policy on the test episodes of these model seeds",
+        help="the scripted policy on the test episodes of these model seeds (none: no scripted "
+        "rows; give the models first)",
     )
     parser.add_argument(
         "--acting-critic", choices=["online", "average"], help="default: each model's own"
