@@ -53,6 +53,26 @@ class CloseFacts(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
+class StopOnHold:
+    """A policy's own actions, except that once the fingers hold something (the state's gripper
+    command is closed and its measured closure is below :data:`EMPTY_CLOSURE`) it stops at once:
+    no move, gripper closed, terminate. A probe of whether a policy's holds are good and its
+    later moves lose them."""
+
+    def __init__(self, policy: Any) -> None:
+        self.policy = policy
+
+    def predict(self, obs: Any, state: Any = None, episode_start: Any = None, deterministic=True):
+        action, state = self.policy.predict(
+            obs, state=state, episode_start=episode_start, deterministic=deterministic
+        )
+        command, closure = np.asarray(obs["state"])[:2]
+        if command > 0.5 and closure < EMPTY_CLOSURE:
+            action = np.array(action, dtype=np.float32, copy=True)
+            action[:4], action[GRIPPER_DIM], action[5] = 0.0, 1.0, 1.0
+        return action, state
+
+
 def anatomy(episodes: list) -> dict[str, float]:
     """Failure kinds and close statistics of finished episodes (see the module docstring)."""
     kinds = {
@@ -135,8 +155,15 @@ def main() -> None:
     parser.add_argument(
         "--acting-critic", choices=["online", "average"], help="default: each model's own"
     )
+    parser.add_argument(
+        "--stop-on-hold",
+        action="store_true",
+        help="also run each model stopping at once whenever it holds something (StopOnHold)",
+    )
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
+    if args.stop_on_hold and args.obs_mode == "rgb":
+        parser.error("--stop-on-hold reads the gripper state: it needs an obs mode with a state")
     torch.set_num_threads(args.threads)
     env = CloseFacts(
         gym.make(args.env, image_size=args.image_size, obs_mode=args.obs_mode, object_split="test")
@@ -153,7 +180,15 @@ def main() -> None:
     for path in args.models:
         overrides = {"acting_critic": args.acting_critic} if args.acting_critic else {}
         model = Q2Opt.load(path, device="cpu", **overrides)
-        rows.append((path, anatomy(evaluate(model, env, args.episodes, (model.seed or 0) + 2))))
+        seed = (model.seed or 0) + 2
+        rows.append((path, anatomy(evaluate(model, env, args.episodes, seed))))
+        if args.stop_on_hold:
+            rows.append(
+                (
+                    f"{path}, stop on hold",
+                    anatomy(evaluate(StopOnHold(model), env, args.episodes, seed)),
+                )
+            )
     keys = list(rows[0][1]) if rows else []
     print("policy | " + " | ".join(keys))
     for name, row in rows:

@@ -83,3 +83,19 @@ def test_wrapper_reads_the_distance_and_height_at_a_close_only():
     _, _, _, _, info = env.step(np.array([0, 0, 0, 0, CLOSE, -1], np.float32))
     assert "close" not in info  # already closed: not a new close
     env.close()
+
+
+class _Fixed:
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        return np.array([0.5, -0.5, 0.2, 0.1, 1.0, -1.0], np.float32), state
+
+
+@pytest.mark.parametrize(
+    ("gripper_state", "stops"),
+    [((1.0, 0.5), True), ((1.0, 0.99), False), ((0.0, 0.0), False)],  # hold / empty / open
+)
+def test_stop_on_hold_terminates_in_place_only_while_holding(gripper_state, stops):
+    obs = {"state": np.array([*gripper_state, 0.02, 10.0], np.float32)}
+    action, _ = close_anatomy.StopOnHold(_Fixed()).predict(obs)
+    expected = [0, 0, 0, 0, 1, 1] if stops else [0.5, -0.5, 0.2, 0.1, 1.0, -1.0]
+    np.testing.assert_allclose(action, expected)
