@@ -19,7 +19,7 @@ import gymnasium as gym
 import torch
 
 import grasp_gym  # noqa: F401 - registers BinGrasp-v1
-from q2opt.evaluation import evaluate, regrasp_after_empty_close, success_rate
+from q2opt.evaluation import acting_through, evaluate, regrasp_after_empty_close, success_rate
 from sb3_q2opt import Q2Opt
 
 
@@ -60,9 +60,9 @@ def main() -> None:
                 model.policy.selector.cem.action_dim, model.policy.binary_action_dims
             )
         for critic in args.critics:
-            model.policy.cem_config = replace(model.policy.cem_config, acting_critic=critic)
             name = {"online": "θ", "average": "θ̄1"}[critic]
-            eps = evaluate(model, env, args.episodes, seed=(model.seed or 0) + 2)
+            with acting_through(model, critic):
+                eps = evaluate(model, env, args.episodes, seed=(model.seed or 0) + 2)
             empty, regrasp = regrasp_after_empty_close(eps)
             length = sum(len(e) for e in eps) / len(eps)
             print(

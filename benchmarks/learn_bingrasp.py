@@ -33,7 +33,6 @@ import json
 import math
 import os
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +45,7 @@ from stable_baselines3.common.logger import configure
 import grasp_gym  # noqa: F401 - registers BinGrasp-v0 / -v1
 from q2opt.evaluation import (
     EvalCsvCallback,
+    acting_through,
     evaluate,
     regrasp_after_empty_close,
     scripted_success,
@@ -120,12 +120,11 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
     # the same weights acting through the other network (θ or θ̄1; docs/results.md 1f)
     acting = model.policy.cem_config.acting_critic
     other = "average" if acting == "online" else "online"
-    model.policy.cem_config = replace(model.policy.cem_config, acting_critic=other)
-    by_critic = {
-        acting: test,
-        other: success_rate(evaluate(model, test_env, args.test_episodes, test_seed)),
-    }
-    model.policy.cem_config = replace(model.policy.cem_config, acting_critic=acting)
+    with acting_through(model, other):
+        by_critic = {
+            acting: test,
+            other: success_rate(evaluate(model, test_env, args.test_episodes, test_seed)),
+        }
     empty_close, regrasp = regrasp_after_empty_close(test_episodes)
     steps, train_success = _rollout_curve(run_dir)
     after = [y for x, y in zip(steps, train_success, strict=True) if x >= args.no_collapse_after]

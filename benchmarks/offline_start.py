@@ -24,14 +24,19 @@ from __future__ import annotations
 import argparse
 import csv
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import gymnasium as gym
 import torch
 
 import grasp_gym  # noqa: F401 - registers BinGrasp-v1
-from q2opt.evaluation import evaluate, regrasp_after_empty_close, scripted_success, success_rate
+from q2opt.evaluation import (
+    acting_through,
+    evaluate,
+    regrasp_after_empty_close,
+    scripted_success,
+    success_rate,
+)
 from q2opt.recipe import parse_settings
 from sb3_q2opt import Q2Opt, datasets
 
@@ -95,8 +100,8 @@ def main() -> None:
                 model.save(out / f"{args.variant}_s{seed}_{n}.zip")
             acting = model.policy.cem_config.acting_critic
             for critic in (acting, "online" if acting == "average" else "average"):
-                model.policy.cem_config = replace(model.policy.cem_config, acting_critic=critic)
-                eps = evaluate(model, test_env, args.episodes, seed + 2)
+                with acting_through(model, critic):
+                    eps = evaluate(model, test_env, args.episodes, seed + 2)
                 empty, regrasp = regrasp_after_empty_close(eps)
                 row = {
                     "variant": args.variant,
@@ -112,7 +117,6 @@ def main() -> None:
                 }
                 rows.append(row)
                 print(" | ".join(str(row[k]) for k in FIELDS), flush=True)
-            model.policy.cem_config = replace(model.policy.cem_config, acting_critic=acting)
     if out:
         with open(out / "offline_start.csv", "w", newline="") as fh:
             w = csv.DictWriter(fh, fieldnames=FIELDS)

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import csv
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +26,7 @@ from sb3_q2opt.rollout import Episode, run_episodes
 
 __all__ = [
     "EVAL_CSV_FIELDS",
+    "acting_through",
     "EvalCsvCallback",
     "evaluate",
     "plot_learning_curve",
@@ -73,6 +76,26 @@ def regrasp_after_empty_close(episodes: Sequence[Episode]) -> tuple[float, float
             regrasped += bool((~close[misses[0] + 1 :]).any())
     n = len(episodes)
     return (empty / n if n else float("nan")), (regrasped / empty if empty else float("nan"))
+
+
+@contextmanager
+def acting_through(model: Any, critic: str) -> Iterator[Any]:
+    """Inside the block, a ``Q2Opt`` model's policy acts through ``critic`` — "online" (θ) or
+    "average" (θ̄1) — and afterwards through the network it acted with before.
+
+        with acting_through(model, "online"):
+            episodes = evaluate(model, env, 100, seed=2)
+
+    :param model: a ``Q2Opt`` model
+    :param critic: "online" or "average"
+    :raises ValueError: another name (from :class:`~sb3_q2opt.selector.CEMConfig`)
+    """
+    saved = model.policy.cem_config
+    model.policy.cem_config = replace(saved, acting_critic=critic)
+    try:
+        yield model
+    finally:
+        model.policy.cem_config = saved
 
 
 def evaluate(

@@ -53,3 +53,18 @@ def test_rejects_vec_env_and_other_envs(env):
         evaluate_without_replacement(ScriptedGraspPolicy(env), venv)
     with pytest.raises(ValueError, match="BinGrasp"):
         evaluate_without_replacement(ScriptedGraspPolicy(env), gym.make("CartPole-v1"))
+
+
+def test_acting_through_switches_the_network_and_restores_it(reach_env):
+    from q2opt.evaluation import acting_through
+    from sb3_q2opt import Q2Opt
+
+    model = Q2Opt("MlpPolicy", reach_env(), variant="qtopt", learning_starts=0, seed=0)
+    assert model.policy.acting_critic is model.policy.critic_target1  # the default: θ̄1
+    with acting_through(model, "online") as m:
+        assert m is model and model.policy.acting_critic is model.policy.critic
+    assert model.policy.acting_critic is model.policy.critic_target1
+    with pytest.raises(ValueError):
+        with acting_through(model, "neither"):
+            pass
+    assert model.policy.cem_config.acting_critic == "average"  # a bad name changes nothing
