@@ -15,7 +15,9 @@ of its settings (``--learning-rate`` etc. are shorthands), for the ablations.
 Writes ``<out>/results.md`` (the table), ``<out>/results.json`` (the same, for ``--combine``),
 ``<out>/<variant>/eval.csv``, ``<out>/<variant>/model.zip`` (the final model) and
 ``best_model.zip`` (the checkpoint with the highest evaluation success rate on train objects;
-the table scores both on the test objects), and a plot of all learning curves,
+the table scores both on the test objects), with ``--checkpoint-freq N`` the model every N env
+steps under ``<out>/<variant>/checkpoints/`` (SB3's ``CheckpointCallback``), and a plot of all
+learning curves,
 ``<out>/learning_curves.png``.
 Variants run as separate processes (one per core) are put into one table and one plot afterwards
 with ``--combine``:
@@ -38,7 +40,7 @@ from typing import Any
 
 import gymnasium as gym
 import torch
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 
@@ -110,7 +112,14 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
         seed=args.seed + 1,
         callback_after_eval=KeepBestSuccess(run_dir / "best_model.zip"),
     )
-    model.learn(total_timesteps=args.timesteps, callback=rows, progress_bar=not args.no_progress)
+    callbacks: list[BaseCallback] = [rows]
+    if args.checkpoint_freq:  # models along the way, for close_anatomy.py / acting_critic.py
+        callbacks.append(CheckpointCallback(args.checkpoint_freq, str(run_dir / "checkpoints")))
+    model.learn(
+        total_timesteps=args.timesteps,
+        callback=CallbackList(callbacks),
+        progress_bar=not args.no_progress,
+    )
     train_s = time.time() - t0
     model.save(run_dir / "model.zip")
     test_env = gym.make(args.env, **test_kwargs)
@@ -268,8 +277,10 @@ def plot(results: list[dict], scripted: float, path: Path) -> None:
 
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 3.8), dpi=100, sharey=True)
     for r in results:
-        with open(r["csv"]) as fh:
-            rows = list(csv.DictReader(fh))
+        rows = []  # no eval.csv when --timesteps < --eval-freq: the run had no evaluation
+        if Path(r["csv"]).is_file():
+            with open(r["csv"]) as fh:
+                rows = list(csv.DictReader(fh))
         (line,) = ax.plot(
             [int(x["timesteps"]) for x in rows],
             [float(x["success_rate"]) for x in rows],
@@ -339,6 +350,12 @@ def main() -> None:
     )
     p.add_argument("--eval-freq", type=int, default=1000)
     p.add_argument("--eval-episodes", type=int, default=20)
+    p.add_argument(
+        "--checkpoint-freq",
+        type=int,
+        default=0,
+        help="also save the model every N env steps (<variant>/checkpoints/rl_model_<N>_steps.zip)",
+    )
     p.add_argument("--test-episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/learn_bingrasp")
@@ -356,6 +373,8 @@ def main() -> None:
         return
     if args.pretrain_steps < 0 or (args.pretrain_steps and not args.pretrain):
         p.error("--pretrain-steps needs --pretrain DATASET and is an int >= 0")
+    if args.checkpoint_freq < 0:
+        p.error(f"--checkpoint-freq must be >= 0 env steps, got {args.checkpoint_freq}")
     if args.threads:
         torch.set_num_threads(args.threads)
     out = Path(args.out)
