@@ -3,8 +3,8 @@
 On a terminal the ``q2opt`` command shows tqdm/rich progress bars (SB3's ``progress_bar=True``);
 in a log file or a pipe those print nothing useful (or one endless ``\\r`` line), so there it
 prints a line like ``q2opt train: 500/3000 env steps (17%), 12.3 env steps/s, 25 episodes,
-success 0.24, 41 s`` every ``every`` units of work or ``every_s`` seconds, whichever
-comes first.
+success 0.24, 7.1 steps/episode, 41 s`` every ``every`` units of work or ``every_s`` seconds,
+whichever comes first.
 """
 
 from __future__ import annotations
@@ -19,7 +19,8 @@ __all__ = ["ProgressLine", "ProgressLogCallback"]
 
 
 class ProgressLine:
-    """Prints ``label: done/total unit (pct), rate, [episodes, success,] elapsed`` when due.
+    """Prints ``label: done/total unit (pct), rate, [episodes, success, length,] elapsed``
+    when due.
 
     :param label: what is running, e.g. ``"q2opt train"``
     :param total: the amount of work of the whole run (None: unknown)
@@ -56,6 +57,7 @@ class ProgressLine:
         *,
         episodes: int | None = None,
         success: float | None = None,
+        length: float | None = None,
         force: bool = False,
     ) -> bool:
         """Print a line if one is due (or ``force``) and work was done since the last one.
@@ -63,6 +65,7 @@ class ProgressLine:
         :param done: work done so far (absolute, in ``unit``)
         :param episodes: episodes finished so far (None: not shown)
         :param success: a success rate to show (None: not shown)
+        :param length: the mean length of the episodes behind ``success`` (None: not shown)
         :param force: print now (e.g. at the end), unless nothing was done since the last line
         :return: whether a line was printed
         """
@@ -71,10 +74,17 @@ class ProgressLine:
         if done <= self._last_done or not (due or force):
             return False
         self._last_done, self._last_time = done, now
-        self._write(self.format(done, now - self._start, episodes, success))
+        self._write(self.format(done, now - self._start, episodes, success, length))
         return True
 
-    def format(self, done: int, elapsed: float, episodes: int | None, success: float | None) -> str:
+    def format(
+        self,
+        done: int,
+        elapsed: float,
+        episodes: int | None,
+        success: float | None,
+        length: float | None = None,
+    ) -> str:
         """The line for ``done`` units after ``elapsed`` seconds."""
         of = "" if self.total is None else f"/{self.total}"
         pct = f" ({100.0 * done / self.total:.0f}%)" if self.total else ""
@@ -83,6 +93,8 @@ class ProgressLine:
             parts.append(f"{episodes} episodes")
         if success is not None:
             parts.append(f"success {success:.2f}")
+        if length is not None:  # 0.00 over 1-step episodes (stopping at once) is not 0.00 over 20
+            parts.append(f"{length:.1f} steps/episode")
         parts.append(f"{elapsed:.0f} s")
         return f"{self.label}: " + ", ".join(parts)
 
@@ -96,7 +108,9 @@ class ProgressLogCallback(BaseCallback):
 
     Online it counts env steps (``num_timesteps``), finished episodes and the success rate of
     the last ``window`` of them (``info["is_success"]``); offline (``count="calls"``) it counts
-    ``on_step`` calls, which ``learn_offline`` makes once per gradient step.
+    ``on_step`` calls, which ``learn_offline`` makes once per gradient step. Beside the recent
+    success it shows the mean length of the same episodes, where the env is wrapped in SB3's
+    ``Monitor`` (``info["episode"]["l"]``; ``make_vec_env`` does it).
 
     :param total: the run's length (``total_timesteps`` or ``gradient_steps``)
     :param label: the line's label
@@ -127,6 +141,7 @@ class ProgressLogCallback(BaseCallback):
         self.line = ProgressLine(label, total, unit, every=every, every_s=every_s, write=write)
         self.episodes = 0
         self.recent: deque[bool] = deque(maxlen=window)
+        self.lengths: deque[int] = deque(maxlen=window)
 
     def _done(self) -> int:
         return self.num_timesteps if self.count == "timesteps" else self.n_calls
@@ -140,6 +155,8 @@ class ProgressLogCallback(BaseCallback):
                     self.episodes += 1
                     if "is_success" in info:
                         self.recent.append(bool(info["is_success"]))
+                    if isinstance(info.get("episode"), dict) and "l" in info["episode"]:
+                        self.lengths.append(int(info["episode"]["l"]))
         self._log(force=False)
         return True
 
@@ -149,9 +166,11 @@ class ProgressLogCallback(BaseCallback):
     def _log(self, force: bool) -> None:
         online = self.count == "timesteps"
         success = sum(self.recent) / len(self.recent) if self.recent else None
+        length = sum(self.lengths) / len(self.lengths) if self.lengths else None
         self.line.update(
             self._done(),
             episodes=self.episodes if online else None,
             success=success,
+            length=length,
             force=force,
         )

@@ -217,13 +217,17 @@ def test_progress_callback_counts_episodes_and_recent_success():
     lines: list[str] = []
     cb = ProgressLogCallback(10, every=5, write=lines.append, window=2)
     cb.num_timesteps = 0
-    for t, (done, success) in enumerate([(0, 0), (1, 1), (0, 0), (1, 0), (1, 0)], start=1):
+    steps = [(0, 0, 0), (1, 1, 2), (0, 0, 0), (1, 0, 2), (1, 0, 1)]  # done, success, length
+    for t, (done, success, length) in enumerate(steps, start=1):
         cb.num_timesteps = t
-        cb.locals = {"dones": np.array([bool(done)]), "infos": [{"is_success": bool(success)}]}
+        info = {"is_success": bool(success)}
+        if done:  # what SB3's Monitor adds at an episode's end
+            info["episode"] = {"r": 0.0, "l": length, "t": 0.0}
+        cb.locals = {"dones": np.array([bool(done)]), "infos": [info]}
         cb._on_step()
-    assert (cb.episodes, list(cb.recent)) == (3, [False, False])
+    assert (cb.episodes, list(cb.recent), list(cb.lengths)) == (3, [False, False], [2, 1])
     assert lines == ["q2opt train: 5/10 env steps (50%)" + lines[0].split("(50%)")[1]]
-    assert "3 episodes, success 0.00" in lines[0]
+    assert "3 episodes, success 0.00, 1.5 steps/episode, " in lines[0]
     with pytest.raises(ValueError, match="count"):
         ProgressLogCallback(10, count="episodes")
 
