@@ -78,8 +78,10 @@ class TinyImageEnv(gym.Env):
         truncate_at: int | None = None,
         step_delay: float = 0.0,
         interrupt_at_step: int | None = None,
+        slow_reset: float = 0.0,
     ):
         self.image_size = image_size
+        self.slow_reset = slow_reset  # half the episodes (by reset seed) start this many s late
         self.max_steps = max_steps
         self.truncate_at = truncate_at
         self.step_delay = step_delay
@@ -100,6 +102,8 @@ class TinyImageEnv(gym.Env):
         super().reset(seed=seed)
         self._base = self.np_random.integers(0, 256, self.observation_space.shape, dtype=np.uint8)
         self._t, self._x = 0, 0.0
+        if self.slow_reset and self.np_random.random() < 0.5:
+            time.sleep(self.slow_reset)
         return self._obs(), {}
 
     def step(self, action):
@@ -315,18 +319,25 @@ def test_collect_with_predict_object_epsilon_and_kwargs():
 
 
 def _collect_with_1_and_2_workers(env_id: str, name: str, **kwargs):
-    """Collect the same call with 1 and 2 workers; assert they hold the same episodes."""
+    """Collect the same call with 1 and 2 workers; assert they hold the same episodes, in the
+    same order (a replay filled from either is the same)."""
     kwargs = {"progress_bar": False, **kwargs}
     one = datasets.collect(env_id, dataset_id=f"tiny/{name}-v0", **kwargs)
     two = datasets.collect(env_id, dataset_id=f"tiny/{name}-v1", workers=2, **kwargs)
     assert two.total_episodes == one.total_episodes and two.total_steps == one.total_steps
-    for a, b in zip(_by_collection_index(one), _by_collection_index(two), strict=True):
+    for a, b in zip(_episodes(one), _episodes(two), strict=True):
         _assert_same_episode(a, b)
+    metas = list(two.storage.get_episode_metadata(two.episode_indices))
+    assert [m["collection_index"] for m in metas] == list(range(two.total_episodes))
     return one, two
 
 
 def test_two_workers_give_the_same_episodes():
     _, two = _collect_with_1_and_2_workers(IMAGE_ID, "w", policy="random", episodes=5, seed=11)
+    # some episodes start late, so two workers finish them out of order: still the same order
+    _collect_with_1_and_2_workers(
+        IMAGE_ID, "slow", env_kwargs={"slow_reset": 0.3}, policy="random", episodes=8, seed=3
+    )
     datasets.validate(two)
     metas = list(two.storage.get_episode_metadata(range(5)))
     assert sorted(m["worker"] for m in metas)[-1] <= 1
@@ -399,24 +410,11 @@ def test_sigkill_keeps_finished_episodes_and_dataset_loads(datasets_path, worker
     ref = datasets.collect(
         IMAGE_ID, policy="random", episodes=n, dataset_id="tiny/kill-v1", seed=2, progress_bar=False
     )
-    got = {e.rewards.tobytes() + e.observations.tobytes(): e for e in _by_collection_index(ds)}
-    if workers == 1:
-        for a, b in zip(_episodes(ds), _episodes(ref), strict=True):
-            _assert_same_episode(a, b)
-    else:  # two workers finish episodes out of order; each kept one equals its reference
-        ref_by_index = _by_collection_index(
-            datasets.collect(
-                IMAGE_ID,
-                policy="random",
-                episodes=n + 4,
-                dataset_id="tiny/kill-v2",
-                seed=2,
-                progress_bar=False,
-            )
-        )
-        metas = list(ds.storage.get_episode_metadata(ds.episode_indices))
-        for ep, m in zip(_episodes(ds), metas, strict=True):
-            _assert_same_episode(ep, ref_by_index[m["collection_index"]])
+    got = {e.rewards.tobytes() + e.observations.tobytes(): e for e in _episodes(ds)}
+    # with any number of workers the kept episodes are the first n, in order (two workers finish
+    # them out of order; they are committed in schedule order)
+    for a, b in zip(_episodes(ds), _episodes(ref), strict=True):
+        _assert_same_episode(a, b)
     assert len(got) == n
 
 

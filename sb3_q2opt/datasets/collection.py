@@ -101,7 +101,7 @@ def _worker_main(
             )
             path = _temp_episode_path(episode_dir, f"w{worker}-")
             _write_episode_file(path, stored)
-            results.put(("episode", worker, str(path), _summary(episode)))
+            results.put(("episode", worker, (index, str(path)), _summary(episode)))
     except BaseException:  # noqa: BLE001 - report every failure to the collecting process
         results.put(("error", worker, traceback.format_exc(), None))
     finally:
@@ -149,6 +149,17 @@ def _collect_parallel(
         p.start()
     done = 0
     error: str | None = None
+    # Episodes finish out of order; they are committed in schedule order (episode j becomes
+    # episode j), so a dataset does not depend on which worker was faster: the same call gives
+    # the same dataset, in the same order, with any number of workers.
+    pending: dict[int, tuple[Path, dict[str, Any]]] = {}
+    next_index = 0
+
+    def commit(index: int) -> None:
+        path, summary = pending.pop(index)
+        writer.commit(path, summary["steps"])
+        on_committed(summary)
+
     try:
         while done < workers:
             try:
@@ -160,14 +171,19 @@ def _collect_parallel(
                     break
                 continue
             if kind == "episode":
-                writer.commit(Path(payload), summary["steps"])
-                on_committed(summary)
+                index, path = payload
+                pending[index] = (Path(path), summary)
+                while next_index in pending:
+                    commit(next_index)
+                    next_index += 1
             elif kind == "error":
                 error = f"worker {worker} failed:\n{payload}"
                 break
             else:
                 done += 1
     finally:
+        for index in sorted(pending):  # after a gap (a failed or interrupted run): keep them all
+            commit(index)
         for p in procs:
             if p.is_alive():
                 p.terminate()
@@ -219,9 +235,10 @@ def collect(
     """Record ``episodes`` episodes of ``env_id`` as the Minari dataset ``dataset_id``.
 
     Each episode ``j`` resets the env with a seed and drives the policy (and epsilon draws) with
-    a second seed, both a function of ``(seed, j)`` only: the same call gives the same episodes
-    with any number of workers (their order in the dataset may differ with ``workers > 1``; the
-    episode attribute ``collection_index`` is ``j``).
+    a second seed, both a function of ``(seed, j)`` only: the same call gives the same episodes,
+    in the same order, with any number of workers (episode ``j`` is committed as the dataset's
+    ``j``-th once ``0..j-1`` are; its attribute ``collection_index`` is ``j``). So a replay
+    filled from it, or offline training on it, is the same whoever recorded it.
 
     Every finished episode is on disk and the dataset loadable at any time; on Ctrl-C the
     collection stops, keeps what finished and raises :class:`CollectionInterrupted`.
