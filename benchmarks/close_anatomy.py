@@ -13,11 +13,17 @@ how many, share on nothing, share in mid-air (above 5 cm), median distance of cl
 and of closes on nothing.
 
     python benchmarks/close_anatomy.py --obs-mode rgb_wrist_proprio runs/.../qtopt/model.zip ...
+
+``--csv`` keeps the rows (with each model's seed and env steps); ``--plot`` draws success and
+the share lost in the lift against each model's env steps, one line per seed: give it the
+checkpoints of runs (``learn_bingrasp.py --checkpoint-freq``) to see when the close is learned.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -137,6 +143,52 @@ def _mean(values: list) -> float:
     return float(np.mean(values)) if values else float("nan")
 
 
+def write_csv(rows: list[tuple[dict[str, Any], dict[str, float]]], path: Path) -> None:
+    """One line per policy: its name, seed, env steps (empty for the scripted policy), then
+    :func:`anatomy`'s values."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    keys = list(rows[0][1]) if rows else []
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["policy", "seed", "env_steps", *keys])
+        for meta, row in rows:
+            steps = "" if meta["env_steps"] is None else meta["env_steps"]
+            w.writerow([meta["policy"], meta["seed"], steps, *(f"{row[k]:.4f}" for k in keys)])
+
+
+def plot_by_steps(rows: list[tuple[dict[str, Any], dict[str, float]]], path: Path) -> None:
+    """Success and the share of episodes lost in the lift against each model's env steps, one
+    line per seed (models of one run), the scripted policy's mean as a dashed line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = (("success", "test success"), ("held to the end, lost", "held to the end, lost"))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), dpi=100)
+    scripted = [r for m, r in rows if m["env_steps"] is None]
+    by_seed: dict[int, list[tuple[int, dict[str, float]]]] = {}
+    for meta, row in rows:
+        if meta["env_steps"] is not None:
+            by_seed.setdefault(meta["seed"], []).append((meta["env_steps"], row))
+    for ax, (key, title) in zip(axes, panels, strict=True):
+        for seed, points in sorted(by_seed.items()):
+            points.sort(key=lambda p: p[0])
+            ax.plot([p[0] for p in points], [p[1][key] for p in points], "o-", label=f"seed {seed}")
+        if scripted:
+            mean = float(np.mean([r[key] for r in scripted]))
+            ax.axhline(mean, color="gray", ls="--", label=f"scripted ({mean:.2f})")
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("env steps of the model (online)")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("models", nargs="*", help="saved Q2Opt models (.zip)")
@@ -161,6 +213,10 @@ def main() -> None:
         help="also run each model stopping at once whenever it holds something (StopOnHold)",
     )
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--csv", type=Path, default=None, help="also write the rows here")
+    parser.add_argument(
+        "--plot", type=Path, default=None, help="png: success and lost-in-the-lift vs env steps"
+    )
     args = parser.parse_args()
     if args.stop_on_hold and args.obs_mode == "rgb":
         parser.error("--stop-on-hold reads the gripper state: it needs an obs mode with a state")
@@ -171,9 +227,10 @@ def main() -> None:
     rows = []
     for seed in args.scripted_seeds:
         policy = make_named_policy(env, "scripted", seed + 2)
+        name = f"scripted (seed {seed}'s episodes)"
         rows.append(
             (
-                f"scripted (seed {seed}'s episodes)",
+                {"policy": name, "seed": seed, "env_steps": None},
                 anatomy(evaluate(policy, env, args.episodes, seed + 2)),
             )
         )
@@ -181,19 +238,25 @@ def main() -> None:
         overrides = {"acting_critic": args.acting_critic} if args.acting_critic else {}
         model = Q2Opt.load(path, device="cpu", **overrides)
         seed = (model.seed or 0) + 2
-        rows.append((path, anatomy(evaluate(model, env, args.episodes, seed))))
+        meta = {"policy": path, "seed": model.seed or 0, "env_steps": int(model.num_timesteps)}
+        rows.append((meta, anatomy(evaluate(model, env, args.episodes, seed))))
+        print(f"{path} ({meta['env_steps']} env steps): success {rows[-1][1]['success']:.2f}")
         if args.stop_on_hold:
             rows.append(
                 (
-                    f"{path}, stop on hold",
+                    {**meta, "policy": f"{path}, stop on hold"},
                     anatomy(evaluate(StopOnHold(model), env, args.episodes, seed)),
                 )
             )
     keys = list(rows[0][1]) if rows else []
     print("policy | " + " | ".join(keys))
-    for name, row in rows:
-        print(name + " | " + " | ".join(f"{row[k]:.2f}" for k in keys), flush=True)
+    for meta, row in rows:
+        print(meta["policy"] + " | " + " | ".join(f"{row[k]:.2f}" for k in keys), flush=True)
     env.close()
+    if args.csv:
+        write_csv(rows, args.csv)
+    if args.plot:
+        plot_by_steps([(m, r) for m, r in rows if "stop on hold" not in m["policy"]], args.plot)
 
 
 if __name__ == "__main__":

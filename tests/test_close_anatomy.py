@@ -3,6 +3,7 @@ wrapper's privileged facts on a real BinGrasp step."""
 
 from __future__ import annotations
 
+import csv
 import importlib.util
 from pathlib import Path
 
@@ -99,3 +100,27 @@ def test_stop_on_hold_terminates_in_place_only_while_holding(gripper_state, stop
     action, _ = close_anatomy.StopOnHold(_Fixed()).predict(obs)
     expected = [0, 0, 0, 0, 1, 1] if stops else [0.5, -0.5, 0.2, 0.1, 1.0, -1.0]
     np.testing.assert_allclose(action, expected)
+
+
+def test_csv_and_plot_by_env_steps(tmp_path):
+    ok = episode([(CLOSE, (0.01, 0.0), 0.5)], True)
+    lost = episode([(CLOSE, (0.03, 0.0), 0.6)], False)
+    rows = [
+        ({"policy": "scripted", "seed": 0, "env_steps": None}, close_anatomy.anatomy([ok, lost])),
+        ({"policy": "a/5k.zip", "seed": 0, "env_steps": 5000}, close_anatomy.anatomy([lost, lost])),
+        ({"policy": "a/10k.zip", "seed": 0, "env_steps": 10000}, close_anatomy.anatomy([ok, ok])),
+        ({"policy": "b/5k.zip", "seed": 1, "env_steps": 5000}, close_anatomy.anatomy([ok, lost])),
+    ]
+    close_anatomy.write_csv(rows, tmp_path / "a.csv")
+    with open(tmp_path / "a.csv") as fh:
+        saved = list(csv.DictReader(fh))
+    assert [(r["policy"], r["seed"], r["env_steps"]) for r in saved] == [
+        ("scripted", "0", ""),
+        ("a/5k.zip", "0", "5000"),
+        ("a/10k.zip", "0", "10000"),
+        ("b/5k.zip", "1", "5000"),
+    ]
+    assert [float(r["success"]) for r in saved] == [0.5, 0.0, 1.0, 0.5]
+    assert [float(r["held to the end, lost"]) for r in saved] == [0.5, 1.0, 0.0, 0.5]
+    close_anatomy.plot_by_steps(rows, tmp_path / "plots" / "a.png")
+    assert (tmp_path / "plots" / "a.png").stat().st_size > 1000
