@@ -38,7 +38,10 @@ its runs), ``jobs.csv`` (every finished job's wall clock), ``train/<run>/seed<S>
 ``acting/seed<S>/<distortion>.csv`` and ``safety/seed<S>/<policy>.csv`` (one row per episode),
 ``batch_rl/seed<S>/`` (batch_rl.py's folder), ``tables/*.md``, ``plots/*.png``, ``report.md``.
 Each job folder has ``job.json`` (what it runs; ``reproduce.py _worker <folder>`` runs it by
-hand) and ``log.txt``. A job interrupted halfway restarts from its beginning.
+hand) and ``log.txt``. A job interrupted halfway restarts from its beginning. A training job
+evaluates its model at once under the safety protocol (and the neutral Q2F-Opt under the
+acting-time distortions), so an ``--out`` copied without its models resumes elsewhere
+(:func:`follow_ups`).
 """
 
 from __future__ import annotations
@@ -55,7 +58,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -352,6 +355,8 @@ class Job:
     :param spec: what :func:`worker` does (saved as job.json)
     :param outputs: the files that say it is done, all of them
     :param needs: files that must exist before it can start (the models it evaluates)
+    :param need_outputs: per need, the output it is needed for (None: every output): a need
+        whose output exists already is not needed (its model may be gone: see :func:`train_job`)
     """
 
     name: str
@@ -359,9 +364,19 @@ class Job:
     spec: dict[str, Any]
     outputs: list[Path]
     needs: list[Path] = field(default_factory=list)
+    need_outputs: list[Path | None] = field(default_factory=list)
 
     def done(self) -> bool:
         return all(p.is_file() for p in self.outputs)
+
+    def missing_needs(self) -> list[Path]:
+        """The needs not on disk whose output is still to be made."""
+        outs = self.need_outputs or [None] * len(self.needs)
+        return [
+            n
+            for n, o in zip(self.needs, outs, strict=True)
+            if not n.is_file() and not (o is not None and o.is_file())
+        ]
 
     def command(self) -> list[str]:
         return [
@@ -388,7 +403,35 @@ def train_job(cfg: Config, variant: str, risk: str | None, seed: int) -> Job:
     ]
     spec = {"kind": "train", "key": key, "variant": variant, "risk": risk, "seed": seed}
     spec["argv"] = argv
+    spec["then"] = follow_ups(cfg, key, seed, folder)
     return Job(f"train {label(key)} seed {seed}", folder, spec, [folder / "result.csv"])
+
+
+def follow_ups(cfg: Config, key: str, seed: int, folder: Path) -> list[dict[str, Any]]:
+    """What a training job evaluates as soon as its model exists: its policy under the safety
+    protocol, and for the neutral Q2F-Opt the acting-time table under every distortion the risk
+    experiment uses (``cfg.risks``, else the budget's). Each writes the csvs that the safety /
+    acting job of the seed would, so that those jobs find them done and need no model: an
+    ``--out`` copied without its models (26 MB each) to another machine resumes there."""
+    safety = cfg.out / "safety" / f"seed{seed}"
+    then = [
+        {
+            "kind": "safety",
+            "folder": os.path.relpath(safety, folder),
+            "policies": [key],
+            "models": {key: os.path.relpath(model_path(cfg, key, seed), safety)},
+            "env": ENV_ID,
+            "env_kwargs": env_kwargs(cfg),
+            "protocol": cfg.safety_settings(),
+            "policy_seed": seed,
+        }
+    ]
+    if key == "q2f":
+        budget = BUDGET["quick" if cfg.quick else "real"]
+        risks = cfg.risks or [canonical_risk(r) for r in (budget["risks"] or RISKS)]
+        acting = acting_job(replace(cfg, risks=risks), seed)
+        then.append({**acting.spec, "folder": os.path.relpath(acting.folder, folder)})
+    return then
 
 
 def model_path(cfg: Config, key: str, seed: int) -> Path:
@@ -438,7 +481,10 @@ def safety_job(cfg: Config, seed: int) -> Job:
         "policy_seed": seed,
     }
     outputs = [folder / f"{slug(p)}.csv" for p in policies]
-    return Job(f"safety protocol, seed {seed}", folder, spec, outputs, list(models.values()))
+    need_outputs = [folder / f"{slug(p)}.csv" for p in models]
+    return Job(
+        f"safety protocol, seed {seed}", folder, spec, outputs, list(models.values()), need_outputs
+    )
 
 
 def batch_job(cfg: Config, seed: int) -> Job:
@@ -542,7 +588,7 @@ def _run_phase(jobs: list[Job], parallel: int, out: Path) -> bool:
         while pending or running:
             while pending and len(running) < parallel:
                 job = pending.pop(0)
-                missing = [p for p in job.needs if not p.is_file()]
+                missing = job.missing_needs()
                 if missing:
                     print(f"  cannot start {job.name}: {_rel(missing[0])} is missing", flush=True)
                     ok = False
@@ -667,6 +713,17 @@ def work_train(spec: dict[str, Any]) -> None:
         "run": r["csv"].rsplit("/", 1)[0],
     }
     write_csv(Path("result.csv"), [row])
+    here = Path.cwd()
+    for then in spec.get("then", []):  # while the model is here (see follow_ups)
+        target = here / then["folder"]
+        target.mkdir(parents=True, exist_ok=True)
+        os.chdir(target)
+        try:
+            {"safety": work_safety, "acting": work_acting}[then["kind"]](then)
+        except Exception as exc:  # noqa: BLE001 - the training is done; its own job retries it
+            print(f"{then['kind']} evaluation after training failed: {exc!r}", flush=True)
+        finally:
+            os.chdir(here)
 
 
 def work_batch(spec: dict[str, Any]) -> None:

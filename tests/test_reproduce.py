@@ -80,6 +80,13 @@ def test_quick_pipeline_writes_every_table_and_plot(pipeline):
     # risk reused the variants' neutral Q2F-Opt runs instead of training them again
     assert "skip (done): train Q2F-Opt seed 0" in logs["risk"]
     assert "start: train Q2F-Opt CVaR(0.4) seed 1" in logs["risk"]
+    # each training evaluated its own model under the safety protocol at once, so the safety
+    # command's jobs only ran the scripted policy
+    for seed in (0, 1):
+        log = (out / "safety" / f"seed{seed}" / "log.txt").read_text()
+        assert "scripted: success" in log and "qtopt: success" not in log
+        train_log = (out / "train" / "qtopt" / f"seed{seed}" / "log.txt").read_text()
+        assert "qtopt: success" in train_log
     # every run kept its csv and its model
     for run in ("qtopt", "q2f", "q2f-cvar0.4"):
         for seed in (0, 1):
@@ -108,7 +115,9 @@ def test_quick_tables_hold_the_expected_rows_and_columns(pipeline):
     assert rows[1][-2] == "0.938 ± 0.008 (0.938)"
 
     rows = _table_rows(tables / "risk_acting.md")
-    assert [r[0] for r in rows] == ["neutral", "cvar(0.4)"]
+    # the variants run's neutral Q2F-Opt was evaluated under the quick budget's three distortions
+    # as soon as it was trained (reproduce.follow_ups); the risk command asked for two of them
+    assert [r[0] for r in rows] == ["neutral", "wang(0.75)", "cvar(0.4)"]
     # what the acting-time job relies on: SB3's load sets risk before the policy is built
     from sb3_q2opt import Q2Opt
 
@@ -165,6 +174,25 @@ def test_plot_rebuilds_from_csvs_alone(pipeline, capsys, tmp_path):
     assert {p.name: p.read_text() for p in (copy / "tables").glob("*.md")} == tables
     for name in PLOTS:
         assert (copy / "plots" / f"{name}.png").stat().st_size > 1000
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("reproduce")
+def test_an_out_copied_without_its_models_resumes_elsewhere(pipeline, capsys, tmp_path):
+    out, _ = pipeline
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("*.zip", "running.pid"))
+    (copy / "safety" / "seed1" / "scripted.csv").unlink()  # a job left to do on the new machine
+    code, stdout, _ = _run(capsys, [*COMMANDS["safety"], "--quick", "--out", str(copy)])
+    assert code == 0, stdout
+    assert "cannot start" not in stdout and "start: safety protocol, seed 1" in stdout
+    assert "start: train" not in stdout  # every training is done: its evaluations are there
+    assert (copy / "safety" / "seed1" / "scripted.csv").is_file()
+    # a csv that needs a model that is gone is one clear line, not a crash
+    (copy / "safety" / "seed1" / "qtopt.csv").unlink()
+    code, stdout, _ = _run(capsys, [*COMMANDS["safety"], "--quick", "--out", str(copy)])
+    assert code == 1
+    assert "cannot start safety protocol, seed 1: " in stdout and "model.zip is missing" in stdout
 
 
 @pytest.mark.slow
