@@ -156,6 +156,21 @@ def write_csv(rows: list[tuple[dict[str, Any], dict[str, float]]], path: Path) -
             w.writerow([meta["policy"], meta["seed"], steps, *(f"{row[k]:.4f}" for k in keys)])
 
 
+def read_csv(path: Path) -> list[tuple[dict[str, Any], dict[str, float]]]:
+    """Rows as :func:`write_csv` wrote them."""
+    rows = []
+    with open(path, newline="") as fh:
+        for r in csv.DictReader(fh):
+            steps = r.pop("env_steps")
+            meta = {
+                "policy": r.pop("policy"),
+                "seed": int(r.pop("seed")),
+                "env_steps": int(steps) if steps else None,
+            }
+            rows.append((meta, {k: float(v) for k, v in r.items()}))
+    return rows
+
+
 def plot_by_steps(rows: list[tuple[dict[str, Any], dict[str, float]]], path: Path) -> None:
     """Success and the share of episodes lost in the lift against each model's env steps, one
     line per seed (models of one run), the scripted policy's mean as a dashed line."""
@@ -217,7 +232,30 @@ def main() -> None:
     parser.add_argument(
         "--plot", type=Path, default=None, help="png: success and lost-in-the-lift vs env steps"
     )
+    parser.add_argument(
+        "--from-csv",
+        type=Path,
+        nargs="+",
+        default=None,
+        help="run nothing: merge the rows of earlier --csv files (into --csv, --plot)",
+    )
     args = parser.parse_args()
+    if args.from_csv:
+        if args.models:
+            parser.error("--from-csv runs nothing: give models or --from-csv, not both")
+        merged = [row for path in args.from_csv for row in read_csv(path)]
+        seen, rows = set(), []
+        for meta, row in merged:  # the scripted rows of several files: once each
+            key = (meta["policy"], meta["seed"], meta["env_steps"])
+            if key not in seen:
+                seen.add(key)
+                rows.append((meta, row))
+        if args.csv:
+            write_csv(rows, args.csv)
+        if args.plot:
+            plot_by_steps([(m, r) for m, r in rows if "stop on hold" not in m["policy"]], args.plot)
+        print(f"{len(rows)} rows from {len(args.from_csv)} files")
+        return
     if args.stop_on_hold and args.obs_mode == "rgb":
         parser.error("--stop-on-hold reads the gripper state: it needs an obs mode with a state")
     torch.set_num_threads(args.threads)

@@ -124,3 +124,26 @@ def test_csv_and_plot_by_env_steps(tmp_path):
     assert [float(r["held to the end, lost"]) for r in saved] == [0.5, 1.0, 0.0, 0.5]
     close_anatomy.plot_by_steps(rows, tmp_path / "plots" / "a.png")
     assert (tmp_path / "plots" / "a.png").stat().st_size > 1000
+    back = close_anatomy.read_csv(tmp_path / "a.csv")
+    assert [m for m, _ in back] == [m for m, _ in rows]
+    assert [r["success"] for _, r in back] == [r["success"] for _, r in rows]
+
+
+def test_from_csv_merges_earlier_files_without_running_anything(tmp_path, monkeypatch, capsys):
+    ok = episode([(CLOSE, (0.01, 0.0), 0.5)], True)
+    scripted = ({"policy": "scripted", "seed": 0, "env_steps": None}, close_anatomy.anatomy([ok]))
+    a = ({"policy": "a/5k.zip", "seed": 0, "env_steps": 5000}, close_anatomy.anatomy([ok]))
+    b = ({"policy": "a/10k.zip", "seed": 0, "env_steps": 10000}, close_anatomy.anatomy([ok]))
+    close_anatomy.write_csv([scripted, a], tmp_path / "1.csv")
+    close_anatomy.write_csv([scripted, b], tmp_path / "2.csv")
+    argv = ["close_anatomy.py", "--from-csv", str(tmp_path / "1.csv"), str(tmp_path / "2.csv")]
+    argv += ["--csv", str(tmp_path / "all.csv"), "--plot", str(tmp_path / "all.png")]
+    monkeypatch.setattr("sys.argv", argv)
+    close_anatomy.main()
+    assert capsys.readouterr().out == "3 rows from 2 files\n"  # the scripted row once
+    assert [m["policy"] for m, _ in close_anatomy.read_csv(tmp_path / "all.csv")] == [
+        "scripted",
+        "a/5k.zip",
+        "a/10k.zip",
+    ]
+    assert (tmp_path / "all.png").is_file()
