@@ -1658,7 +1658,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             check_settings(cfg.out, "batch_rl", cfg.batch_argv(), write)
         else:
             check_settings(cfg.out, "train", cfg.train_settings(), write)
-        if cfg.experiment == "safety":
+        if cfg.experiment != "batch_rl":  # every training runs the safety protocol (follow_ups)
             check_settings(cfg.out, "safety", cfg.safety_settings(), write)
     except UserError as exc:
         print(f"reproduce.py: error: {exc}", file=sys.stderr)
