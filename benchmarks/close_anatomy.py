@@ -36,6 +36,9 @@ from q2opt.evaluation import EMPTY_CLOSURE, GRIPPER_DIM, evaluate, success_rate
 from sb3_q2opt import Q2Opt
 from sb3_q2opt.protocol import make_named_policy
 
+#: The suffix of a ``--stop-on-hold`` row's policy name.
+STOP_ON_HOLD = ", stop on hold"
+
 #: A close above this height (m above the bin floor) cannot reach a resting object.
 MID_AIR = 0.05
 
@@ -173,7 +176,8 @@ def read_csv(path: Path) -> list[tuple[dict[str, Any], dict[str, float]]]:
 
 def plot_by_steps(rows: list[tuple[dict[str, Any], dict[str, float]]], path: Path) -> None:
     """Success and the share of episodes lost in the lift against each model's env steps, one
-    line per seed (models of one run), the scripted policy's mean as a dashed line."""
+    line per seed (models of one run), the scripted policy's mean as a dashed line; the
+    ``--stop-on-hold`` rows are left out."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -181,6 +185,7 @@ def plot_by_steps(rows: list[tuple[dict[str, Any], dict[str, float]]], path: Pat
 
     panels = (("success", "test success"), ("held to the end, lost", "held to the end, lost"))
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), dpi=100)
+    rows = [(m, r) for m, r in rows if not m["policy"].endswith(STOP_ON_HOLD)]
     scripted = [r for m, r in rows if m["env_steps"] is None]
     by_seed: dict[int, list[tuple[int, dict[str, float]]]] = {}
     for meta, row in rows:
@@ -253,7 +258,7 @@ def main() -> None:
         if args.csv:
             write_csv(rows, args.csv)
         if args.plot:
-            plot_by_steps([(m, r) for m, r in rows if "stop on hold" not in m["policy"]], args.plot)
+            plot_by_steps(rows, args.plot)
         print(f"{len(rows)} rows from {len(args.from_csv)} files")
         return
     if args.stop_on_hold and args.obs_mode == "rgb":
@@ -282,7 +287,7 @@ def main() -> None:
         if args.stop_on_hold:
             rows.append(
                 (
-                    {**meta, "policy": f"{path}, stop on hold"},
+                    {**meta, "policy": path + STOP_ON_HOLD},
                     anatomy(evaluate(StopOnHold(model), env, args.episodes, seed)),
                 )
             )
@@ -294,7 +299,7 @@ def main() -> None:
     if args.csv:
         write_csv(rows, args.csv)
     if args.plot:
-        plot_by_steps([(m, r) for m, r in rows if "stop on hold" not in m["policy"]], args.plot)
+        plot_by_steps(rows, args.plot)
 
 
 if __name__ == "__main__":

@@ -356,7 +356,7 @@ class Job:
     :param outputs: the files that say it is done, all of them
     :param needs: files that must exist before it can start (the models it evaluates)
     :param need_outputs: per need, the output it is needed for (None: every output): a need
-        whose output exists already is not needed (its model may be gone: see :func:`train_job`)
+        whose output exists already is not needed (its model may be gone: see :func:`follow_ups`)
     """
 
     name: str
@@ -413,17 +413,13 @@ def follow_ups(cfg: Config, key: str, seed: int, folder: Path) -> list[dict[str,
     experiment uses (``cfg.risks``, else the budget's). Each writes the csvs that the safety /
     acting job of the seed would, so that those jobs find them done and need no model: an
     ``--out`` copied without its models (26 MB each) to another machine resumes there."""
-    safety = cfg.out / "safety" / f"seed{seed}"
+    safety = safety_job(cfg, seed)  # the seed's job, for this one policy
     then = [
         {
-            "kind": "safety",
-            "folder": os.path.relpath(safety, folder),
+            **safety.spec,
+            "folder": os.path.relpath(safety.folder, folder),
             "policies": [key],
-            "models": {key: os.path.relpath(model_path(cfg, key, seed), safety)},
-            "env": ENV_ID,
-            "env_kwargs": env_kwargs(cfg),
-            "protocol": cfg.safety_settings(),
-            "policy_seed": seed,
+            "models": {key: os.path.relpath(model_path(cfg, key, seed), safety.folder)},
         }
     ]
     if key == "q2f":
@@ -675,9 +671,7 @@ def worker(folder: Path) -> None:
     """Run the job described by ``folder/job.json`` (in a process of its own)."""
     spec = json.loads((folder / "job.json").read_text())
     os.chdir(folder)
-    {"train": work_train, "batch_rl": work_batch, "acting": work_acting, "safety": work_safety}[
-        spec["kind"]
-    ](spec)
+    WORK[spec["kind"]](spec)
 
 
 def _run_tool(tool: Path, argv: list[str]) -> None:
@@ -719,7 +713,7 @@ def work_train(spec: dict[str, Any]) -> None:
         target.mkdir(parents=True, exist_ok=True)
         os.chdir(target)
         try:
-            {"safety": work_safety, "acting": work_acting}[then["kind"]](then)
+            WORK[then["kind"]](then)
         except Exception as exc:  # noqa: BLE001 - the training is done; its own job retries it
             print(f"{then['kind']} evaluation after training failed: {exc!r}", flush=True)
         finally:
@@ -844,6 +838,10 @@ def work_safety(spec: dict[str, Any]) -> None:
             f"{time.time() - start:.0f} s",
             flush=True,
         )
+
+
+#: What :func:`worker` runs for each job kind (and a training job for its follow-ups).
+WORK = {"train": work_train, "batch_rl": work_batch, "acting": work_acting, "safety": work_safety}
 
 
 def contact_log(env: Any) -> Any:
