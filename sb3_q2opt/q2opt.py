@@ -11,6 +11,7 @@ from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import polyak_update
 
@@ -22,6 +23,7 @@ from sb3_q2opt.nstep import NStepDictReplayBuffer
 from sb3_q2opt.offline import learn_offline
 from sb3_q2opt.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, Q2OptPolicy
 from sb3_q2opt.protocol import binary_action_dims
+from sb3_q2opt.replay_io import compact, restore
 from sb3_q2opt.selector import CEMConfig
 from sb3_q2opt.variants import get_variant
 
@@ -474,6 +476,20 @@ class Q2Opt(OffPolicyAlgorithm):
         return super().learn(
             total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar
         )
+
+    def save_replay_buffer(self, path: Any) -> None:
+        """Pickle the replay buffer without its empty rows (:mod:`sb3_q2opt.replay_io`): the file
+        grows with the transitions it holds, not with ``buffer_size``. SB3's
+        ``CheckpointCallback(save_replay_buffer=True)`` calls this."""
+        if self.replay_buffer is None:
+            raise ValueError("this model has no replay buffer to save")
+        save_to_pkl(path, compact(self.replay_buffer), self.verbose)
+
+    def load_replay_buffer(self, path: Any, truncate_last_traj: bool = True) -> None:
+        """Load a buffer saved by :meth:`save_replay_buffer` (padded back to its capacity) or by
+        SB3 (a whole buffer)."""
+        super().load_replay_buffer(path, truncate_last_traj)
+        restore(self.replay_buffer)
 
     def learn_offline(
         self: SelfQ2Opt,

@@ -170,3 +170,83 @@ def test_acting_critic_survives_save_load_and_older_models_act_with_theta(
     assert loaded.cem.acting_critic == "online"
     for name in OLD_MODELS[:1]:
         assert Q2Opt.load(FIXTURES / f"{name}.zip", device="cpu").cem.acting_critic == "online"
+
+
+def _buffer_rows(buf) -> dict[str, np.ndarray]:
+    """The filled rows of every per-transition array of a replay buffer, by name."""
+    from sb3_q2opt.replay_io import filled_rows
+
+    n = filled_rows(buf)
+    out = {}
+    for name in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
+        value = getattr(buf, name, None)
+        if isinstance(value, dict):
+            out.update({f"{name}.{k}": v[:n] for k, v in value.items()})
+        elif value is not None:
+            out[name] = value[:n]
+    return out
+
+
+@pytest.mark.parametrize(
+    ("policy", "env_kwargs", "steps"),
+    [
+        ("CnnPolicy", {"image": 40}, 25),  # optimize_memory_usage: s' of the last one at pos
+        ("MultiInputPolicy", {"image": 40, "dict_obs": True}, 25),
+        ("MultiInputPolicy", {"image": 40, "dict_obs": True}, 230),  # wrapped around: full
+    ],
+    ids=["box", "dict", "dict-full"],
+)
+def test_saved_replay_holds_only_its_filled_rows(
+    policy, env_kwargs, steps, tmp_path, reach_env, fast
+):
+    from stable_baselines3.common.save_util import save_to_pkl
+
+    settings = fast
+    model = Q2Opt(policy, reach_env(**env_kwargs), **settings)
+    model.learn(steps)
+    model.save_replay_buffer(tmp_path / "compact.pkl")
+    save_to_pkl(tmp_path / "whole.pkl", model.replay_buffer)  # SB3's own format
+    compact_size = (tmp_path / "compact.pkl").stat().st_size
+    whole_size = (tmp_path / "whole.pkl").stat().st_size
+    if steps < 200:
+        assert compact_size < 0.3 * whole_size
+    a = model.replay_buffer
+    for name in ("compact.pkl", "whole.pkl"):  # both formats load into a model of that shape
+        other = Q2Opt(policy, reach_env(**env_kwargs), **settings)
+        other.load_replay_buffer(tmp_path / name)
+        b = other.replay_buffer
+        assert (
+            (b.pos, b.full, b.buffer_size)
+            == (a.pos, a.full, a.buffer_size)
+            == (
+                steps % 200,
+                steps >= 200,
+                200,
+            )
+        )
+        assert not hasattr(b, "_q2opt_saved_rows")
+        rows_a, rows_b = _buffer_rows(a), _buffer_rows(b)
+        assert rows_a.keys() == rows_b.keys()
+        for key, value in rows_a.items():
+            np.testing.assert_array_equal(rows_b[key], value, err_msg=key)
+            assert rows_b[key].dtype == value.dtype
+        for value in (b.observations, b.actions):  # padded back to the capacity
+            for v in value.values() if isinstance(value, dict) else [value]:
+                assert len(v) == 200
+        other.learn(5, reset_num_timesteps=False)  # and it keeps filling and learning
+        assert b.pos == (steps + 5) % 200
+    # saving did not touch the model's own buffer
+    assert len(a.actions) == 200 and not hasattr(a, "_q2opt_saved_rows")
+
+
+def test_a_damaged_compact_replay_file_says_so(tmp_path, reach_env, fast):
+    from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
+
+    model = Q2Opt("MlpPolicy", reach_env(), **fast)
+    model.learn(20)
+    model.save_replay_buffer(tmp_path / "buf.pkl")
+    saved = load_from_pkl(tmp_path / "buf.pkl")
+    saved.pos += 10  # rows and counters disagree
+    save_to_pkl(tmp_path / "bad.pkl", saved)
+    with pytest.raises(ValueError, match=r"replay buffer is inconsistent: an array holds \d+ rows"):
+        model.load_replay_buffer(tmp_path / "bad.pkl")
