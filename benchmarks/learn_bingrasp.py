@@ -25,6 +25,17 @@ with ``--combine``:
     python benchmarks/learn_bingrasp.py --variants qtopt --out runs/a &
     python benchmarks/learn_bingrasp.py --variants q2f --out runs/b &
     wait; python benchmarks/learn_bingrasp.py --combine runs/a runs/b --out runs/all
+
+A run longer than a session (50 000 wrist steps take ~3 h on 2 cores) is made resumable with
+``--resume --checkpoint-freq N``: every N env steps the checkpoint also holds the replay buffer
+(its filled rows only: ~2.5 GB at 50 000 wrist transitions, one file per run, deleted when the
+run completes), and the same command run again continues from the last checkpoint: the model
+with its optimizer and target networks, the replay, the evaluations and training curve up to
+that step, the best model and the training time so far. The lost part since that checkpoint is
+done again; the continuation is not bit-identical to an uninterrupted run (random states are not
+saved), as for any SB3 model saved and loaded.
+
+    python benchmarks/learn_bingrasp.py --timesteps 50000 --checkpoint-freq 5000 --resume
 """
 
 from __future__ import annotations
@@ -34,6 +45,7 @@ import csv
 import json
 import math
 import os
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -80,6 +92,94 @@ class KeepBestSuccess(BaseCallback):
         return True
 
 
+class ResumableCheckpoint(CheckpointCallback):
+    """SB3's ``CheckpointCallback`` with the replay buffer (``--resume``): every ``save_freq`` env
+    steps the model, its replay (without empty rows, :meth:`Q2Opt.save_replay_buffer`) and a copy
+    of ``best_model.zip``; then ``resume.json`` names that checkpoint and the training time so
+    far, and older replay files are deleted (one per run: ~49 kB a wrist transition)."""
+
+    def __init__(self, save_freq: int, run_dir: Path, train_s_before: float) -> None:
+        super().__init__(save_freq, str(run_dir / "checkpoints"), save_replay_buffer=True)
+        self.run_dir = run_dir
+        self.train_s_before = train_s_before
+        self.t0 = time.time()
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.save_freq:
+            return True
+        super()._on_step()
+        folder = Path(self.save_path)
+        best = self.run_dir / "best_model.zip"
+        if best.is_file():
+            shutil.copyfile(best, folder / "best_model.zip")
+        state = {
+            "steps": int(self.num_timesteps),
+            "train_s": self.train_s_before + time.time() - self.t0,
+        }
+        tmp = folder / "resume.json.tmp"
+        tmp.write_text(json.dumps(state) + "\n")
+        tmp.replace(folder / "resume.json")  # only now is this checkpoint the one to resume
+        keep = Path(self._checkpoint_path("replay_buffer_", extension="pkl")).name
+        for old in folder.glob(f"{self.name_prefix}_replay_buffer_*_steps.pkl"):
+            if old.name != keep:
+                old.unlink()
+        return True
+
+
+def resume_point(run_dir: Path) -> tuple[Path, Path, dict] | None:
+    """(model, replay, resume.json's contents) of the run's last complete checkpoint, or None."""
+    folder = run_dir / "checkpoints"
+    if not (folder / "resume.json").is_file():
+        return None
+    state = json.loads((folder / "resume.json").read_text())
+    n = int(state["steps"])
+    model = folder / f"rl_model_{n}_steps.zip"
+    replay = folder / f"rl_model_replay_buffer_{n}_steps.pkl"
+    if not (model.is_file() and replay.is_file()):
+        raise SystemExit(
+            f"--resume: {folder / 'resume.json'} names step {n}, but {model.name} or "
+            f"{replay.name} is missing; remove {folder} to start again"
+        )
+    return model, replay, state
+
+
+def _keep_rows_until(path: Path, steps: int, column: str) -> list[dict[str, str]]:
+    """The rows of a csv up to env step ``steps`` (later ones belong to the interrupted part)."""
+    if not path.is_file():
+        return []
+    with open(path) as fh:
+        return [r for r in csv.DictReader(fh) if r.get(column) and float(r[column]) <= steps]
+
+
+def _resume(run_dir: Path, env: Any, point: tuple) -> tuple:
+    """Load the model and replay of ``point``; put the logs and best model back as they were
+    at that step. Returns (model, what pretrain() reported, train_s so far, eval rows)."""
+    model_path, replay_path, state = point
+    steps = int(state["steps"])
+    print(f"{run_dir.name}: resuming at env step {steps} from {model_path}", flush=True)
+    model = Q2Opt.load(model_path, env=env)
+    model.load_replay_buffer(replay_path)
+    saved_best = model_path.parent / "best_model.zip"
+    if saved_best.is_file():
+        shutil.copyfile(saved_best, run_dir / "best_model.zip")
+    else:
+        (run_dir / "best_model.zip").unlink(missing_ok=True)
+    logs = run_dir / "logs"
+    part = len(list(logs.glob("progress_part*.csv")))
+    kept = _keep_rows_until(logs / "progress.csv", steps, "time/total_timesteps")
+    if kept:  # SB3's csv logger starts the file again: keep the earlier rows beside it
+        with open(logs / f"progress_part{part}.csv", "w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(kept[0]))
+            writer.writeheader()
+            writer.writerows(kept)
+    rows = [
+        {k: (int(float(v)) if k in ("timesteps", "episodes") else float(v)) for k, v in r.items()}
+        for r in _keep_rows_until(run_dir / "eval.csv", steps, "timesteps")
+    ]
+    pretrained = json.loads((run_dir / "pretrain.json").read_text())
+    return model, pretrained, float(state["train_s"]), rows
+
+
 def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out: Path) -> dict:
     name = variant + (f"-{risk}" if risk else "")
     run_dir = out / name.replace("(", "").replace(")", "")
@@ -92,36 +192,59 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
     test_kwargs = {**train_kwargs, "object_split": "test"}
     env = make_vec_env(args.env, n_envs=1, seed=args.seed, env_kwargs=train_kwargs)
     eval_env = gym.make(args.env, **train_kwargs)
-    model = Q2Opt(
-        "CnnPolicy" if args.obs_mode == "rgb" else "MultiInputPolicy",
-        env,
-        variant=variant,
-        risk=risk,
-        seed=args.seed,
-        verbose=0,
-        **model_settings(args),
-    )
-    model.set_logger(configure(str(run_dir / "logs"), ["csv"]))
+    point = resume_point(run_dir) if args.resume else None
     t0 = time.time()
-    pretrained = pretrain(model, args)
+    if point is None:
+        model = Q2Opt(
+            "CnnPolicy" if args.obs_mode == "rgb" else "MultiInputPolicy",
+            env,
+            variant=variant,
+            risk=risk,
+            seed=args.seed,
+            verbose=0,
+            **model_settings(args),
+        )
+        train_s_before, eval_rows = 0.0, []
+        for stale in ("eval.csv", "best_model.zip", "logs/progress.csv"):
+            (run_dir / stale).unlink(missing_ok=True)
+        for stale in run_dir.glob("logs/progress_part*.csv"):
+            stale.unlink()
+        model.set_logger(configure(str(run_dir / "logs"), ["csv"]))
+        pretrained = pretrain(model, args)
+        (run_dir / "pretrain.json").write_text(json.dumps(pretrained) + "\n")
+    else:
+        model, pretrained, train_s_before, eval_rows = _resume(run_dir, env, point)
+        model.set_logger(configure(str(run_dir / "logs"), ["csv"]))
+    keep_best = KeepBestSuccess(run_dir / "best_model.zip")
+    keep_best.best = max((r["success_rate"] for r in eval_rows), default=-1.0)
     rows = EvalCsvCallback(
         eval_env,
         run_dir / "eval.csv",
         eval_freq=args.eval_freq,
         n_eval_episodes=args.eval_episodes,
         seed=args.seed + 1,
-        callback_after_eval=KeepBestSuccess(run_dir / "best_model.zip"),
+        callback_after_eval=keep_best,
     )
+    rows.rows = eval_rows
     callbacks: list[BaseCallback] = [rows]
-    if args.checkpoint_freq:  # models along the way, for close_anatomy.py / acting_critic.py
+    if args.resume:
+        callbacks.append(ResumableCheckpoint(args.checkpoint_freq, run_dir, train_s_before))
+        for cb in callbacks:  # one env: their on_step calls are env steps, counted from here on
+            cb.n_calls = model.num_timesteps
+    elif args.checkpoint_freq:  # models along the way, for close_anatomy.py / acting_critic.py
         callbacks.append(CheckpointCallback(args.checkpoint_freq, str(run_dir / "checkpoints")))
-    model.learn(
-        total_timesteps=args.timesteps,
-        callback=CallbackList(callbacks),
-        progress_bar=not args.no_progress,
-    )
-    train_s = time.time() - t0
+    if model.num_timesteps < args.timesteps:
+        model.learn(
+            total_timesteps=args.timesteps - model.num_timesteps if point else args.timesteps,
+            callback=CallbackList(callbacks),
+            reset_num_timesteps=point is None,
+            progress_bar=not args.no_progress,
+        )
+    train_s = train_s_before + time.time() - t0
     model.save(run_dir / "model.zip")
+    for replay in run_dir.glob("checkpoints/rl_model_replay_buffer_*_steps.pkl"):
+        replay.unlink()  # the run is complete: its replay is not needed to resume any more
+    (run_dir / "checkpoints" / "resume.json").unlink(missing_ok=True)
     test_env = gym.make(args.env, **test_kwargs)
     test_seed = args.seed + 2  # the scripted policy's test episodes too (see main)
     test_episodes = evaluate(model, test_env, args.test_episodes, test_seed)
@@ -255,15 +378,20 @@ def combine(dirs: list[str], out: Path) -> None:
 
 def _rollout_curve(run_dir: Path) -> tuple[list[int], list[float]]:
     """Success of the training episodes (SB3's ``rollout/success_rate``: the last 100 episodes)."""
-    path = run_dir / "logs" / "progress.csv"
-    if not path.is_file():
-        return [], []
+    logs = run_dir / "logs"
+    # a resumed run (--resume): the rows of its earlier parts, then of the last one
+    parts = sorted(
+        logs.glob("progress_part*.csv"), key=lambda p: int(p.stem[len("progress_part") :])
+    )
     xs, ys = [], []
-    with open(path) as fh:
-        for row in csv.DictReader(fh):
-            if row.get("rollout/success_rate") and row.get("time/total_timesteps"):
-                xs.append(int(float(row["time/total_timesteps"])))
-                ys.append(float(row["rollout/success_rate"]))
+    for path in [*parts, logs / "progress.csv"]:
+        if not path.is_file():
+            continue
+        with open(path) as fh:
+            for row in csv.DictReader(fh):
+                if row.get("rollout/success_rate") and row.get("time/total_timesteps"):
+                    xs.append(int(float(row["time/total_timesteps"])))
+                    ys.append(float(row["rollout/success_rate"]))
     return xs, ys
 
 
@@ -356,6 +484,12 @@ def main() -> None:
         default=0,
         help="also save the model every N env steps (<variant>/checkpoints/rl_model_<N>_steps.zip)",
     )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="with --checkpoint-freq: each checkpoint also saves the replay buffer, and a run "
+        "whose --out holds one continues from its last checkpoint instead of starting again",
+    )
     p.add_argument("--test-episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/learn_bingrasp")
@@ -375,6 +509,8 @@ def main() -> None:
         p.error("--pretrain-steps needs --pretrain DATASET and is an int >= 0")
     if args.checkpoint_freq < 0:
         p.error(f"--checkpoint-freq must be >= 0 env steps, got {args.checkpoint_freq}")
+    if args.resume and not args.checkpoint_freq:
+        p.error("--resume needs --checkpoint-freq N (the steps between resumable checkpoints)")
     if args.threads:
         torch.set_num_threads(args.threads)
     out = Path(args.out)

@@ -40,3 +40,59 @@ def test_a_negative_checkpoint_frequency_is_one_line_and_writes_nothing(tmp_path
     assert proc.returncode == 2 and proc.stdout == ""
     assert proc.stderr.splitlines()[-1].endswith("--checkpoint-freq must be >= 0 env steps, got -5")
     assert not (tmp_path / "run").exists()
+
+
+def test_a_killed_resumable_run_continues_from_its_last_checkpoint(tmp_path):
+    """Fault injection: SIGKILL the run after a resumable checkpoint; the same command then
+    continues from it, and the finished run is as long as one never interrupted."""
+    import csv
+    import json
+    import os
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    argv = [
+        str(_PATH), *TINY, "--timesteps", "400", "--eval-freq", "20", "--eval-episodes", "1",
+        "--checkpoint-freq", "40", "--resume", "--out", str(out),
+    ]  # fmt: skip
+    state = out / "qtopt" / "checkpoints" / "resume.json"
+    proc = subprocess.Popen(
+        [sys.executable, *argv], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if state.is_file() and json.loads(state.read_text())["steps"] >= 80:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, (
+        "the run ended before it could be killed: " + proc.stderr.read().decode()[-500:]
+    )
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    at = json.loads(state.read_text())["steps"]
+    replays = list((out / "qtopt" / "checkpoints").glob("*replay_buffer*.pkl"))
+    assert [p.name for p in replays] == [f"rl_model_replay_buffer_{at}_steps.pkl"]  # latest only
+    assert not (out / "results.md").exists()
+
+    done = subprocess.run([sys.executable, *argv], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert f"resuming at env step {at}" in done.stdout
+    model = Q2Opt.load(out / "qtopt" / "model.zip")
+    assert model.num_timesteps == 400
+    with open(out / "qtopt" / "eval.csv") as fh:
+        steps = [int(r["timesteps"]) for r in csv.DictReader(fh)]
+    assert steps == list(range(20, 401, 20))  # every evaluation once, none from the lost part
+    assert (out / "qtopt" / "logs" / "progress_part0.csv").is_file()
+    # the finished run keeps its models, not its replay or its resume marker
+    assert not list((out / "qtopt" / "checkpoints").glob("*replay_buffer*.pkl"))
+    assert not state.exists()
+    assert (out / "results.md").is_file()
+
+
+def test_resume_without_checkpoints_is_one_line(tmp_path):
+    proc = _run("--resume", "--out", str(tmp_path / "run"), *TINY)
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr.splitlines()[-1].endswith(
+        "--resume needs --checkpoint-freq N (the steps between resumable checkpoints)"
+    )
