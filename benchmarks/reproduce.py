@@ -38,7 +38,9 @@ its runs), ``jobs.csv`` (every finished job's wall clock), ``train/<run>/seed<S>
 ``acting/seed<S>/<distortion>.csv`` and ``safety/seed<S>/<policy>.csv`` (one row per episode),
 ``batch_rl/seed<S>/`` (batch_rl.py's folder), ``tables/*.md``, ``plots/*.png``, ``report.md``.
 Each job folder has ``job.json`` (what it runs; ``reproduce.py _worker <folder>`` runs it by
-hand) and ``log.txt``. A job interrupted halfway restarts from its beginning. A training job
+hand) and ``log.txt``. A training job interrupted halfway continues from its last checkpoint
+(learn_bingrasp.py ``--resume``: one every tenth of the run, with the replay buffer); other jobs
+interrupted halfway restart from their beginning. A training job
 evaluates its model at once under the safety protocol (and the neutral Q2F-Opt under the
 acting-time distortions), so an ``--out`` copied without its models resumes elsewhere
 (:func:`follow_ups`).
@@ -398,6 +400,7 @@ def train_job(cfg: Config, variant: str, risk: str | None, seed: int) -> Job:
         *("--eval-freq", str(cfg.eval_freq), "--eval-episodes", str(cfg.eval_episodes)),
         *("--test-episodes", str(cfg.test_episodes)),
         *("--threads", "1", "--no-progress", "--out", "."),
+        *("--checkpoint-freq", str(checkpoint_freq(cfg)), "--resume"),
         *cfg.pretrain_argv(),
         *("--set", *cfg.settings),
     ]
@@ -405,6 +408,14 @@ def train_job(cfg: Config, variant: str, risk: str | None, seed: int) -> Job:
     spec["argv"] = argv
     spec["then"] = follow_ups(cfg, key, seed, folder)
     return Job(f"train {label(key)} seed {seed}", folder, spec, [folder / "result.csv"])
+
+
+def checkpoint_freq(cfg: Config) -> int:
+    """Env steps between a training's resumable checkpoints: about a tenth of the run, on an
+    evaluation step (a resumed run then evaluates at the same steps)."""
+    if cfg.eval_freq <= 0:
+        return max(1, cfg.timesteps // 10)
+    return cfg.eval_freq * max(1, cfg.timesteps // 10 // cfg.eval_freq)
 
 
 def follow_ups(cfg: Config, key: str, seed: int, folder: Path) -> list[dict[str, Any]]:
@@ -684,8 +695,9 @@ def _run_tool(tool: Path, argv: list[str]) -> None:
 def work_train(spec: dict[str, Any]) -> None:
     """learn_bingrasp.py for one variant and seed, then its result as ``result.csv``."""
     run = Path(slug(spec["key"]))
-    if run.exists():
-        shutil.rmtree(run)  # a run interrupted halfway starts again
+    if run.exists() and not (run / "checkpoints" / "resume.json").is_file():
+        shutil.rmtree(run)  # interrupted before its first checkpoint: it starts again
+    # else learn_bingrasp.py --resume continues from the last checkpoint
     start = time.time()
     _run_tool(LEARN, spec["argv"])
     saved = json.loads(Path("results.json").read_text())

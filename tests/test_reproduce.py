@@ -283,6 +283,7 @@ def test_recipe_and_obs_mode_reach_learn_bingrasp(tmp_path):
     assert "kappa=0.5" in settings and "kappa=1.0" not in settings
     assert "random_binary_probs=(0.5,0.05)" in settings and "exploration_mix=0.2" in settings
     assert a[a.index("--timesteps") + 1] == "50000" and a[a.index("--test-episodes") + 1] == "100"
+    assert a[a.index("--checkpoint-freq") + 1] == "5000" and "--resume" in a  # resumable
     assert "--risk" not in trains[0].spec["argv"]  # neutral: the variants run itself
     assert acting[0].spec["env_kwargs"]["obs_mode"] == "rgb_wrist_proprio"
     assert acting[0].spec["risks"] == ["neutral", "pow(-2)"]  # neutral: the reference row
@@ -294,6 +295,27 @@ def test_recipe_and_obs_mode_reach_learn_bingrasp(tmp_path):
         "q2r",
         *(reproduce.run_key("q2f", r) for r in reproduce.RISKS),
     ]
+
+
+def test_a_training_job_with_a_resumable_checkpoint_is_continued_not_deleted(
+    tmp_path, monkeypatch, capfd
+):
+    """A job folder whose run has a resume.json goes to learn_bingrasp.py --resume as it is (here
+    the checkpoint it names is missing, so the resume itself stops with one line)."""
+    cfg = reproduce.parse_args(
+        ["variants", "--seeds", "0", "--variants", "qtopt", "--quick", "--out", str(tmp_path)]
+    )
+    (job,) = reproduce.plan(cfg)[0]
+    checkpoints = job.folder / "qtopt" / "checkpoints"
+    checkpoints.mkdir(parents=True)
+    (checkpoints / "resume.json").write_text('{"steps": 30, "train_s": 1.0}')
+    monkeypatch.chdir(job.folder)
+    with pytest.raises(SystemExit) as stop:
+        reproduce.work_train(job.spec)
+    assert stop.value.code == 1
+    assert (checkpoints / "resume.json").is_file()  # not deleted to start again
+    err = capfd.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("--resume: ") and "rl_model_30_steps.zip" in err
 
 
 def test_stats_are_mean_std_and_a_t_interval():
