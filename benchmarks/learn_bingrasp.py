@@ -509,6 +509,13 @@ def main() -> None:
         p.error("--pretrain-steps needs --pretrain DATASET and is an int >= 0")
     if args.checkpoint_freq < 0:
         p.error(f"--checkpoint-freq must be >= 0 env steps, got {args.checkpoint_freq}")
+    if args.pretrain:  # before the scripted policy's test episodes: a wrong name fails at once
+        from sb3_q2opt import datasets
+
+        try:
+            datasets.load(args.pretrain, data_path=args.data_path)
+        except datasets.DatasetError as exc:
+            p.error(f"--pretrain: {exc}")
     if args.resume and not args.checkpoint_freq:
         p.error("--resume needs --checkpoint-freq N (the steps between resumable checkpoints)")
     if args.threads:

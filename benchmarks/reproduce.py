@@ -267,12 +267,18 @@ class Config:
             **({"pretrain": self.pretrain_argv()} if self.pretrain else {}),
         }
 
-    def pretrain_argv(self) -> list[str]:
-        """learn_bingrasp.py's ``--pretrain`` flags: the replay starts with a dataset (none: [])."""
+    def pretrain_argv(self, resolve: bool = False) -> list[str]:
+        """learn_bingrasp.py's ``--pretrain`` flags: the replay starts with a dataset (none: []).
+        With ``resolve`` a relative ``--data-path`` is made absolute: a job runs in its own
+        folder, so a path given relative to where reproduce.py was started would not be found
+        (settings.json keeps it as given)."""
         if not self.pretrain:
             return []
         argv = ["--pretrain", self.pretrain, "--pretrain-steps", str(self.pretrain_steps)]
-        return argv + (["--data-path", self.data_path] if self.data_path else [])
+        if not self.data_path:
+            return argv
+        path = os.path.abspath(self.data_path) if resolve else self.data_path
+        return [*argv, "--data-path", path]
 
     def safety_settings(self) -> dict[str, Any]:
         return {
@@ -401,7 +407,7 @@ def train_job(cfg: Config, variant: str, risk: str | None, seed: int) -> Job:
         *("--test-episodes", str(cfg.test_episodes)),
         *("--threads", "1", "--no-progress", "--out", "."),
         *("--checkpoint-freq", str(checkpoint_freq(cfg)), "--resume"),
-        *cfg.pretrain_argv(),
+        *cfg.pretrain_argv(resolve=True),
         *("--set", *cfg.settings),
     ]
     spec = {"kind": "train", "key": key, "variant": variant, "risk": risk, "seed": seed}

@@ -96,3 +96,10 @@ def test_resume_without_checkpoints_is_one_line(tmp_path):
     assert proc.stderr.splitlines()[-1].endswith(
         "--resume needs --checkpoint-freq N (the steps between resumable checkpoints)"
     )
+
+
+def test_an_unknown_pretrain_dataset_is_one_line_before_any_work(tmp_path):
+    proc = _run("--pretrain", "probe/nope-v0", "--data-path", str(tmp_path), *TINY)
+    assert proc.returncode == 2 and proc.stdout == ""
+    last = proc.stderr.splitlines()[-1]
+    assert "--pretrain: unknown dataset 'probe/nope-v0'" in last

@@ -368,9 +368,11 @@ def test_pretrain_flags_reach_every_training_run_and_are_remembered_by_the_out(t
     ((job,),) = reproduce.plan(cfg)  # variants: one stage, one training run
     a = job.spec["argv"]
     assert a[a.index("--pretrain") + 1] == "probe/x-v0"
-    assert a[a.index("--data-path") + 1] == "runs/cache"
+    # a job runs in its own folder: the path reaches it absolute, settings.json keeps it as given
+    assert a[a.index("--data-path") + 1] == os.path.abspath("runs/cache")
     assert a[a.index("--pretrain-steps") + 1] == "500" and a.index("--pretrain") < a.index("--set")
     reproduce.check_settings(tmp_path, "train", cfg.train_settings())
+    assert cfg.train_settings()["pretrain"][-1] == "runs/cache"
     again = reproduce.parse_args(argv)  # the --out's runs were made with them
     assert again.pretrain_argv() == cfg.pretrain_argv() and again.pretrain_steps == 500
     plain = reproduce.parse_args(["variants", "--seeds", "0", "--out", str(tmp_path / "new")])
