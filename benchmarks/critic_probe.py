@@ -168,8 +168,11 @@ def run_probe(
     seed: int,
     rollouts: int = 0,
     monte_carlo: bool = False,
+    save: Path | None = None,
 ) -> list[dict[str, Any]]:
-    """Train one critic on ``train`` and score it on ``test`` every ``eval_every`` steps."""
+    """Train one critic on ``train`` and score it on ``test`` every ``eval_every`` steps; with
+    ``save`` the model after each evaluation is saved as ``save/<variant>_<steps>.zip`` (for
+    ``close_map.py --approach scripted``)."""
     policy = (
         "MultiInputPolicy" if isinstance(env.observation_space, gym.spaces.Dict) else "CnnPolicy"
     )
@@ -202,6 +205,9 @@ def run_probe(
             }
         )
         r = rows[-1]
+        if save is not None:
+            save.mkdir(parents=True, exist_ok=True)
+            model.save(save / f"{variant}_{done}.zip")
         if rollouts:
             episodes = evaluate(model, env, rollouts, seed=10_000 + seed)
             empty, regrasp = regrasp_after_empty_close(episodes)
@@ -251,6 +257,12 @@ def main() -> None:
     p.add_argument("--rollouts", type=int, default=0, help="greedy episodes per evaluation")
     p.add_argument("--out", default=None, help="write the rows as json here")
     p.add_argument(
+        "--save",
+        type=Path,
+        default=None,
+        help="save each scored critic as DIR/<variant>_<steps>.zip",
+    )
+    p.add_argument(
         "--targets",
         choices=("td", "mc"),
         default="td",
@@ -291,6 +303,7 @@ def main() -> None:
             args.seed,
             args.rollouts,
             args.targets == "mc",
+            args.save,
         )
     env.close()
     if args.out:

@@ -1,0 +1,279 @@
+"""Does the critic know *where* to close?  ψ and the true outcome on a grid of closes.
+
+``close_anatomy.py`` found that a weak policy's holds sit ~1.5 cm further from the object's
+centre than the strong one's, and that its critic learns to reject them (it re-opens) rather
+than to make better ones. This probe asks the critic directly. For each test scene it lets the
+saved model act (deterministic CEM, as evaluated) until the first step on which it closes the
+gripper. At the state before that step it takes the model's own close action and shifts its x/y
+displacement over a grid (``--offsets`` in cm, 5×5 by default: ±2 cm in 1 cm steps), with the
+terminate bit set (close here, then the env lifts: the outcome is the grasp's, with nothing
+between). For every cell it scores ψ(s, a) (``Q2OptPolicy.score_actions``, the quantity CEM
+maximises, through the model's acting critic) and then *does* it: the scene is reset with the
+same seed, the model's earlier actions replayed, and the cell's action executed; the env says
+whether the grasp succeeded.
+
+Per model it prints the grasp success of the model's own cell (the centre), of the cell with the
+highest ψ, of the best cell (an oracle over the grid: what precision alone could give), the mean
+over all cells (a random spot within ±2 cm), and the within-scene ROC AUC of ψ between cells that
+grasped and cells that did not (scenes with both), with how often the replay reproduced the
+recorded state exactly (pybullet's reset seed fixes the scene; it is checked, not assumed).
+
+    python benchmarks/close_map.py MODEL.zip [MODEL.zip ...] --scenes 30 --csv cells.csv
+
+About 30 s per scene on one core (25 replays).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import grasp_gym  # noqa: F401 - registers BinGrasp-v1
+from grasp_gym.policies import ScriptedGraspPolicy
+from sb3_q2opt import Q2Opt
+
+sys.path.insert(0, str(Path(__file__).parent))
+from critic_probe import roc_auc  # noqa: E402
+
+CLOSE, TERMINATE = 4, 5  # BinGrasp's binary action dimensions
+
+
+def approach(act, env: gym.Env, seed: int) -> tuple[list[np.ndarray], object, np.ndarray] | None:
+    """Act with ``act(obs, state) -> (action, state)`` from reset(seed) up to (not including) the
+    first step that closes the open gripper: (the actions before it, the observation before it,
+    the close action); None when the episode ends first."""
+    obs, _ = env.reset(seed=seed)
+    prefix: list[np.ndarray] = []
+    state = None
+    for _ in range(env.unwrapped.max_steps):
+        action, state = act(obs, state)
+        action = np.asarray(action, dtype=np.float32).reshape(-1)
+        gripper_open = float(obs["state"][0]) < 0.5 if isinstance(obs, dict) else True
+        if action[CLOSE] > 0 and gripper_open:
+            return prefix, obs, action
+        obs, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            return None
+        prefix.append(action)
+    return None
+
+
+def replay_and_close(
+    env: gym.Env, seed: int, prefix: list[np.ndarray], action: np.ndarray, expect: object
+) -> tuple[bool, bool]:
+    """(grasp succeeded, the replayed state equals ``expect``) for one cell's action."""
+    obs, _ = env.reset(seed=seed)
+    for a in prefix:
+        obs, *_ = env.step(a)
+    if isinstance(obs, dict):
+        same = all(np.array_equal(obs[k], expect[k]) for k in expect)
+    else:
+        same = np.array_equal(obs, expect)
+    _, _, terminated, _, info = env.step(action)
+    assert terminated  # the terminate bit is set
+    return bool(info["is_success"]), same
+
+
+def cell_actions(action: np.ndarray, offsets_cm: list[float], max_translation: float) -> np.ndarray:
+    """The close action with its x/y displacement shifted by every (dx, dy) of the grid, the
+    terminate bit on; (C, A), the unshifted one in the middle of the list."""
+    cells = []
+    for dx in offsets_cm:
+        for dy in offsets_cm:
+            a = action.copy()
+            a[0] = np.clip(a[0] + dx / 100 / max_translation, -1, 1)
+            a[1] = np.clip(a[1] + dy / 100 / max_translation, -1, 1)
+            a[TERMINATE] = 1.0
+            cells.append(a)
+    return np.stack(cells)
+
+
+def collect_scenes(env: gym.Env, act, args: argparse.Namespace) -> dict[str, Any]:
+    """Every scene's close state, grid of close actions and their true outcomes (by replay)."""
+    max_translation = env.unwrapped.robot_config.max_translation
+    scenes: dict[str, list] = {k: [] for k in ("seed", "step", "obs", "cells", "success", "exact")}
+    never = 0
+    for i in range(args.scenes):
+        seed = args.seed + i
+        found = approach(act, env, seed)
+        if found is None:
+            never += 1
+            continue
+        prefix, obs, action = found
+        cells = cell_actions(action, args.offsets, max_translation)
+        outcome = [replay_and_close(env, seed, prefix, a, obs) for a in cells]
+        scenes["seed"].append(seed)
+        scenes["step"].append(len(prefix))
+        scenes["obs"].append(obs)
+        scenes["cells"].append(cells)
+        scenes["success"].append(np.array([ok for ok, _ in outcome]))
+        scenes["exact"].append(np.mean([same for _, same in outcome]))
+        print(
+            f"  scene {seed}: closes at step {len(prefix)}, cells that grasp "
+            f"{int(scenes['success'][-1].sum())}/{len(cells)}",
+            flush=True,
+        )
+    scenes["never"] = never
+    return scenes
+
+
+def save_scenes(path: Path, scenes: dict[str, Any]) -> None:
+    obs = scenes["obs"]
+    arrays = {f"obs_{k}": np.stack([o[k] for o in obs]) for k in obs[0]}
+    np.savez_compressed(
+        path,
+        **arrays,
+        **{k: np.asarray(scenes[k]) for k in ("seed", "step", "cells", "success", "exact")},
+        never=scenes["never"],
+    )
+
+
+def load_scenes(path: Path) -> dict[str, Any]:
+    data = np.load(path)
+    keys = [k[4:] for k in data.files if k.startswith("obs_")]
+    n = len(data["seed"])
+    scenes = {k: list(data[k]) for k in ("seed", "step", "cells", "success", "exact")}
+    scenes["obs"] = [{k: data[f"obs_{k}"][i] for k in keys} for i in range(n)]
+    scenes["never"] = int(data["never"])
+    return scenes
+
+
+def score_scenes(
+    model: Q2Opt, scenes: dict[str, Any], name: str, writer: csv.DictWriter | None, offsets: list
+) -> dict[str, Any]:
+    """ψ of every cell, and what picking by ψ would grasp, over the scenes."""
+    centre = len(offsets) ** 2 // 2
+    own, top, best, mean, aucs, corr = [], [], [], [], [], []
+    for i, obs in enumerate(scenes["obs"]):
+        psi = model.policy.score_actions(obs, scenes["cells"][i])
+        outcome = np.asarray(scenes["success"][i], dtype=bool)
+        own.append(outcome[centre])
+        top.append(outcome[int(np.argmax(psi))])
+        best.append(outcome.any())
+        mean.append(outcome.mean())
+        if outcome.any() and not outcome.all():
+            aucs.append(roc_auc(psi[outcome], psi[~outcome]))
+            corr.append(np.corrcoef(psi, outcome)[0, 1])
+        if writer is not None:
+            for c, (p_c, ok) in enumerate(zip(psi, outcome, strict=True)):
+                writer.writerow(
+                    {
+                        "model": name,
+                        "scene_seed": int(scenes["seed"][i]),
+                        "close_step": int(scenes["step"][i]),
+                        "dx_cm": offsets[c // len(offsets)],
+                        "dy_cm": offsets[c % len(offsets)],
+                        "psi": round(float(p_c), 5),
+                        "success": int(ok),
+                    }
+                )
+
+    def avg(xs: list) -> float:
+        return float(np.mean(xs)) if xs else float("nan")
+
+    return {
+        "model": name,
+        "scenes": len(scenes["obs"]),
+        "never_closed": scenes["never"],
+        "own": avg(own),
+        "argmax_psi": avg(top),
+        "best_cell": avg(best),
+        "mean_cell": avg(mean),
+        "auc": avg(aucs),
+        "corr": avg(corr),
+        "mixed_scenes": len(aucs),
+        "replay_exact": avg(scenes["exact"]),
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("models", nargs="+", help="saved Q2Opt models (.zip)")
+    p.add_argument("--env", default="BinGrasp-v1")
+    p.add_argument("--obs-mode", default="rgb_wrist_proprio")
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--scenes", type=int, default=30)
+    p.add_argument("--seed", type=int, default=50_000, help="first scene's reset seed")
+    p.add_argument(
+        "--offsets", type=float, nargs="+", default=[-2, -1, 0, 1, 2], help="grid offsets, cm"
+    )
+    p.add_argument(
+        "--approach",
+        choices=("model", "scripted"),
+        default="model",
+        help="whose close states: each model's own (its first close), or the scripted policy's "
+        "(the same states and outcomes for every model: a fixed test bed for critics)",
+    )
+    p.add_argument(
+        "--scenes-cache",
+        type=Path,
+        default=None,
+        help="--approach scripted: keep the scenes and outcomes here (.npz), reuse them if present",
+    )
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--csv", type=Path, default=None, help="every cell's ψ and outcome")
+    args = p.parse_args()
+    if args.scenes < 1:
+        p.error(f"--scenes must be >= 1, got {args.scenes}")
+    if len(args.offsets) % 2 == 0 or args.offsets[len(args.offsets) // 2] != 0:
+        p.error(f"--offsets must be an odd list with 0 in the middle, got {args.offsets}")
+    torch.set_num_threads(args.threads)
+    writer, fh = None, None
+    if args.csv:
+        args.csv.parent.mkdir(parents=True, exist_ok=True)
+        fh = open(args.csv, "w", newline="")  # noqa: SIM115 - closed below
+        fields = ["model", "scene_seed", "close_step", "dx_cm", "dy_cm", "psi", "success"]
+        writer = csv.DictWriter(fh, fieldnames=fields)
+        writer.writeheader()
+    env = gym.make(
+        args.env, image_size=args.image_size, obs_mode=args.obs_mode, object_split="test"
+    )
+    rows = []
+    shared = None
+    if args.approach == "scripted":  # the same scenes and outcomes for every model
+        if args.scenes_cache and args.scenes_cache.is_file():
+            shared = load_scenes(args.scenes_cache)
+            print(f"scripted close states: {args.scenes_cache} ({len(shared['obs'])} scenes)")
+        else:
+            scripted = ScriptedGraspPolicy(env, seed=args.seed)
+            print("scripted close states:", flush=True)
+            shared = collect_scenes(env, lambda o, st: scripted.predict(o, st), args)
+            if args.scenes_cache:
+                args.scenes_cache.parent.mkdir(parents=True, exist_ok=True)
+                save_scenes(args.scenes_cache, shared)
+    for path in args.models:
+        print(f"{path}:", flush=True)
+        model = Q2Opt.load(path, device="cpu")
+        if shared is None:
+            scenes = collect_scenes(
+                env, lambda o, st, m=model: (m.predict(o, deterministic=True)[0], st), args
+            )
+        else:
+            scenes = shared
+        rows.append(score_scenes(model, scenes, path, writer, args.offsets))
+    env.close()
+    if fh is not None:
+        fh.close()
+    print(
+        f"\napproach: {args.approach}\nmodel | scenes (never closed) | own close | argmax-ψ cell | "
+        "best cell | mean cell | within-scene AUC / correlation (mixed scenes) | replay exact"
+    )
+    for r in rows:
+        print(
+            f"{r['model']} | {r['scenes']} ({r['never_closed']}) | {r['own']:.2f} | "
+            f"{r['argmax_psi']:.2f} | {r['best_cell']:.2f} | {r['mean_cell']:.2f} | "
+            f"{r['auc']:.3f} / {r['corr']:.3f} ({r['mixed_scenes']}) | {r['replay_exact']:.2f}"
+        )
+
+
+if __name__ == "__main__":
+    main()
