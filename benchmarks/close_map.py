@@ -65,10 +65,21 @@ def approach(act, env: gym.Env, seed: int) -> tuple[list[np.ndarray], object, np
     return None
 
 
+#: --two-step: after the cell's move, close where the gripper is and lift
+CLOSE_IN_PLACE = np.array([0, 0, 0, 0, 1, 1], np.float32)
+
+
 def replay_and_close(
-    env: gym.Env, seed: int, prefix: list[np.ndarray], action: np.ndarray, expect: object
-) -> tuple[bool, bool]:
-    """(grasp succeeded, the replayed state equals ``expect``) for one cell's action."""
+    env: gym.Env,
+    seed: int,
+    prefix: list[np.ndarray],
+    action: np.ndarray,
+    expect: object,
+    two_step: bool = False,
+) -> tuple[bool, bool, object]:
+    """(grasp succeeded, the replayed state equals ``expect``, the observation after the cell's
+    move or None) for one cell's action; ``two_step``: the action moves, then
+    :data:`CLOSE_IN_PLACE`."""
     obs, _ = env.reset(seed=seed)
     for a in prefix:
         obs, *_ = env.step(a)
@@ -76,21 +87,32 @@ def replay_and_close(
         same = all(np.array_equal(obs[k], expect[k]) for k in expect)
     else:
         same = np.array_equal(obs, expect)
+    after = None
+    if two_step:
+        after, _, terminated, _, _ = env.step(action)
+        if terminated:  # the step budget ran out on the move
+            return False, same, after
+        action = CLOSE_IN_PLACE
     _, _, terminated, _, info = env.step(action)
     assert terminated  # the terminate bit is set
-    return bool(info["is_success"]), same
+    return bool(info["is_success"]), same, after
 
 
-def cell_actions(action: np.ndarray, offsets_cm: list[float], max_translation: float) -> np.ndarray:
+def cell_actions(
+    action: np.ndarray, offsets_cm: list[float], max_translation: float, two_step: bool = False
+) -> np.ndarray:
     """The close action with its x/y displacement shifted by every (dx, dy) of the grid, the
-    terminate bit on; (C, A), the unshifted one in the middle of the list."""
+    terminate bit on (``two_step``: both bits off, a move); (C, A), the unshifted one in the
+    middle of the list."""
     cells = []
     for dx in offsets_cm:
         for dy in offsets_cm:
             a = action.copy()
             a[0] = np.clip(a[0] + dx / 100 / max_translation, -1, 1)
             a[1] = np.clip(a[1] + dy / 100 / max_translation, -1, 1)
-            a[TERMINATE] = 1.0
+            a[TERMINATE] = -1.0 if two_step else 1.0
+            if two_step:
+                a[CLOSE] = -1.0
             cells.append(a)
     return np.stack(cells)
 
@@ -98,7 +120,8 @@ def cell_actions(action: np.ndarray, offsets_cm: list[float], max_translation: f
 def collect_scenes(env: gym.Env, act, args: argparse.Namespace) -> dict[str, Any]:
     """Every scene's close state, grid of close actions and their true outcomes (by replay)."""
     max_translation = env.unwrapped.robot_config.max_translation
-    scenes: dict[str, list] = {k: [] for k in ("seed", "step", "obs", "cells", "success", "exact")}
+    keys = ("seed", "step", "obs", "cells", "success", "exact", "after")
+    scenes: dict[str, list] = {k: [] for k in keys}
     never = 0
     for i in range(args.scenes):
         seed = args.seed + i
@@ -107,14 +130,18 @@ def collect_scenes(env: gym.Env, act, args: argparse.Namespace) -> dict[str, Any
             never += 1
             continue
         prefix, obs, action = found
-        cells = cell_actions(action, args.offsets, max_translation)
-        outcome = [replay_and_close(env, seed, prefix, a, obs) for a in cells]
+        two = getattr(args, "two_step", False)
+        cells = cell_actions(action, args.offsets, max_translation, two)
+        outcome = [replay_and_close(env, seed, prefix, a, obs, two) for a in cells]
         scenes["seed"].append(seed)
         scenes["step"].append(len(prefix))
         scenes["obs"].append(obs)
         scenes["cells"].append(cells)
-        scenes["success"].append(np.array([ok for ok, _ in outcome]))
-        scenes["exact"].append(np.mean([same for _, same in outcome]))
+        scenes["success"].append(np.array([ok for ok, _, _ in outcome]))
+        scenes["exact"].append(np.mean([same for _, same, _ in outcome]))
+        if two:  # the observations after each cell's move, stacked
+            after = [o for _, _, o in outcome]
+            scenes["after"].append({k: np.stack([o[k] for o in after]) for k in after[0]})
         print(
             f"  scene {seed}: closes at step {len(prefix)}, cells that grasp "
             f"{int(scenes['success'][-1].sum())}/{len(cells)}",
@@ -127,6 +154,9 @@ def collect_scenes(env: gym.Env, act, args: argparse.Namespace) -> dict[str, Any
 def save_scenes(path: Path, scenes: dict[str, Any]) -> None:
     obs = scenes["obs"]
     arrays = {f"obs_{k}": np.stack([o[k] for o in obs]) for k in obs[0]}
+    if scenes["after"]:
+        after = scenes["after"]
+        arrays.update({f"after_{k}": np.stack([o[k] for o in after]) for k in after[0]})
     np.savez_compressed(
         path,
         **arrays,
@@ -141,6 +171,8 @@ def load_scenes(path: Path) -> dict[str, Any]:
     n = len(data["seed"])
     scenes = {k: list(data[k]) for k in ("seed", "step", "cells", "success", "exact")}
     scenes["obs"] = [{k: data[f"obs_{k}"][i] for k in keys} for i in range(n)]
+    after = [k[6:] for k in data.files if k.startswith("after_")]
+    scenes["after"] = [{k: data[f"after_{k}"][i] for k in after} for i in range(n)] if after else []
     scenes["never"] = int(data["never"])
     return scenes
 
@@ -151,8 +183,15 @@ def score_scenes(
     """ψ of every cell, and what picking by ψ would grasp, over the scenes."""
     centre = len(offsets) ** 2 // 2
     own, top, best, mean, aucs, corr = [], [], [], [], [], []
+    top_after, aucs_after = [], []
     for i, obs in enumerate(scenes["obs"]):
         psi = model.policy.score_actions(obs, scenes["cells"][i])
+        if scenes["after"]:  # ψ of closing in place, from each cell's view after its move
+            psi_after = model.policy.score_actions(scenes["after"][i], CLOSE_IN_PLACE)[:, 0]
+            outcome_ = np.asarray(scenes["success"][i], dtype=bool)
+            top_after.append(outcome_[int(np.argmax(psi_after))])
+            if outcome_.any() and not outcome_.all():
+                aucs_after.append(roc_auc(psi_after[outcome_], psi_after[~outcome_]))
         outcome = np.asarray(scenes["success"][i], dtype=bool)
         own.append(outcome[centre])
         top.append(outcome[int(np.argmax(psi))])
@@ -190,7 +229,64 @@ def score_scenes(
         "corr": avg(corr),
         "mixed_scenes": len(aucs),
         "replay_exact": avg(scenes["exact"]),
+        "argmax_psi_after": avg(top_after),
+        "auc_after": avg(aucs_after),
     }
+
+
+def plot_maps(csv_path: Path, png: Path, n_scenes: int = 4) -> None:
+    """ψ (colour) and the true outcome (dots: grasped) over the grid, for the first scenes of the
+    csv whose cells are mixed, one row per model."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(csv_path) as fh:
+        rows = list(csv.DictReader(fh))
+    models = list(dict.fromkeys(r["model"] for r in rows))
+    by = {}
+    for r in rows:
+        by.setdefault((r["model"], r["scene_seed"]), []).append(r)
+    seeds = list(dict.fromkeys(r["scene_seed"] for r in rows))
+    mixed = [
+        s
+        for s in seeds
+        if 0 < sum(int(r["success"]) for r in by[(models[0], s)]) < len(by[(models[0], s)])
+    ][:n_scenes]
+    if not mixed:
+        print("--plot: no scene with both outcomes among the cells")
+        return
+    offsets = sorted({float(r["dx_cm"]) for r in rows})
+    k = len(offsets)
+    fig, axes = plt.subplots(
+        len(models), len(mixed), figsize=(2.3 * len(mixed), 2.3 * len(models)), squeeze=False
+    )
+    for i, m in enumerate(models):
+        for j, s in enumerate(mixed):
+            cells = by[(m, s)]
+            psi = np.array([float(r["psi"]) for r in cells]).reshape(k, k)
+            ok = np.array([int(r["success"]) for r in cells]).reshape(k, k)
+            ax = axes[i, j]
+            ax.imshow(psi.T, origin="lower", cmap="viridis", extent=(-0.5, k - 0.5, -0.5, k - 0.5))
+            ys, xs = np.nonzero(ok.T)
+            ax.scatter(xs, ys, s=30, c="white", edgecolors="black", label="grasps")
+            best = np.unravel_index(np.argmax(psi), psi.shape)
+            ax.scatter([best[0]], [best[1]], s=120, marker="x", c="red", label="argmax ψ")
+            ax.set_xticks(range(k), [f"{o:g}" for o in offsets], fontsize=7)
+            ax.set_yticks(range(k), [f"{o:g}" for o in offsets], fontsize=7)
+            if i == len(models) - 1:
+                ax.set_xlabel("dx (cm)", fontsize=8)
+            if j == 0:
+                ax.set_ylabel(f"{Path(m).parent.parent.parent.name}\ndy (cm)", fontsize=7)
+            if i == 0:
+                ax.set_title(f"scene {s}", fontsize=8)
+    axes[0, 0].legend(fontsize=6, loc="upper left")
+    fig.suptitle("ψ over the close grid (colour; per panel), cells that grasp (dots)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    print(f"wrote {png}")
 
 
 def main() -> None:
@@ -219,11 +315,20 @@ def main() -> None:
         default=None,
         help="--approach scripted: keep the scenes and outcomes here (.npz), reuse them if present",
     )
+    p.add_argument(
+        "--two-step",
+        action="store_true",
+        help="each cell moves (gripper open), then closes in place and lifts: ψ ranks the moves, "
+        "and ψ of the close from each cell's new view ranks them too",
+    )
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--csv", type=Path, default=None, help="every cell's ψ and outcome")
+    p.add_argument("--plot", type=Path, default=None, help="with --csv: ψ maps of a few scenes")
     args = p.parse_args()
     if args.scenes < 1:
         p.error(f"--scenes must be >= 1, got {args.scenes}")
+    if args.plot and not args.csv:
+        p.error("--plot needs --csv FILE (the maps are drawn from its rows)")
     if len(args.offsets) % 2 == 0 or args.offsets[len(args.offsets) // 2] != 0:
         p.error(f"--offsets must be an odd list with 0 in the middle, got {args.offsets}")
     torch.set_num_threads(args.threads)
@@ -263,6 +368,8 @@ def main() -> None:
     env.close()
     if fh is not None:
         fh.close()
+    if args.plot:
+        plot_maps(args.csv, args.plot)
     print(
         f"\napproach: {args.approach}\nmodel | scenes (never closed) | own close | argmax-ψ cell | "
         "best cell | mean cell | within-scene AUC / correlation (mixed scenes) | replay exact"
@@ -273,6 +380,11 @@ def main() -> None:
             f"{r['argmax_psi']:.2f} | {r['best_cell']:.2f} | {r['mean_cell']:.2f} | "
             f"{r['auc']:.3f} / {r['corr']:.3f} ({r['mixed_scenes']}) | {r['replay_exact']:.2f}"
         )
+    if any(not np.isnan(r["auc_after"]) for r in rows):
+        print("\n--two-step: ranking the cells by ψ(view after the move, close in place)")
+        print("model | argmax-ψ cell | within-scene AUC")
+        for r in rows:
+            print(f"{r['model']} | {r['argmax_psi_after']:.2f} | {r['auc_after']:.3f}")
 
 
 if __name__ == "__main__":

@@ -89,9 +89,12 @@ def fit_classifier(
     lr: float = 1e-3,
     batch_size: int = 64,
     seed: int = 0,
+    on_eval=None,
 ):
     """Train trunk + linear layer with binary cross-entropy on ``train`` (images, labels); yield
-    (epoch, mean loss, train AUC, held-out AUC) after epoch 1 and every 5th."""
+    (epoch, mean loss, train AUC, held-out AUC) after epoch 1 and every 5th. ``on_eval(epoch,
+    score)`` is called just before each yield with ``score(images) -> logits`` (numpy), for
+    scoring other images with the classifier of that epoch (close_map.py's test bed)."""
     th.manual_seed(seed)
     rng = np.random.default_rng(seed)
     (x_train, y_train), (x_test, y_test) = train, test
@@ -100,12 +103,16 @@ def fit_classifier(
     opt = th.optim.Adam(model.parameters(), lr=lr)
     loss_fn = nn.BCEWithLogitsLoss()
 
-    def auc(x: np.ndarray, y: np.ndarray) -> float:
+    def score(x: np.ndarray) -> np.ndarray:
         model.eval()
         with th.no_grad():
             batches = [th.as_tensor(x[i : i + 256]).float() / 255.0 for i in range(0, len(x), 256)]
             s = th.cat([model(b) for b in batches])[:, 0].numpy()
         model.train()
+        return s
+
+    def auc(x: np.ndarray, y: np.ndarray) -> float:
+        s = score(x)
         return roc_auc(s[y > 0.5], s[y < 0.5])
 
     for epoch in range(1, epochs + 1):
@@ -120,6 +127,8 @@ def fit_classifier(
             opt.step()
             total += float(loss.detach()) * len(idx)
         if epoch % 5 == 0 or epoch == 1:
+            if on_eval is not None:
+                on_eval(epoch, score)
             yield epoch, total / len(x_train), auc(x_train, y_train), auc(x_test, y_test)
 
 

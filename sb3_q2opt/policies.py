@@ -47,6 +47,7 @@ class QuantileCritic(BaseModel):
 
         z(s)       = Linear(features(s))                     # once per state (embed_state)
         x(s, a)    = ReLU(z(s) + Linear(a))                   # action merged into the features
+                   # action_merge="film": ReLU(z(s) ⊙ (1 + Γ φ(a)) + B φ(a)), see below
         h(s, a)    = FC(x)                                    # net_arch[:-1], per CEM sample
         qtopt:  logit  = Linear_1(FC_last(h))                 # sigmoid(logit) = Q in [0, 1]
         q2r:    q_1..N = Linear_N(FC_last(h))                 # N fixed quantile midpoints
@@ -71,7 +72,16 @@ class QuantileCritic(BaseModel):
     :param norm: "layer" or "none"
     :param activation_fn: activation
     :param normalize_images: divide uint8 images by 255
+    :param action_merge: "add" (default: the action's linear embedding added to z(s)) or "film":
+        the action's Fourier features φ(a) = [a, sin(2^k π a), cos(2^k π a)], k < 3, scale and
+        shift z(s) (FiLM, Perez et al. 2018). An additive merge makes ψ nearly a plane in the
+        action over a few centimetres (``benchmarks/close_map.py``: R² 0.7–0.8 of a plane fit
+        over a ±2 cm grid of closes, against 0.1–0.3 for the true outcomes); a product lets the
+        image decide *where* in the action space ψ peaks.
     """
+
+    #: Fourier frequencies 2^k π of ``action_merge="film"``
+    FILM_OCTAVES = 3
 
     def __init__(
         self,
@@ -87,6 +97,7 @@ class QuantileCritic(BaseModel):
         norm: str = "layer",
         activation_fn: type[nn.Module] = nn.ReLU,
         normalize_images: bool = True,
+        action_merge: str = "add",
     ) -> None:
         super().__init__(
             observation_space,
@@ -96,6 +107,8 @@ class QuantileCritic(BaseModel):
         )
         if norm not in ("layer", "none"):
             raise ValueError(f"unknown norm {norm!r}; expected 'layer' or 'none'")
+        if action_merge not in ("add", "film"):
+            raise ValueError(f"unknown action_merge {action_merge!r}; expected 'add' or 'film'")
         if not net_arch:
             raise ValueError("net_arch needs at least one layer")
         self._variant = get_variant(variant)
@@ -109,10 +122,19 @@ class QuantileCritic(BaseModel):
             norm=norm,
             activation_fn=activation_fn,
         )
+        if action_merge != "add":  # so that models saved before the option load unchanged
+            self.net_args["action_merge"] = action_merge
         arch = self.net_args["net_arch"]
         action_dim = int(np.prod(action_space.shape))
         self.state_proj = nn.Linear(features_dim, hidden_dim)
-        self.action_proj = nn.Linear(action_dim, hidden_dim)
+        if action_merge == "film":
+            octaves = th.pi * 2.0 ** th.arange(self.FILM_OCTAVES, dtype=th.float32)
+            self.register_buffer("film_freqs", octaves, persistent=False)
+            n_features = action_dim * (1 + 2 * self.FILM_OCTAVES)
+            self.action_proj = nn.Linear(n_features, hidden_dim)  # B φ(a)
+            self.action_scale = nn.Linear(n_features, hidden_dim)  # Γ φ(a)
+        else:
+            self.action_proj = nn.Linear(action_dim, hidden_dim)
         self.mlp = mlp(hidden_dim, arch[:-1], norm, activation_fn)
         dim = arch[-2] if len(arch) > 1 else hidden_dim
         self.tau_embedding = CosineEmbedding(dim, n_cos) if self._variant.takes_taus else None
@@ -150,7 +172,13 @@ class QuantileCritic(BaseModel):
         :return: raw outputs (B, S, K): qtopt K = 1 logits, q2r K = N quantiles at the fixed
             midpoints, q2f K quantiles at ``taus``
         """
-        x = th.relu(state_emb.unsqueeze(1) + self.action_proj(actions))  # (B, S, d)
+        z = state_emb.unsqueeze(1)
+        if self.net_args.get("action_merge") == "film":
+            angles = actions.unsqueeze(-1) * self.film_freqs  # (B, S, A, octaves)
+            phi = th.cat([actions, th.sin(angles).flatten(2), th.cos(angles).flatten(2)], dim=-1)
+            x = th.relu(z * (1.0 + self.action_scale(phi)) + self.action_proj(phi))
+        else:
+            x = th.relu(z + self.action_proj(actions))  # (B, S, d)
         x = self.mlp(x)  # (B, S, d')
         if self._variant.takes_taus:
             if taus is None or taus.dim() != 2 or taus.shape[0] != state_emb.shape[0]:
@@ -213,6 +241,7 @@ class Q2OptPolicy(BasePolicy):
     :param hidden_dim: d of :class:`QuantileCritic`
     :param net_arch: widths of the critic's final fully connected layers (default (64, 64))
     :param n_cos: n of the cosine τ embedding
+    :param action_merge: how the critic merges the action: "add" or "film" (:class:`QuantileCritic`)
     :param norm: "layer" or "none"
     :param activation_fn: activation
     :param features_extractor_class: trunk class (default: by policy and image size, see
@@ -247,6 +276,7 @@ class Q2OptPolicy(BasePolicy):
         n_cos: int = 64,
         norm: str = "layer",
         activation_fn: type[nn.Module] = nn.ReLU,
+        action_merge: str = "add",
         features_extractor_class: type[BaseFeaturesExtractor] | None = None,
         features_extractor_kwargs: dict[str, Any] | None = None,
         normalize_images: bool = True,
@@ -280,6 +310,8 @@ class Q2OptPolicy(BasePolicy):
             norm=norm,
             activation_fn=activation_fn,
         )
+        if action_merge != "add":  # absent from older models' saved parameters
+            self.net_args["action_merge"] = action_merge
         self.cem_config = CEMConfig.from_keywords(
             {**(cem or CEMConfig()).keywords(), **cem_keywords}
         )

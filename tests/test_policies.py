@@ -159,6 +159,35 @@ def test_bad_policy_arguments():
         MlpPolicy(OBS, spaces.Discrete(3), lr)
     with pytest.raises(ValueError, match="elites"):
         make("q2f", cem_elites=100)
+    with pytest.raises(ValueError, match="unknown action_merge 'concat'; expected 'add' or 'film'"):
+        make("q2f", action_merge="concat")
+
+
+@pytest.mark.parametrize("variant", ["qtopt", "q2r", "q2f"])
+def test_film_merge_matches_its_formula(variant):
+    """x = ReLU(z ⊙ (1 + Γ φ(a)) + B φ(a)), φ(a) = [a, sin(2^k π a), cos(2^k π a)], k < 3."""
+    critic = make(variant, action_merge="film").critic
+    assert critic.net_args["action_merge"] == "film"
+    z = critic.embed_state(th.rand(2, 3))
+    actions = th.rand(2, 5, 4) * 2 - 1
+    a = actions[1, 3]
+    freqs = [math.pi * 2**k for k in range(3)]
+    phi = th.cat(
+        [a]
+        + [th.tensor([math.sin(f * v) for v in a.tolist() for f in freqs])]
+        + [th.tensor([math.cos(f * v) for v in a.tolist() for f in freqs])]
+    )
+    x = th.relu(z[1] * (1 + critic.action_scale(phi)) + critic.action_proj(phi))
+    h = critic.mlp(x)
+    taus = th.rand(2, 6) if variant == "q2f" else None
+    if variant == "q2f":
+        expected = critic.out(critic.last(h * critic.tau_embedding(taus)[1])).squeeze(-1)
+    else:
+        expected = critic.out(critic.last(h))
+    th.testing.assert_close(critic.quantiles(z, actions, taus)[1, 3], expected)
+    # the additive critic has no scale layer and keeps its saved parameters as they were
+    plain = make(variant).critic
+    assert not hasattr(plain, "action_scale") and "action_merge" not in plain.net_args
 
 
 def test_box_scaler_maps_bounds_to_unit_interval():

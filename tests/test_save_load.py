@@ -250,3 +250,18 @@ def test_a_damaged_compact_replay_file_says_so(tmp_path, reach_env, fast):
     save_to_pkl(tmp_path / "bad.pkl", saved)
     with pytest.raises(ValueError, match=r"replay buffer is inconsistent: an array holds \d+ rows"):
         model.load_replay_buffer(tmp_path / "bad.pkl")
+
+
+def test_a_film_critic_survives_save_load(tmp_path, reach_env, fast):
+    model = Q2Opt("MlpPolicy", reach_env(), policy_kwargs={"action_merge": "film"}, **fast)
+    model.learn(30)
+    obs = np.random.default_rng(0).uniform(-1, 1, (4, 3)).astype(np.float32)
+    before, _ = model.predict(obs, deterministic=True)
+    model.save(tmp_path / "film.zip")
+    loaded = Q2Opt.load(tmp_path / "film.zip")
+    assert loaded.policy.critic.net_args["action_merge"] == "film"
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], before)
+    for name in ("critic", "critic_target1", "critic_target2"):
+        a, b = getattr(model.policy, name), getattr(loaded.policy, name)
+        for (k, v), (k2, v2) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
+            assert k == k2 and th.equal(v, v2)
