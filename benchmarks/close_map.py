@@ -67,6 +67,8 @@ def approach(act, env: gym.Env, seed: int) -> tuple[list[np.ndarray], object, np
 
 #: --two-step: after the cell's move, close where the gripper is and lift
 CLOSE_IN_PLACE = np.array([0, 0, 0, 0, 1, 1], np.float32)
+#: the same close without the terminate bit (the scripted data's close; the lift comes next)
+CLOSE_THEN_DECIDE = np.array([0, 0, 0, 0, 1, -1], np.float32)
 
 
 def replay_and_close(
@@ -183,15 +185,17 @@ def score_scenes(
     """ψ of every cell, and what picking by ψ would grasp, over the scenes."""
     centre = len(offsets) ** 2 // 2
     own, top, best, mean, aucs, corr = [], [], [], [], [], []
-    top_after, aucs_after = [], []
+    after: dict[str, tuple[list, list]] = {"lift": ([], []), "decide": ([], [])}
     for i, obs in enumerate(scenes["obs"]):
         psi = model.policy.score_actions(obs, scenes["cells"][i])
         if scenes["after"]:  # ψ of closing in place, from each cell's view after its move
-            psi_after = model.policy.score_actions(scenes["after"][i], CLOSE_IN_PLACE)[:, 0]
             outcome_ = np.asarray(scenes["success"][i], dtype=bool)
-            top_after.append(outcome_[int(np.argmax(psi_after))])
-            if outcome_.any() and not outcome_.all():
-                aucs_after.append(roc_auc(psi_after[outcome_], psi_after[~outcome_]))
+            for kind, act in (("lift", CLOSE_IN_PLACE), ("decide", CLOSE_THEN_DECIDE)):
+                psi_after = model.policy.score_actions(scenes["after"][i], act)[:, 0]
+                top_after, aucs_after = after[kind]
+                top_after.append(outcome_[int(np.argmax(psi_after))])
+                if outcome_.any() and not outcome_.all():
+                    aucs_after.append(roc_auc(psi_after[outcome_], psi_after[~outcome_]))
         outcome = np.asarray(scenes["success"][i], dtype=bool)
         own.append(outcome[centre])
         top.append(outcome[int(np.argmax(psi))])
@@ -229,9 +233,59 @@ def score_scenes(
         "corr": avg(corr),
         "mixed_scenes": len(aucs),
         "replay_exact": avg(scenes["exact"]),
-        "argmax_psi_after": avg(top_after),
-        "auc_after": avg(aucs_after),
+        **{f"argmax_psi_after_{k}": avg(v[0]) for k, v in after.items()},
+        **{f"auc_after_{k}": avg(v[1]) for k, v in after.items()},
     }
+
+
+def scenes_have_views(rows: list[dict]) -> bool:
+    return any(not np.isnan(r.get("auc_after_lift", float("nan"))) for r in rows)
+
+
+def classifier_on_views(scenes: dict[str, Any], args: argparse.Namespace) -> None:
+    """Take the critic out: close_probe.py's supervised classifier (trunk + linear, BCE) trained
+    on the close views of ``--classifier``'s episodes (image ``--classifier-view``, the step
+    before each episode's last, label = success), scored on each cell's view after its move."""
+    from close_probe import fit_classifier
+    from critic_probe import split_episodes
+
+    from sb3_q2opt import datasets
+
+    key = args.classifier_view
+    episodes = list(datasets.load(args.classifier, data_path=args.data_path).iterate_episodes())
+    train, test = split_episodes(episodes, 0.25, 0)
+
+    def views(eps: list) -> tuple[np.ndarray, np.ndarray]:
+        x, y = [], []
+        for ep in eps:
+            t = len(ep.rewards) - 2
+            if t >= 0:
+                x.append(np.asarray(ep.observations[key][t]).transpose(2, 0, 1))
+                y.append(float(ep.rewards[-1] > 0.5))
+        return np.stack(x), np.asarray(y, dtype=np.float32)
+
+    def on_eval(epoch: int, score) -> None:
+        aucs, top = [], []
+        for i in range(len(scenes["obs"])):
+            s = score(scenes["after"][i][key].transpose(0, 3, 1, 2))
+            ok = np.asarray(scenes["success"][i], dtype=bool)
+            top.append(ok[int(np.argmax(s))])
+            if ok.any() and not ok.all():
+                aucs.append(roc_auc(s[ok], s[~ok]))
+        print(
+            f"classifier ({key}) epoch {epoch}: argmax cell {np.mean(top):.2f}, "
+            f"within-scene AUC {np.mean(aucs):.3f} ({len(aucs)} scenes)",
+            flush=True,
+        )
+
+    print(f"\nclassifier on {args.classifier}'s {key} close views:", flush=True)
+    for epoch, loss, _train_auc, auc_test in fit_classifier(
+        views(train), views(test), "nature", args.classifier_epochs, on_eval=on_eval
+    ):
+        print(
+            f"  epoch {epoch}: loss {loss:.3f}, its own held-out closes AUC {auc_test:.3f}",
+            flush=True,
+        )
 
 
 def plot_maps(csv_path: Path, png: Path, n_scenes: int = 4) -> None:
@@ -293,7 +347,7 @@ def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("models", nargs="+", help="saved Q2Opt models (.zip)")
+    p.add_argument("models", nargs="*", help="saved Q2Opt models (.zip)")
     p.add_argument("--env", default="BinGrasp-v1")
     p.add_argument("--obs-mode", default="rgb_wrist_proprio")
     p.add_argument("--image-size", type=int, default=64)
@@ -321,6 +375,16 @@ def main() -> None:
         help="each cell moves (gripper open), then closes in place and lifts: ψ ranks the moves, "
         "and ψ of the close from each cell's new view ranks them too",
     )
+    p.add_argument(
+        "--classifier",
+        metavar="DATASET",
+        default=None,
+        help="with --two-step scripted scenes: also train close_probe.py's classifier on this "
+        "dataset's close views and rank the cells' views with it (no critic involved)",
+    )
+    p.add_argument("--classifier-view", default="wrist", help="image key for --classifier")
+    p.add_argument("--classifier-epochs", type=int, default=20)
+    p.add_argument("--data-path", default="runs/probe_cache", help="datasets root of --classifier")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--csv", type=Path, default=None, help="every cell's ψ and outcome")
     p.add_argument("--plot", type=Path, default=None, help="with --csv: ψ maps of a few scenes")
@@ -380,11 +444,18 @@ def main() -> None:
             f"{r['argmax_psi']:.2f} | {r['best_cell']:.2f} | {r['mean_cell']:.2f} | "
             f"{r['auc']:.3f} / {r['corr']:.3f} ({r['mixed_scenes']}) | {r['replay_exact']:.2f}"
         )
-    if any(not np.isnan(r["auc_after"]) for r in rows):
+    if scenes_have_views(rows):
         print("\n--two-step: ranking the cells by ψ(view after the move, close in place)")
-        print("model | argmax-ψ cell | within-scene AUC")
+        print("model | close and lift: argmax-ψ cell, AUC | close, then decide: argmax-ψ cell, AUC")
         for r in rows:
-            print(f"{r['model']} | {r['argmax_psi_after']:.2f} | {r['auc_after']:.3f}")
+            print(
+                f"{r['model']} | {r['argmax_psi_after_lift']:.2f}, {r['auc_after_lift']:.3f} | "
+                f"{r['argmax_psi_after_decide']:.2f}, {r['auc_after_decide']:.3f}"
+            )
+    if args.classifier:
+        if shared is None or not shared["after"]:
+            raise SystemExit("--classifier needs --approach scripted --two-step (or its cache)")
+        classifier_on_views(shared, args)
 
 
 if __name__ == "__main__":
