@@ -97,14 +97,19 @@ def split_episodes(episodes: list[Any], held_out: float, seed: int) -> tuple[lis
     return [episodes[i] for i in order[n_test:]], [episodes[i] for i in order[:n_test]]
 
 
-def fill_buffer(model: Q2Opt, episodes: list[Any], monte_carlo: bool = False) -> int:
+def fill_buffer(
+    model: Q2Opt, episodes: list[Any], monte_carlo: bool = False, close_only: bool = False
+) -> int:
     """Add every transition of ``episodes`` to ``model.replay_buffer``, actions as Q2Opt stores
     them (scaled, binary dimensions ±1).
 
     With ``monte_carlo`` each transition's reward is its discounted return to the episode's end
     and every transition is terminal: the critic then regresses on Monte Carlo returns
     (supervised, no bootstrapping) -- what the observation can tell at best with this data.
+    With ``close_only`` (implies ``monte_carlo``) only each episode's close (its second-to-last
+    transition) goes in: the critic's network on ``close_probe.py``'s classifier task.
     """
+    monte_carlo = monte_carlo or close_only
     # the model's env transposes images to channels-first (VecTransposeImage), as its buffer holds
     transpose = getattr(model.env, "transpose_observations", lambda obs: obs)
     n = 0
@@ -119,6 +124,8 @@ def fill_buffer(model: Q2Opt, episodes: list[Any], monte_carlo: bool = False) ->
                 returns[t] = running
             rewards = returns
         for t in range(len(ep.rewards)):
+            if close_only and t != len(ep.rewards) - 2:
+                continue
             done = monte_carlo or bool(ep.terminations[t] or ep.truncations[t])
             model.replay_buffer.add(
                 transpose(_stack([_at(ep.observations, t)])),
@@ -169,6 +176,7 @@ def run_probe(
     rollouts: int = 0,
     monte_carlo: bool = False,
     save: Path | None = None,
+    close_only: bool = False,
 ) -> list[dict[str, Any]]:
     """Train one critic on ``train`` and score it on ``test`` every ``eval_every`` steps; with
     ``save`` the model after each evaluation is saved as ``save/<variant>_<steps>.zip`` (for
@@ -185,7 +193,7 @@ def run_probe(
         **{"buffer_size": n_transitions + 2, "learning_starts": 0, **settings},
     )
     model.set_logger(configure(None, []))
-    fill_buffer(model, train, monte_carlo)
+    fill_buffer(model, train, monte_carlo, close_only)
     final, close = probe_points(test, 0), probe_points(test, 1)
     seen = probe_points(train[: len(test)], 1)  # the close on train episodes: fitted at all?
     rows, done, start = [], 0, time.perf_counter()
@@ -264,9 +272,10 @@ def main() -> None:
     )
     p.add_argument(
         "--targets",
-        choices=("td", "mc"),
+        choices=("td", "mc", "mc-close"),
         default="td",
-        help="td: Q2Opt's Bellman targets; mc: regress on Monte Carlo returns (supervised)",
+        help="td: Q2Opt's Bellman targets; mc: regress on Monte Carlo returns (supervised); "
+        "mc-close: the same on each episode's close transition only (the classifier's task)",
     )
     p.add_argument(
         "--camera",
@@ -304,6 +313,7 @@ def main() -> None:
             args.rollouts,
             args.targets == "mc",
             args.save,
+            args.targets == "mc-close",
         )
     env.close()
     if args.out:
