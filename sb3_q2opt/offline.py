@@ -44,7 +44,8 @@ def learn_offline(
 
     Validates the dataset against ``model.observation_space`` / ``model.action_space`` first,
     then swaps a :class:`~sb3_q2opt.datasets.DatasetReplay` in as ``model.replay_buffer`` (the
-    original is restored afterwards) and calls
+    original is restored afterwards; it samples the model's n-step returns, ``n_steps``, as the
+    model's own buffer does online) and calls
     ``model.train(gradient_steps=chunk, batch_size=model.batch_size)`` until ``gradient_steps``
     are done. ``model.num_timesteps`` is unchanged; callbacks get
     ``on_training_start``, one ``on_step`` per chunk (per gradient step by default when a
@@ -77,6 +78,9 @@ def learn_offline(
         device=model.device,
         cache_bytes=cache_bytes,
         seed=None if seed is None else int(seed) + 7919,
+        # the model's n-step returns (its buffer's n, or Q2Opt's n_steps), as online
+        n_steps=int(getattr(model.replay_buffer, "n_steps", getattr(model, "n_steps", 1)) or 1),
+        gamma=float(getattr(model, "gamma", 0.99)),
     )
     if getattr(model, "_logger", None) is None:
         model.set_logger(configure_logger(model.verbose, model.tensorboard_log, "offline", True))

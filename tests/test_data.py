@@ -926,6 +926,77 @@ def test_space_mismatch(tiny_dataset):
 # ------------------------------------------------------------------------------------------- #
 
 
+@pytest.mark.parametrize("n", [2, 3])
+def test_sampler_n_step_windows_stop_at_episode_ends(n, datasets_path):
+    ds = datasets.collect(
+        IMAGE_ID,
+        env_kwargs={"truncate_at": 4, "max_steps": 8},
+        policy="random",
+        episodes=100,
+        dataset_id="tiny/nstep-v0",
+        seed=3,
+        progress_bar=False,
+    )
+    eps = _episodes(ds)
+    # every transition's expected n-step sample, by hand
+    want = []
+    for ep in eps:
+        T = len(ep)
+        for t in range(T):
+            m = min(n, T - t)
+            ret = sum(0.5**i * float(ep.rewards[t + i]) for i in range(m))
+            want.append((ret, ep.observations[t + m], float(ep.terminations[t + m - 1]), 0.5**m))
+    assert max(len(ep) for ep in eps) > n and any(ep.truncations[-1] for ep in eps)
+    rb = DatasetReplay(ds, device="cpu", seed=5, n_steps=n, gamma=0.5)
+    s = rb.sample(200)
+    idx = np.random.default_rng(5).integers(0, rb.size(), size=200)  # the sampler's draws
+    for j, k in enumerate(idx):
+        ret, next_obs, done, discount = want[k]
+        assert s.rewards[j, 0].item() == pytest.approx(ret, abs=1e-6)
+        assert s.next_observations[j].numpy().tobytes() == next_obs.tobytes()
+        assert s.dones[j, 0].item() == done  # a truncated end bootstraps
+        assert s.discounts[j, 0].item() == pytest.approx(discount)
+    assert DatasetReplay(ds, device="cpu", seed=5).sample(4).discounts is None  # one-step
+    with pytest.raises(ValueError, match="n_steps"):
+        DatasetReplay(ds, device="cpu", n_steps=0)
+
+
+def test_learn_offline_uses_the_models_n_step_returns(datasets_path, monkeypatch):
+    import sb3_q2opt.offline as offline
+
+    ds = datasets.collect(
+        IMAGE_ID,
+        env_kwargs={"image_size": 36},
+        policy="random",
+        episodes=3,
+        dataset_id="tiny/nstep-v1",
+        progress_bar=False,
+    )
+    env = make_vec_env(IMAGE_ID, n_envs=1, seed=0, env_kwargs={"image_size": 36})
+    model = Q2Opt(
+        "CnnPolicy",
+        env,
+        variant="qtopt",
+        n_steps=3,
+        gamma=0.8,
+        batch_size=4,
+        cem_samples=8,
+        cem_iterations=1,
+        seed=0,
+        device="cpu",
+    )
+    made = []
+
+    class Spy(DatasetReplay):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            made.append(self)
+
+    monkeypatch.setattr(offline, "DatasetReplay", Spy)
+    learn_offline(model, ds, 2)
+    assert [(r.n_steps, r.gamma) for r in made] == [(3, 0.8)]
+
+
 def _critic_params(model) -> th.Tensor:
     return th.cat([p.detach().flatten().clone() for p in model.policy.critic.parameters()])
 

@@ -17,6 +17,7 @@ from stable_baselines3.common.utils import get_device
 
 from sb3_q2opt.datasets.format import _MAIN_FILE, DatasetError
 from sb3_q2opt.datasets.validate import _layout_converter, _space_leaves, load, validate
+from sb3_q2opt.nstep import nstep_window
 
 __all__ = ["DatasetReplay"]
 
@@ -168,6 +169,12 @@ class DatasetReplay:
     :param cache_bytes: frame cache budget in bytes ("auto": half the available memory)
     :param preload: read all frames at construction when they fit the cache
     :param seed: seed of the sampling generator
+    :param n_steps: n of n-step returns (1: one-step transitions). With n > 1 a sample at step t
+        of an episode carries r_t + γ r_{t+1} + … + γ^{k-1} r_{t+k-1}, the observation of step
+        t + k and the bootstrap discount γ^k in ``discounts``, k = n or fewer where the episode
+        ends (as :class:`~sb3_q2opt.nstep.NStepDictReplayBuffer` and SB3's NStepReplayBuffer do
+        online)
+    :param gamma: the discount of n-step returns
     """
 
     def __init__(
@@ -179,7 +186,14 @@ class DatasetReplay:
         cache_bytes: int | str = "auto",
         preload: bool = False,
         seed: int | None = None,
+        n_steps: int = 1,
+        gamma: float = 0.99,
     ):
+        if isinstance(n_steps, bool) or not isinstance(n_steps, int | np.integer) or n_steps < 1:
+            raise ValueError(f"n_steps must be an int >= 1, got {n_steps!r}")
+        if not 0.0 <= float(gamma) <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma!r}")
+        self.n_steps, self.gamma = int(n_steps), float(gamma)
         if cache_bytes == "auto":
             budget = _available_memory() // 2
         elif isinstance(cache_bytes, (int, np.integer)) and cache_bytes >= 0:
@@ -279,13 +293,16 @@ class DatasetReplay:
     def add(self, *args: Any, **kwargs: Any) -> None:
         raise RuntimeError(f"DatasetReplay of dataset {self.dataset.id!r} is read-only (offline)")
 
-    def transitions(self, indices: np.ndarray) -> dict[str, Any]:
-        """The transitions at ``indices`` (0 .. size-1, episodes in order) as numpy arrays."""
+    def transitions(self, indices: np.ndarray, last: np.ndarray | None = None) -> dict[str, Any]:
+        """The transitions at ``indices`` (0 .. size-1, episodes in order) as numpy arrays; with
+        ``last`` (transition indices of the same episodes, ``>= indices``) the next observation
+        and done are those of transition ``last`` (an n-step window's end)."""
         indices = np.asarray(indices, dtype=np.int64)
         if indices.size and (indices.min() < 0 or indices.max() >= self.total_steps):
             raise IndexError(f"transition indices must be in [0, {self.total_steps})")
+        last = indices if last is None else np.asarray(last, dtype=np.int64)
         frames = self._frame[indices]
-        both = np.concatenate([frames, frames + 1])
+        both = np.concatenate([frames, self._frame[last] + 1])
         n = len(indices)
         obs, next_obs = {}, {}
         for key, store in self._stores.items():
@@ -297,7 +314,7 @@ class DatasetReplay:
             "observations": obs,
             "actions": self._actions[indices],
             "next_observations": next_obs,
-            "dones": self._dones[indices],
+            "dones": self._dones[last],
             "rewards": self._rewards[indices],
         }
 
@@ -309,12 +326,30 @@ class DatasetReplay:
         :return: ``ReplayBufferSamples`` or ``DictReplayBufferSamples``
         """
         idx = self.rng.integers(0, self.total_steps, size=int(batch_size))
-        t = self.transitions(idx)
-        obs, next_obs, rewards = t["observations"], t["next_observations"], t["rewards"]
+        discounts = None
+        if self.n_steps > 1:  # every episode ends on its last row: windows never wrap
+            returns, last, gammas = nstep_window(
+                self._rewards,
+                self._episode_end[:, None],
+                idx,
+                np.zeros_like(idx),
+                self.n_steps,
+                self.gamma,
+                self.total_steps - 1,
+                self.total_steps,
+                None if env is None else (lambda r: env.normalize_reward(r)),
+            )
+            t = self.transitions(idx, last)
+            rewards, discounts = returns.reshape(-1, 1), gammas.reshape(-1, 1)
+        else:
+            t = self.transitions(idx)
+            rewards = t["rewards"]
+            if env is not None:
+                rewards = env.normalize_reward(rewards).astype(np.float32)
+        obs, next_obs = t["observations"], t["next_observations"]
         if env is not None:
             obs = env.normalize_obs(obs)
             next_obs = env.normalize_obs(next_obs)
-            rewards = env.normalize_reward(rewards).astype(np.float32)
 
         def to_torch(x: np.ndarray) -> th.Tensor:
             return th.from_numpy(np.ascontiguousarray(x)).to(self.device)
@@ -326,6 +361,7 @@ class DatasetReplay:
                 next_observations={k: to_torch(v) for k, v in next_obs.items()},
                 dones=to_torch(t["dones"]),
                 rewards=to_torch(rewards),
+                discounts=None if discounts is None else to_torch(discounts),
             )
         return ReplayBufferSamples(
             observations=to_torch(obs),
@@ -333,6 +369,7 @@ class DatasetReplay:
             next_observations=to_torch(next_obs),
             dones=to_torch(t["dones"]),
             rewards=to_torch(rewards),
+            discounts=None if discounts is None else to_torch(discounts),
         )
 
     def fill(self, buffer: Any, max_transitions: int | None = None, chunk_size: int = 512) -> int:
