@@ -13,6 +13,7 @@ closes, the mean ψ(close) − ψ(no close) and how often it is positive. A crit
 what a close in mid-air costs scores it below the same motion without it there.
 
     python benchmarks/close_bit.py MODEL.zip [MODEL.zip ...] --scenes 20 --csv close_bit.csv
+    python benchmarks/close_bit.py --csv close_bit.csv --plot close_bit.png   # from the csv alone
 """
 
 from __future__ import annotations
@@ -91,9 +92,45 @@ def summarise(rows: list[dict[str, float]]) -> list[tuple[str, int, float, float
     return out
 
 
+def plot_gaps(csv_path: Path, png: Path) -> None:
+    """ψ(close) − ψ(no close) against the gripper's height, one panel per model of the csv;
+    filled dots: states where the chosen action closed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(csv_path) as fh:
+        rows = list(csv.DictReader(fh))
+    models = list(dict.fromkeys(r["model"] for r in rows))
+    if not models:
+        raise SystemExit(f"--plot: {csv_path} has no rows")
+    fig, axes = plt.subplots(
+        1, len(models), figsize=(3.2 * len(models), 3.0), sharey=True, squeeze=False
+    )
+    for ax, m in zip(axes[0], models, strict=True):
+        sel = [r for r in rows if r["model"] == m]
+        h = np.array([float(r["height"]) for r in sel]) * 100
+        gap = np.array([float(r["psi_close"]) - float(r["psi_open"]) for r in sel])
+        closes = np.array([r["closes"] == "1" for r in sel])
+        ax.scatter(h[~closes], gap[~closes], s=12, facecolors="none", edgecolors="C0")
+        ax.scatter(h[closes], gap[closes], s=12, color="C3", label="chosen action closes")
+        ax.axhline(0.0, color="k", lw=0.6)
+        parts = Path(m).parts
+        ax.set_title(parts[-4] if len(parts) >= 4 else Path(m).stem, fontsize=9)
+        ax.set_xlabel("gripper height above the floor (cm)")
+    axes[0][0].set_ylabel("ψ(close) − ψ(no close)")
+    axes[0][0].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    print(f"wrote {png}")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("models", nargs="+", help="saved Q2Opt models (.zip)")
+    p.add_argument("models", nargs="*", help="saved Q2Opt models (.zip)")
     p.add_argument("--env", default="BinGrasp-v1")
     p.add_argument("--obs-mode", default="rgb_wrist_proprio")
     p.add_argument("--image-size", type=int, default=64)
@@ -101,7 +138,15 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=50_000, help="first scene's reset seed")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--csv", type=Path, default=None, help="every scored state")
+    p.add_argument("--plot", type=Path, default=None, help="with --csv: the gaps against height")
     args = p.parse_args()
+    if args.plot and not args.csv:
+        p.error("--plot needs --csv (it plots the csv; without models, an existing one)")
+    if not args.models:
+        if not (args.plot and args.csv.is_file()):
+            p.error("give models to score, or --csv FILE --plot PNG to plot an existing csv")
+        plot_gaps(args.csv, args.plot)
+        return
     if args.scenes < 1:
         p.error("--scenes must be >= 1")
     if args.obs_mode == "rgb":
@@ -130,6 +175,8 @@ def main() -> None:
             writer = csv.DictWriter(fh, fieldnames=list(all_rows[0]))
             writer.writeheader()
             writer.writerows(all_rows)
+        if args.plot:
+            plot_gaps(args.csv, args.plot)
 
 
 if __name__ == "__main__":

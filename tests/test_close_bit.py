@@ -48,3 +48,15 @@ def test_a_greedy_episode_is_scored_while_the_gripper_is_open():
     assert all(np.isfinite([r["psi_close"], r["psi_open"], r["height"]]).all() for r in rows)
     assert all(r["closes"] == 0 for r in rows[:-1])  # it stops at the first close
     assert 0.0 <= rows[0]["height"] < 0.5
+
+
+def test_the_plot_is_drawn_from_the_csv_alone(tmp_path):
+    csv_path = tmp_path / "gaps.csv"
+    csv_path.write_text(
+        "model,scene_seed,step,height,closes,psi_close,psi_open\n"
+        "runs/a/q2f/checkpoints/m.zip,1,0,0.2,0,0.1,0.2\n"
+        "runs/a/q2f/checkpoints/m.zip,1,1,0.03,1,0.4,0.3\n"
+        "runs/b/q2f/checkpoints/m.zip,1,0,0.2,1,0.3,0.2\n"
+    )
+    close_bit.plot_gaps(csv_path, tmp_path / "gaps.png")
+    assert (tmp_path / "gaps.png").stat().st_size > 1000
