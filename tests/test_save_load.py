@@ -188,27 +188,27 @@ def _buffer_rows(buf) -> dict[str, np.ndarray]:
 
 
 @pytest.mark.parametrize(
-    ("policy", "env_kwargs", "steps"),
+    ("policy", "env_kwargs", "steps", "capacity"),
     [
-        ("CnnPolicy", {"image": 40}, 25),  # optimize_memory_usage: s' of the last one at pos
-        ("MultiInputPolicy", {"image": 40, "dict_obs": True}, 25),
-        ("MultiInputPolicy", {"image": 40, "dict_obs": True}, 230),  # wrapped around: full
+        ("CnnPolicy", {"image": 40}, 25, 200),  # optimize_memory_usage: s' of the last at pos
+        ("MultiInputPolicy", {"image": 40, "dict_obs": True}, 25, 200),
+        ("MultiInputPolicy", {"image": 40, "dict_obs": True}, 70, 60),  # wrapped around: full
     ],
     ids=["box", "dict", "dict-full"],
 )
 def test_saved_replay_holds_only_its_filled_rows(
-    policy, env_kwargs, steps, tmp_path, reach_env, fast
+    policy, env_kwargs, steps, capacity, tmp_path, reach_env, fast
 ):
     from stable_baselines3.common.save_util import save_to_pkl
 
-    settings = fast
+    settings = {**fast, "buffer_size": capacity}
     model = Q2Opt(policy, reach_env(**env_kwargs), **settings)
     model.learn(steps)
     model.save_replay_buffer(tmp_path / "compact.pkl")
     save_to_pkl(tmp_path / "whole.pkl", model.replay_buffer)  # SB3's own format
     compact_size = (tmp_path / "compact.pkl").stat().st_size
     whole_size = (tmp_path / "whole.pkl").stat().st_size
-    if steps < 200:
+    if steps < capacity:
         assert compact_size < 0.3 * whole_size
     a = model.replay_buffer
     for name in ("compact.pkl", "whole.pkl"):  # both formats load into a model of that shape
@@ -218,11 +218,7 @@ def test_saved_replay_holds_only_its_filled_rows(
         assert (
             (b.pos, b.full, b.buffer_size)
             == (a.pos, a.full, a.buffer_size)
-            == (
-                steps % 200,
-                steps >= 200,
-                200,
-            )
+            == (steps % capacity, steps >= capacity, capacity)
         )
         assert not hasattr(b, "_q2opt_saved_rows")
         rows_a, rows_b = _buffer_rows(a), _buffer_rows(b)
@@ -232,11 +228,11 @@ def test_saved_replay_holds_only_its_filled_rows(
             assert rows_b[key].dtype == value.dtype
         for value in (b.observations, b.actions):  # padded back to the capacity
             for v in value.values() if isinstance(value, dict) else [value]:
-                assert len(v) == 200
+                assert len(v) == capacity
         other.learn(5, reset_num_timesteps=False)  # and it keeps filling and learning
-        assert b.pos == (steps + 5) % 200
+        assert b.pos == (steps + 5) % capacity
     # saving did not touch the model's own buffer
-    assert len(a.actions) == 200 and not hasattr(a, "_q2opt_saved_rows")
+    assert len(a.actions) == capacity and not hasattr(a, "_q2opt_saved_rows")
 
 
 def test_a_damaged_compact_replay_file_says_so(tmp_path, reach_env, fast):
