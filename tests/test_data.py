@@ -961,30 +961,25 @@ def test_sampler_n_step_windows_stop_at_episode_ends(n, datasets_path):
         DatasetReplay(ds, device="cpu", n_steps=0)
 
 
-def test_learn_offline_uses_the_models_n_step_returns(datasets_path, monkeypatch):
-    import sb3_q2opt.offline as offline
-
+def _offline_setup(dataset_id: str, episodes: int, **model_kwargs):
+    """A tiny random dataset of 36-px images and a Q2Opt model of the same env."""
     ds = datasets.collect(
         IMAGE_ID,
         env_kwargs={"image_size": 36},
         policy="random",
-        episodes=3,
-        dataset_id="tiny/nstep-v1",
+        episodes=episodes,
+        dataset_id=dataset_id,
         progress_bar=False,
     )
     env = make_vec_env(IMAGE_ID, n_envs=1, seed=0, env_kwargs={"image_size": 36})
-    model = Q2Opt(
-        "CnnPolicy",
-        env,
-        variant="qtopt",
-        n_steps=3,
-        gamma=0.8,
-        batch_size=4,
-        cem_samples=8,
-        cem_iterations=1,
-        seed=0,
-        device="cpu",
-    )
+    settings = dict(batch_size=8, cem_samples=8, cem_iterations=1, seed=0, device="cpu")
+    return ds, Q2Opt("CnnPolicy", env, **{**settings, **model_kwargs})
+
+
+def test_learn_offline_uses_the_models_n_step_returns(datasets_path, monkeypatch):
+    import sb3_q2opt.offline as offline
+
+    ds, model = _offline_setup("tiny/nstep-v1", 3, variant="qtopt", n_steps=3, gamma=0.8)
     made = []
 
     class Spy(DatasetReplay):
@@ -1002,26 +997,8 @@ def _critic_params(model) -> th.Tensor:
 
 
 def test_learn_offline_changes_the_critic_without_env_steps():
-    ds = datasets.collect(
-        IMAGE_ID,
-        env_kwargs={"image_size": 36},
-        policy="random",
-        episodes=4,
-        dataset_id="tiny/offline-v0",
-        progress_bar=False,
-    )
-    env = make_vec_env(IMAGE_ID, n_envs=1, seed=0, env_kwargs={"image_size": 36})
-    model = Q2Opt(
-        "CnnPolicy",
-        env,
-        variant="q2r",
-        batch_size=8,
-        learning_starts=0,
-        exploration_policy="random",
-        cem_samples=8,
-        cem_iterations=1,
-        seed=0,
-        device="cpu",
+    ds, model = _offline_setup(
+        "tiny/offline-v0", 4, variant="q2r", learning_starts=0, exploration_policy="random"
     )
     buffer_before = model.replay_buffer
 

@@ -337,7 +337,7 @@ class DatasetReplay:
                 self.gamma,
                 self.total_steps - 1,
                 self.total_steps,
-                None if env is None else (lambda r: env.normalize_reward(r)),
+                None if env is None else env.normalize_reward,
             )
             t = self.transitions(idx, last)
             rewards, discounts = returns.reshape(-1, 1), gammas.reshape(-1, 1)
