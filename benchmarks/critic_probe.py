@@ -133,7 +133,7 @@ def fill_buffer(
                 actions[t : t + 1],
                 np.array([rewards[t]], dtype=np.float32),
                 np.array([done]),
-                [{}],
+                [{"teacher": True}],  # scripted episodes (for n_steps_on="teacher")
             )
             n += 1
     return n

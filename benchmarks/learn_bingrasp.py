@@ -286,7 +286,8 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
 def pretrain(model: Q2Opt, args: argparse.Namespace) -> dict[str, Any]:
     """``--pretrain DATASET``: the dataset's transitions start the model's replay, and the critic
     takes ``--pretrain-steps`` gradient steps on them before it learns online (the paper's
-    real-world recipe: offline data first). Returns what the table reports of it."""
+    real-world recipe: offline data first). Its transitions go in as the teacher's (a model with
+    ``n_steps_on="teacher"`` takes their n-step returns). Returns what the table reports of it."""
     if not args.pretrain:
         return {}
     from sb3_q2opt import datasets
@@ -294,7 +295,7 @@ def pretrain(model: Q2Opt, args: argparse.Namespace) -> dict[str, Any]:
     ds = datasets.load(args.pretrain, data_path=args.data_path)
     replay = datasets.DatasetReplay(ds, model.observation_space, model.action_space, device="cpu")
     try:
-        added = replay.fill(model.replay_buffer)
+        added = replay.fill(model.replay_buffer, teacher=True)
     finally:
         replay.close()
     if args.pretrain_steps:

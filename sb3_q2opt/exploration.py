@@ -99,6 +99,8 @@ class Exploration:
         self._state: Any = None
         self._starts: np.ndarray | None = None
         self._driven: np.ndarray | None = None  # envs whose episode the exploration policy drives
+        #: per env, whether the last :meth:`scaled_actions` came from the exploration policy
+        self.last_teacher: np.ndarray = np.zeros(0, dtype=bool)
 
     @property
     def name(self) -> str:
@@ -191,14 +193,17 @@ class Exploration:
             if noisy is not None and noisy.any():
                 teacher[noisy] = self.random_actions(int(noisy.sum()), policy)
         if before:
+            self.last_teacher = np.ones(n_envs, dtype=bool)
             return self.random_actions(n_envs, policy) if teacher is None else teacher
         actions = scaled(policy.predict(obs, deterministic=False)[0])
         # ε-greedy around CEM: each env independently takes a random action w.p. ε
         explore = np.random.rand(n_envs) < self.epsilon
         if explore.any():
             actions[explore] = self.random_actions(int(explore.sum()), policy)
+        self.last_teacher = np.zeros(n_envs, dtype=bool)
         if teacher is not None:
             actions[self._driven] = teacher[self._driven]
+            self.last_teacher = self._driven.copy()
         return actions
 
     def random_actions(self, n: int, policy: Any) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""n-step returns for Dict observations (SB3's ``NStepReplayBuffer`` takes Box ones only).
+"""n-step returns for Dict observations (SB3's ``NStepReplayBuffer`` takes Box ones only), and
+on the teacher's episodes only (``n_steps_on="teacher"``, Dict or Box observations).
 
 A sampled transition at t becomes
 
@@ -10,6 +11,16 @@ A sampled transition at t becomes
 with k = n, or fewer where the episode ends (terminal or truncated) or the buffer's newest
 transition comes first. The train step reads the per-sample discount γ^k from the batch's
 ``discounts`` (as with SB3's buffer); the Bellman target is otherwise unchanged.
+
+With ``n_steps_on="teacher"`` only transitions added with ``infos[i]["teacher"] = True`` (the
+exploration policy's steps, as :class:`~sb3_q2opt.Q2Opt` marks them, or a dataset filled with
+``teacher=True``) take n-step returns; every other transition keeps the one-step target
+(k = 1). An n-step return is an on-policy estimate: on a fixed teacher's episodes it carries the
+outcome of a close back to the views before it in one update (the view-ranking probe of
+docs/results.md 1j: within-scene AUC 0.72 at 1000 gradient steps against 0.47 one-step), while
+on the agent's own ε-greedy episodes it mixes the value of an action with the exploration after
+it (1j: 3-step returns on all transitions made the policy close in mid-air). DQfD (Hester et al.
+2018, "Deep Q-learning from Demonstrations") likewise adds n-step returns for demonstrations.
 """
 
 from __future__ import annotations
@@ -17,10 +28,28 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from stable_baselines3.common.buffers import DictReplayBuffer
-from stable_baselines3.common.type_aliases import DictReplayBufferSamples
+from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.type_aliases import DictReplayBufferSamples, ReplayBufferSamples
 
-__all__ = ["NStepDictReplayBuffer", "nstep_window"]
+__all__ = [
+    "N_STEPS_ON",
+    "NStepBoxReplayBuffer",
+    "NStepDictReplayBuffer",
+    "check_n_steps_on",
+    "nstep_window",
+]
+
+#: Which transitions take n-step returns: every one, or the teacher's (exploration policy's) only.
+N_STEPS_ON = ("all", "teacher")
+
+
+def check_n_steps_on(value: Any) -> str:
+    """Validate an ``n_steps_on`` setting ("all" or "teacher")."""
+    if value not in N_STEPS_ON:
+        raise ValueError(
+            f"n_steps_on must be one of {', '.join(map(repr, N_STEPS_ON))}, got {value!r}"
+        )
+    return str(value)
 
 
 def nstep_window(
@@ -28,7 +57,7 @@ def nstep_window(
     ends: np.ndarray,
     start: np.ndarray,
     env: np.ndarray,
-    n: int,
+    n: int | np.ndarray,
     gamma: float,
     newest: int,
     size: int,
@@ -41,7 +70,7 @@ def nstep_window(
     :param ends: (size, n_envs) bool, True where an episode ends (terminal or truncated)
     :param start: (B,) buffer rows of the sampled transitions
     :param env: (B,) env columns
-    :param n: window length
+    :param n: window length, or each sample's (B,) (1: the one-step transition)
     :param gamma: discount
     :param newest: row of the newest transition (windows never run past it)
     :param size: buffer rows
@@ -49,11 +78,14 @@ def nstep_window(
     :return: the discounted reward sums (B,), the window's last rows (B,), the bootstrap
         discounts γ^k (B,)
     """
-    offsets = np.arange(n)
+    per_sample = np.broadcast_to(np.asarray(n, dtype=np.int64), start.shape)
+    offsets = np.arange(int(per_sample.max(initial=1)))
     rows = (start[:, None] + offsets[None, :]) % size  # (B, n)
-    stop = ends[rows, env[:, None]] | (rows == newest)
-    # the first row where the window stops (inclusive), else its last
-    length = np.where(stop.any(axis=1), stop.argmax(axis=1), n - 1) + 1  # k in 1..n
+    # a window stops at an episode end, at the newest row, or after its own n rows
+    stop = (
+        ends[rows, env[:, None]] | (rows == newest) | (offsets[None, :] == per_sample[:, None] - 1)
+    )
+    length = stop.argmax(axis=1) + 1  # the first row where it stops (inclusive): k in 1..n
     inside = offsets[None, :] < length[:, None]
     seq = rewards[rows, env[:, None]]
     if normalize is not None:
@@ -63,52 +95,135 @@ def nstep_window(
     return returns.astype(np.float32), last, (gamma**length).astype(np.float32)
 
 
-class NStepDictReplayBuffer(DictReplayBuffer):
+class _NStepReturns:
+    """What the n-step buffers share: the settings, the teacher marks and the windows."""
+
+    def _setup_nstep(self, n_steps: Any, gamma: Any, n_steps_on: Any) -> None:
+        if isinstance(n_steps, bool) or not isinstance(n_steps, int | np.integer) or n_steps < 1:
+            raise ValueError(f"n_steps must be an int >= 1, got {n_steps!r}")
+        if not 0.0 <= float(gamma) <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma!r}")
+        self.n_steps = int(n_steps)
+        self.gamma = float(gamma)
+        self.n_steps_on = check_n_steps_on(n_steps_on)
+        # per row and env: added as the teacher's step (n-step return) or not (one-step)
+        self.teacher = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
+
+    def _marks(self) -> np.ndarray:
+        if "teacher" not in vars(self):  # a buffer pickled before the marks: all the agent's
+            self.teacher = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
+        return self.teacher
+
+    def add(self, obs: Any, next_obs: Any, action: Any, reward: Any, done: Any, infos: Any) -> None:
+        self._marks()[self.pos] = [bool(info.get("teacher", False)) for info in infos]
+        super().add(obs, next_obs, action, reward, done, infos)  # type: ignore[misc]
+
+    def _window(
+        self, batch_inds: np.ndarray, env_inds: np.ndarray, env: Any
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(returns, last rows, bootstrap discounts γ^k, dones at the last rows) of the samples."""
+        n: int | np.ndarray = self.n_steps
+        if getattr(self, "n_steps_on", "all") == "teacher":
+            n = np.where(self._marks()[batch_inds, env_inds], self.n_steps, 1)
+        returns, last, discounts = nstep_window(
+            self.rewards,
+            self.dones.astype(bool) | self.timeouts.astype(bool),
+            batch_inds,
+            env_inds,
+            n,
+            self.gamma,
+            (self.pos - 1) % self.buffer_size,
+            self.buffer_size,
+            None if env is None else (lambda r: self._normalize_reward(r, env)),
+        )
+        # a truncated window's end bootstraps; only a real termination masks the value out
+        dones = self.dones[last, env_inds] * (1.0 - self.timeouts[last, env_inds])
+        return returns, last, discounts, dones
+
+
+class NStepDictReplayBuffer(_NStepReturns, DictReplayBuffer):
     """
     SB3's ``DictReplayBuffer`` that samples n-step returns (each frame still stored once per
     transition, as DictReplayBuffer does).
 
     :param n_steps: n of the n-step return (1: plain one-step transitions)
     :param gamma: discount of the return (the algorithm's γ)
-    :raises ValueError: ``n_steps`` < 1, ``gamma`` outside [0, 1], or
+    :param n_steps_on: "all" (every transition) or "teacher" (only those added with
+        ``infos[i]["teacher"]``; one-step returns elsewhere)
+    :raises ValueError: ``n_steps`` < 1, ``gamma`` outside [0, 1], a bad ``n_steps_on``, or
         ``optimize_memory_usage=True`` (DictReplayBuffer has no such mode)
     """
 
-    def __init__(self, *args: Any, n_steps: int = 3, gamma: float = 0.99, **kwargs: Any) -> None:
-        if isinstance(n_steps, bool) or not isinstance(n_steps, int | np.integer) or n_steps < 1:
-            raise ValueError(f"n_steps must be an int >= 1, got {n_steps!r}")
-        if not 0.0 <= float(gamma) <= 1.0:
-            raise ValueError(f"gamma must be in [0, 1], got {gamma!r}")
+    def __init__(
+        self,
+        *args: Any,
+        n_steps: int = 3,
+        gamma: float = 0.99,
+        n_steps_on: str = "all",
+        **kwargs: Any,
+    ) -> None:
+        check_n_steps_on(n_steps_on)
         super().__init__(*args, **kwargs)
-        self.n_steps = int(n_steps)
-        self.gamma = float(gamma)
+        self._setup_nstep(n_steps, gamma, n_steps_on)
 
     def _get_samples(self, batch_inds: np.ndarray, env: Any = None) -> DictReplayBufferSamples:
         env_inds = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
-        ends = self.dones.astype(bool) | self.timeouts.astype(bool)
-        returns, last, discounts = nstep_window(
-            self.rewards,
-            ends,
-            batch_inds,
-            env_inds,
-            self.n_steps,
-            self.gamma,
-            (self.pos - 1) % self.buffer_size,
-            self.buffer_size,
-            None if env is None else (lambda r: self._normalize_reward(r, env)),
-        )
+        returns, last, discounts, dones = self._window(batch_inds, env_inds, env)
         obs = self._normalize_obs(
             {k: o[batch_inds, env_inds] for k, o in self.observations.items()}, env
         )
         next_obs = self._normalize_obs(
             {k: o[last, env_inds] for k, o in self.next_observations.items()}, env
         )
-        # a truncated window's end bootstraps; only a real termination masks the value out
-        dones = self.dones[last, env_inds] * (1.0 - self.timeouts[last, env_inds])
         return DictReplayBufferSamples(
             observations={k: self.to_torch(o) for k, o in obs.items()},
             actions=self.to_torch(self.actions[batch_inds, env_inds]),
             next_observations={k: self.to_torch(o) for k, o in next_obs.items()},
+            dones=self.to_torch(dones.reshape(-1, 1)),
+            rewards=self.to_torch(returns.reshape(-1, 1)),
+            discounts=self.to_torch(discounts.reshape(-1, 1)),
+        )
+
+
+class NStepBoxReplayBuffer(_NStepReturns, ReplayBuffer):
+    """
+    SB3's ``ReplayBuffer`` (Box observations) with the n-step returns of
+    :class:`NStepDictReplayBuffer`, for ``n_steps_on="teacher"``, which SB3's
+    ``NStepReplayBuffer`` has no notion of (with "all" the two sample the same windows).
+
+    :param n_steps: n of the n-step return
+    :param gamma: discount of the return
+    :param n_steps_on: "all" or "teacher"
+    :raises ValueError: as :class:`NStepDictReplayBuffer`, or ``optimize_memory_usage=True``
+        (next observations are read from the window's last row)
+    """
+
+    def __init__(
+        self,
+        *args: Any,
+        n_steps: int = 3,
+        gamma: float = 0.99,
+        n_steps_on: str = "all",
+        **kwargs: Any,
+    ) -> None:
+        check_n_steps_on(n_steps_on)
+        if kwargs.get("optimize_memory_usage"):
+            raise ValueError(
+                "NStepBoxReplayBuffer stores next observations per transition: "
+                "pass optimize_memory_usage=False"
+            )
+        super().__init__(*args, **kwargs)
+        self._setup_nstep(n_steps, gamma, n_steps_on)
+
+    def _get_samples(self, batch_inds: np.ndarray, env: Any = None) -> ReplayBufferSamples:
+        env_inds = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+        returns, last, discounts, dones = self._window(batch_inds, env_inds, env)
+        obs = self._normalize_obs(self.observations[batch_inds, env_inds], env)
+        next_obs = self._normalize_obs(self.next_observations[last, env_inds], env)
+        return ReplayBufferSamples(
+            observations=self.to_torch(obs),
+            actions=self.to_torch(self.actions[batch_inds, env_inds]),
+            next_observations=self.to_torch(next_obs),
             dones=self.to_torch(dones.reshape(-1, 1)),
             rewards=self.to_torch(returns.reshape(-1, 1)),
             discounts=self.to_torch(discounts.reshape(-1, 1)),

@@ -19,7 +19,7 @@ from sb3_q2opt.augment import shift_observations
 from sb3_q2opt.bellman import BellmanUpdater
 from sb3_q2opt.exploration import Exploration
 from sb3_q2opt.losses import check_kappa
-from sb3_q2opt.nstep import NStepDictReplayBuffer
+from sb3_q2opt.nstep import NStepBoxReplayBuffer, NStepDictReplayBuffer, check_n_steps_on
 from sb3_q2opt.offline import learn_offline
 from sb3_q2opt.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, Q2OptPolicy
 from sb3_q2opt.protocol import binary_action_dims
@@ -142,6 +142,10 @@ class Q2Opt(OffPolicyAlgorithm):
     :param train_freq: update every ``train_freq`` steps (or ``(n, "episode")``)
     :param gradient_steps: gradient steps per update (−1: as many as env steps)
     :param n_steps: n of n-step returns (1: the paper's one-step targets)
+    :param n_steps_on: "all" (default) or "teacher": with ``n_steps > 1``, n-step returns on
+        every transition or only on the exploration policy's steps (before the hand-over, its
+        ``exploration_mix`` episodes, and datasets filled with ``teacher=True``), one-step
+        returns on the agent's own (:mod:`sb3_q2opt.nstep`; docs/results.md 1k)
     :param image_shift: DrQ's random shift of the train batch's images, in pixels (0: none)
     :param n_quantiles: N: q2r outputs (default 100), q2f online τ samples (default 32)
     :param n_target_quantiles: N' of q2f (default 32)
@@ -204,6 +208,7 @@ class Q2Opt(OffPolicyAlgorithm):
         train_freq: int | tuple[int, str] = 1,
         gradient_steps: int = 1,
         n_steps: int = 1,
+        n_steps_on: str = "all",
         image_shift: int = 0,
         n_quantiles: int | None = None,
         n_target_quantiles: int = 32,
@@ -258,6 +263,9 @@ class Q2Opt(OffPolicyAlgorithm):
             env = maybe_make_env(env, verbose)
             _check_action_space(env.action_space)
             exploration.check_env(env)
+        n_steps_on = check_n_steps_on(n_steps_on)
+        if n_steps_on != "all" and n_steps == 1:
+            raise ValueError(f"n_steps_on={n_steps_on!r} needs n_steps > 1 (got n_steps=1)")
         optimize_memory_usage, replay_buffer_kwargs = _replay_settings(
             env, optimize_memory_usage, replay_buffer_class, replay_buffer_kwargs, n_steps
         )
@@ -292,6 +300,7 @@ class Q2Opt(OffPolicyAlgorithm):
         self.n_target_quantiles = n_target_quantiles
         self.kappa = kappa
         self.target_lag = target_lag
+        self.n_steps_on = n_steps_on
         self.exploration_steps, self.epsilon = exploration.steps, exploration.epsilon
         self.exploration_policy = exploration.name
         self.random_binary_probs = tuple(float(p) for p in exploration.binary_probs)
@@ -319,10 +328,21 @@ class Q2Opt(OffPolicyAlgorithm):
         n_steps = self.n_steps
         if n_steps > 1 and self.replay_buffer_class is None:
             # SB3 sets up n-step returns for Box observations only: both chosen here
-            dict_obs = isinstance(self.observation_space, spaces.Dict)
-            self.replay_buffer_class = NStepDictReplayBuffer if dict_obs else NStepReplayBuffer
+            on = getattr(self, "n_steps_on", "all")  # models saved before the setting: "all"
+            if isinstance(self.observation_space, spaces.Dict):
+                self.replay_buffer_class = NStepDictReplayBuffer
+            else:
+                self.replay_buffer_class = (
+                    NStepReplayBuffer if on == "all" else NStepBoxReplayBuffer
+                )
             self.replay_buffer_kwargs.update({"n_steps": n_steps, "gamma": self.gamma})
-        if self.replay_buffer_class in (NStepDictReplayBuffer, NStepReplayBuffer):
+            if on != "all":
+                self.replay_buffer_kwargs["n_steps_on"] = on
+        if self.replay_buffer_class in (
+            NStepDictReplayBuffer,
+            NStepReplayBuffer,
+            NStepBoxReplayBuffer,
+        ):
             self.n_steps = 1  # the buffer holds n (SB3 would warn that n_steps is ignored)
         try:
             super()._setup_model()
@@ -376,6 +396,10 @@ class Q2Opt(OffPolicyAlgorithm):
         return self._exploration.epsilon_at(self.num_timesteps)
 
     def _store_transition(self, replay_buffer, buffer_action, new_obs, reward, dones, infos):
+        if getattr(self, "n_steps_on", "all") == "teacher":
+            # the exploration policy's steps are the teacher's (their n-step returns are taken)
+            teacher = self._exploration.last_teacher
+            infos = [{**info, "teacher": bool(t)} for info, t in zip(infos, teacher, strict=True)]
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
         self._exploration.episode_ended(dones)  # a stateful exploration policy restarts there
 

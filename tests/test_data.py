@@ -31,6 +31,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from sb3_q2opt import Q2Opt, datasets
 from sb3_q2opt import data as old_data  # the former module, a re-export
 from sb3_q2opt.datasets import DatasetError, DatasetReplay
+from sb3_q2opt.nstep import NStepBoxReplayBuffer
 from sb3_q2opt.offline import learn_offline
 from sb3_q2opt.rollout import stack_observations
 
@@ -811,6 +812,18 @@ def test_fill_puts_every_transition_into_an_sb3_replay_buffer(tiny_dataset, opti
     two = ReplayBuffer(200, rb.observation_space, rb.action_space, n_envs=2)
     with pytest.raises(ValueError, match="n_envs=2"):
         rb.fill(two)
+
+
+def test_fill_as_the_teacher_marks_every_transition_and_keeps_truncations(tiny_dataset):
+    rb = DatasetReplay(tiny_dataset, device="cpu", seed=0)
+    kw = dict(n_steps=2, gamma=0.9, handle_timeout_termination=True)
+    plain = NStepBoxReplayBuffer(200, rb.observation_space, rb.action_space, **kw)
+    marked = NStepBoxReplayBuffer(200, rb.observation_space, rb.action_space, **kw)
+    n = rb.fill(plain)
+    assert rb.fill(marked, teacher=True) == n
+    assert not plain.teacher[:n].any() and marked.teacher[:n, 0].all()
+    np.testing.assert_array_equal(marked.timeouts[:n], plain.timeouts[:n])
+    assert marked.timeouts[:n].any()  # the truncated ends are still marked as such
 
 
 def test_sampler_channel_first_and_action_scaling():

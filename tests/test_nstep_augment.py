@@ -8,11 +8,11 @@ import pytest
 import torch as th
 from conftest import FAST, ReachEnv
 from gymnasium import spaces
-from stable_baselines3.common.buffers import NStepReplayBuffer
+from stable_baselines3.common.buffers import DictReplayBuffer, NStepReplayBuffer
 
 from sb3_q2opt import Q2Opt
 from sb3_q2opt.augment import random_shift, shift_observations
-from sb3_q2opt.nstep import NStepDictReplayBuffer, nstep_window
+from sb3_q2opt.nstep import NStepBoxReplayBuffer, NStepDictReplayBuffer, nstep_window
 
 
 def _fill(buffers, steps, n_envs, seed, dones_p=0.3, timeouts_p=0.1):
@@ -26,7 +26,7 @@ def _fill(buffers, steps, n_envs, seed, dones_p=0.3, timeouts_p=0.1):
         trunc = d & (rng.random(n_envs) < timeouts_p / dones_p)
         infos = [{"TimeLimit.truncated": bool(v)} for v in trunc]
         for buf in buffers:
-            if isinstance(buf, NStepDictReplayBuffer):
+            if isinstance(buf, NStepDictReplayBuffer | DictReplayBuffer):
                 buf.add({"x": x}, {"x": nx}, a, r, d, infos)
             else:
                 buf.add(x, nx, a, r, d, infos)
@@ -63,6 +63,94 @@ def test_nstep_window_exact_values():
     np.testing.assert_allclose(disc, [0.81, 0.81, 0.9, 0.81, 0.9], rtol=1e-6)
 
 
+def test_nstep_window_per_sample_lengths():
+    # the rows of test_nstep_window_exact_values; n = 1 for some samples: their one-step transition
+    rewards = np.array([[0.0], [0.0], [1.0], [0.5], [0.25], [0.0]], np.float32)
+    ends = np.array([[False], [False], [True], [False], [False], [False]])
+    start = np.array([0, 1, 2, 3, 3])
+    env = np.zeros(5, dtype=int)
+    n = np.array([3, 1, 3, 3, 1])
+    returns, last, disc = nstep_window(rewards, ends, start, env, n, 0.9, newest=5, size=6)
+    np.testing.assert_allclose(returns, [0.81, 0.0, 1.0, 0.5 + 0.9 * 0.25, 0.5], rtol=1e-6)
+    np.testing.assert_array_equal(last, [2, 1, 2, 5, 3])
+    np.testing.assert_allclose(disc, [0.729, 0.9, 0.9, 0.729, 0.9], rtol=1e-6)
+
+
+@pytest.mark.parametrize("dict_obs", [False, True])
+def test_teacher_nstep_returns_only_on_marked_rows(dict_obs):
+    # one env, two 4-step episodes: the first added as the teacher's, the second as the agent's
+    x_space = spaces.Box(-10, 10, (2,), np.float32)
+    space = spaces.Dict(x=x_space) if dict_obs else x_space
+    cls = NStepDictReplayBuffer if dict_obs else NStepBoxReplayBuffer
+    act = spaces.Box(-1, 1, (1,), np.float32)
+    buf = cls(16, space, act, n_steps=3, gamma=0.5, n_steps_on="teacher")
+    rewards = [1.0, 2.0, 4.0, 8.0]
+    for episode, teacher in ((0, True), (1, False)):
+        for t, r in enumerate(rewards):
+            x = np.full((1, 2), 10 * episode + t, np.float32)
+            obs, nxt = ({"x": x}, {"x": x + 1}) if dict_obs else (x, x + 1)
+            info = {"teacher": True} if teacher else {}
+            buf.add(
+                obs, nxt, np.zeros((1, 1), np.float32), np.array([r]), np.array([t == 3]), [info]
+            )
+    np.testing.assert_array_equal(buf.teacher[:8, 0], [1, 1, 1, 1, 0, 0, 0, 0])
+    batch = buf._get_samples(np.arange(8))
+    got = batch.rewards.numpy().ravel()
+    # teacher rows: up to 3 rewards, stopping at the episode's end; agent rows: their own
+    np.testing.assert_allclose(got, [1 + 1 + 1, 2 + 2 + 2, 4 + 4, 8, 1, 2, 4, 8])
+    np.testing.assert_allclose(
+        batch.discounts.numpy().ravel(), [0.125, 0.125, 0.25, 0.5] + [0.5] * 4
+    )
+    nxt = batch.next_observations["x"] if dict_obs else batch.next_observations
+    np.testing.assert_allclose(nxt.numpy()[:, 0], [3, 4, 4, 4, 11, 12, 13, 14])
+    np.testing.assert_allclose(batch.dones.numpy().ravel(), [0, 1, 1, 1, 0, 0, 0, 1])
+
+
+def test_box_nstep_buffer_with_all_agrees_with_sb3s():
+    box = spaces.Box(-10, 10, (2,), np.float32)
+    act = spaces.Box(-1, 1, (1,), np.float32)
+    kw = dict(n_envs=2, n_steps=3, gamma=0.9, handle_timeout_termination=True)
+    ours, theirs = NStepBoxReplayBuffer(10, box, act, **kw), NStepReplayBuffer(10, box, act, **kw)
+    _fill([ours, theirs], 23, 2, seed=5)
+    inds = np.arange(ours.buffer_size)
+    np.random.seed(2)
+    a = ours._get_samples(inds)
+    np.random.seed(2)
+    b = theirs._get_samples(inds)
+    for name in ("observations", "next_observations", "rewards", "dones", "discounts"):
+        np.testing.assert_allclose(getattr(a, name).numpy(), getattr(b, name).numpy(), rtol=1e-6)
+
+
+@pytest.mark.parametrize("dict_obs", [False, True])
+def test_q2opt_marks_the_exploration_policys_steps_as_the_teachers(dict_obs, tmp_path):
+    env = ReachEnv(max_steps=3, image=40, dict_obs=dict_obs)
+    policy = "MultiInputPolicy" if dict_obs else "CnnPolicy"
+    settings = {**FAST, "exploration_steps": 12, "learning_starts": 12}
+    model = Q2Opt(policy, env, n_steps=3, n_steps_on="teacher", **settings)
+    assert type(model.replay_buffer) is (
+        NStepDictReplayBuffer if dict_obs else NStepBoxReplayBuffer
+    )
+    model.learn(30)
+    marks = model.replay_buffer.teacher[: model.replay_buffer.pos, 0]
+    assert marks[:12].all() and not marks[12:].any()  # the hand-over ends the teacher's steps
+    model.save(tmp_path / "m")
+    loaded = Q2Opt.load(tmp_path / "m", env=env)
+    assert loaded.n_steps_on == "teacher" and loaded.replay_buffer.n_steps_on == "teacher"
+    model.save_replay_buffer(tmp_path / "replay")  # compact: the marks are rows as well
+    loaded.load_replay_buffer(tmp_path / "replay.pkl")
+    np.testing.assert_array_equal(loaded.replay_buffer.teacher, model.replay_buffer.teacher)
+    # with a mix, the exploration policy's episodes after the hand-over are the teacher's too
+
+    class Still:  # a teacher that holds still
+        def predict(self, obs, state=None, episode_start=None, deterministic=False):
+            return np.zeros((len(episode_start), *env.action_space.shape), np.float32), state
+
+    settings["exploration_policy"] = Still()
+    mixed = Q2Opt(policy, env, n_steps=3, n_steps_on="teacher", exploration_mix=1.0, **settings)
+    mixed.learn(30)
+    assert mixed.replay_buffer.teacher[: mixed.replay_buffer.pos, 0].all()
+
+
 def test_nstep_buffer_rejects_bad_settings():
     box = spaces.Dict(x=spaces.Box(-1, 1, (2,), np.float32))
     act = spaces.Box(-1, 1, (1,), np.float32)
@@ -72,6 +160,14 @@ def test_nstep_buffer_rejects_bad_settings():
         NStepDictReplayBuffer(10, box, act, gamma=1.5)
     with pytest.raises(ValueError, match="n_steps must be an int >= 1"):
         Q2Opt("MlpPolicy", ReachEnv(), n_steps=0, **FAST)
+    with pytest.raises(ValueError, match="n_steps_on must be one of 'all', 'teacher'"):
+        NStepDictReplayBuffer(10, box, act, n_steps_on="expert")
+    with pytest.raises(ValueError, match="n_steps_on must be one of"):
+        Q2Opt("MlpPolicy", ReachEnv(), n_steps=3, n_steps_on="demos", **FAST)
+    with pytest.raises(ValueError, match="n_steps_on='teacher' needs n_steps > 1"):
+        Q2Opt("MlpPolicy", ReachEnv(), n_steps_on="teacher", **FAST)
+    with pytest.raises(ValueError, match="optimize_memory_usage=False"):
+        NStepBoxReplayBuffer(10, box["x"], act, optimize_memory_usage=True)
     with pytest.raises(ValueError, match="image_shift must be an int >= 0"):
         Q2Opt("MlpPolicy", ReachEnv(), image_shift=-1, **FAST)
 

@@ -372,7 +372,13 @@ class DatasetReplay:
             discounts=None if discounts is None else to_torch(discounts),
         )
 
-    def fill(self, buffer: Any, max_transitions: int | None = None, chunk_size: int = 512) -> int:
+    def fill(
+        self,
+        buffer: Any,
+        max_transitions: int | None = None,
+        chunk_size: int = 512,
+        teacher: bool = False,
+    ) -> int:
         """Add the dataset's transitions, episodes in order, to an SB3 replay buffer (e.g. a
         model's ``replay_buffer`` before it learns online: the replay then starts with them).
 
@@ -386,6 +392,9 @@ class DatasetReplay:
             spaces are this sampler's (``observation_space`` / ``action_space`` given here)
         :param max_transitions: add at most this many, the dataset's first (None: all)
         :param chunk_size: transitions read from disk at a time
+        :param teacher: add each transition with ``infos = [{"teacher": True}]``: the dataset is
+            a teacher's (a scripted policy's) episodes, whose n-step returns a buffer with
+            ``n_steps_on="teacher"`` takes (:mod:`sb3_q2opt.nstep`)
         :return: the number of transitions added
         :raises ValueError: a buffer with ``n_envs != 1`` or a bad ``max_transitions``
         """
@@ -400,6 +409,7 @@ class DatasetReplay:
             ):
                 raise ValueError(f"max_transitions must be an int >= 0, got {max_transitions!r}")
             n = min(n, int(max_transitions))
+        marks = {"teacher": True} if teacher else {}
         for start in range(0, n, max(1, int(chunk_size))):
             idx = np.arange(start, min(start + chunk_size, n))
             t = self.transitions(idx)
@@ -418,7 +428,7 @@ class DatasetReplay:
                     t["actions"][j : j + 1],
                     t["rewards"][j],
                     np.array([done]),
-                    [{"TimeLimit.truncated": True} if truncated else {}],
+                    [{**marks, **({"TimeLimit.truncated": True} if truncated else {})}],
                 )
         return n
 
