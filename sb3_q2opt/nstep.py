@@ -52,6 +52,22 @@ def check_n_steps_on(value: Any) -> str:
     return str(value)
 
 
+def check_switch(share: Any, dims: Any, action_dim: int) -> tuple[float, tuple[int, ...]]:
+    """Validate ``switch_share`` (in [0, 1)) and ``switch_dims`` (action indices); a share > 0
+    needs at least one dimension."""
+    if isinstance(share, bool) or not isinstance(share, int | float) or not 0.0 <= share < 1.0:
+        raise ValueError(f"switch_share must be a number in [0, 1), got {share!r}")
+    try:
+        out = tuple(int(d) for d in dims)
+    except TypeError:
+        raise ValueError(f"switch_dims must be action indices, got {dims!r}") from None
+    if any(not 0 <= d < action_dim for d in out):
+        raise ValueError(f"switch_dims {out} outside the action's {action_dim} dimensions")
+    if share > 0.0 and not out:
+        raise ValueError("switch_share > 0 needs switch_dims (the env has no binary action dims)")
+    return float(share), out
+
+
 def nstep_window(
     rewards: np.ndarray,
     ends: np.ndarray,
@@ -98,7 +114,14 @@ def nstep_window(
 class _NStepReturns:
     """What the n-step buffers share: the settings, the teacher marks and the windows."""
 
-    def _setup_nstep(self, n_steps: Any, gamma: Any, n_steps_on: Any) -> None:
+    def _setup_nstep(
+        self,
+        n_steps: Any,
+        gamma: Any,
+        n_steps_on: Any,
+        switch_dims: Any = (),
+        switch_share: Any = 0.0,
+    ) -> None:
         if isinstance(n_steps, bool) or not isinstance(n_steps, int | np.integer) or n_steps < 1:
             raise ValueError(f"n_steps must be an int >= 1, got {n_steps!r}")
         if not 0.0 <= float(gamma) <= 1.0:
@@ -106,8 +129,15 @@ class _NStepReturns:
         self.n_steps = int(n_steps)
         self.gamma = float(gamma)
         self.n_steps_on = check_n_steps_on(n_steps_on)
+        self.switch_share, self.switch_dims = check_switch(
+            switch_share, switch_dims, int(np.prod(self.action_space.shape))
+        )
         # per row and env: added as the teacher's step (n-step return) or not (one-step)
         self.teacher = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
+        # per row and env: a binary action dimension switched there (sampled with switch_share)
+        self.switch = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
+        # each env's binary dimensions at its last step (all off when an episode starts)
+        self._binary_on = np.zeros((self.n_envs, len(self.switch_dims)), dtype=bool)
 
     def _marks(self) -> np.ndarray:
         if "teacher" not in vars(self):  # a buffer pickled before the marks: all the agent's
@@ -116,7 +146,31 @@ class _NStepReturns:
 
     def add(self, obs: Any, next_obs: Any, action: Any, reward: Any, done: Any, infos: Any) -> None:
         self._marks()[self.pos] = [bool(info.get("teacher", False)) for info in infos]
+        dims = list(getattr(self, "switch_dims", ()))
+        if dims:
+            on = np.asarray(action).reshape(self.n_envs, -1)[:, dims] > 0
+            self.switch[self.pos] = (on != self._binary_on).any(axis=1)
+            self._binary_on = on & ~np.asarray(done, dtype=bool).reshape(-1, 1)
         super().add(obs, next_obs, action, reward, done, infos)  # type: ignore[misc]
+
+    def sample(self, batch_size: int, env: Any = None) -> Any:
+        """A batch: ``switch_share`` of it (binomially) from the rows where a binary action
+        dimension of ``switch_dims`` switched, the rest uniform over the filled rows."""
+        upper = self.buffer_size if self.full else self.pos
+        rows = np.random.randint(0, upper, size=batch_size)
+        env_inds = np.random.randint(0, high=self.n_envs, size=batch_size)
+        if getattr(self, "switch_share", 0.0) > 0.0:
+            flagged = np.flatnonzero(self.switch[:upper].ravel())
+            k = np.random.binomial(batch_size, self.switch_share) if len(flagged) else 0
+            if k:
+                rows[:k], env_inds[:k] = np.divmod(
+                    flagged[np.random.randint(len(flagged), size=k)], self.n_envs
+                )
+        return self._samples_at(rows, env_inds, env)
+
+    def _get_samples(self, batch_inds: np.ndarray, env: Any = None) -> Any:
+        env_inds = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+        return self._samples_at(batch_inds, env_inds, env)
 
     def _window(
         self, batch_inds: np.ndarray, env_inds: np.ndarray, env: Any
@@ -150,7 +204,12 @@ class NStepDictReplayBuffer(_NStepReturns, DictReplayBuffer):
     :param gamma: discount of the return (the algorithm's γ)
     :param n_steps_on: "all" (every transition) or "teacher" (only those added with
         ``infos[i]["teacher"]``; one-step returns elsewhere)
-    :raises ValueError: ``n_steps`` < 1, ``gamma`` outside [0, 1], a bad ``n_steps_on``, or
+    :param switch_dims: binary action dimensions (on where > 0, off at an episode's start)
+        whose switches mark a transition
+    :param switch_share: expected share of each batch drawn from the marked transitions
+        (0: uniform sampling)
+    :raises ValueError: ``n_steps`` < 1, ``gamma`` outside [0, 1], a bad ``n_steps_on`` or
+        switch setting, or
         ``optimize_memory_usage=True`` (DictReplayBuffer has no such mode)
     """
 
@@ -160,14 +219,17 @@ class NStepDictReplayBuffer(_NStepReturns, DictReplayBuffer):
         n_steps: int = 3,
         gamma: float = 0.99,
         n_steps_on: str = "all",
+        switch_dims: tuple[int, ...] = (),
+        switch_share: float = 0.0,
         **kwargs: Any,
     ) -> None:
         check_n_steps_on(n_steps_on)
         super().__init__(*args, **kwargs)
-        self._setup_nstep(n_steps, gamma, n_steps_on)
+        self._setup_nstep(n_steps, gamma, n_steps_on, switch_dims, switch_share)
 
-    def _get_samples(self, batch_inds: np.ndarray, env: Any = None) -> DictReplayBufferSamples:
-        env_inds = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+    def _samples_at(
+        self, batch_inds: np.ndarray, env_inds: np.ndarray, env: Any = None
+    ) -> DictReplayBufferSamples:
         returns, last, discounts, dones = self._window(batch_inds, env_inds, env)
         obs = self._normalize_obs(
             {k: o[batch_inds, env_inds] for k, o in self.observations.items()}, env
@@ -194,6 +256,8 @@ class NStepBoxReplayBuffer(_NStepReturns, ReplayBuffer):
     :param n_steps: n of the n-step return
     :param gamma: discount of the return
     :param n_steps_on: "all" or "teacher"
+    :param switch_dims: as :class:`NStepDictReplayBuffer`
+    :param switch_share: as :class:`NStepDictReplayBuffer`
     :raises ValueError: as :class:`NStepDictReplayBuffer`, or ``optimize_memory_usage=True``
         (next observations are read from the window's last row)
     """
@@ -204,6 +268,8 @@ class NStepBoxReplayBuffer(_NStepReturns, ReplayBuffer):
         n_steps: int = 3,
         gamma: float = 0.99,
         n_steps_on: str = "all",
+        switch_dims: tuple[int, ...] = (),
+        switch_share: float = 0.0,
         **kwargs: Any,
     ) -> None:
         check_n_steps_on(n_steps_on)
@@ -213,10 +279,11 @@ class NStepBoxReplayBuffer(_NStepReturns, ReplayBuffer):
                 "pass optimize_memory_usage=False"
             )
         super().__init__(*args, **kwargs)
-        self._setup_nstep(n_steps, gamma, n_steps_on)
+        self._setup_nstep(n_steps, gamma, n_steps_on, switch_dims, switch_share)
 
-    def _get_samples(self, batch_inds: np.ndarray, env: Any = None) -> ReplayBufferSamples:
-        env_inds = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+    def _samples_at(
+        self, batch_inds: np.ndarray, env_inds: np.ndarray, env: Any = None
+    ) -> ReplayBufferSamples:
         returns, last, discounts, dones = self._window(batch_inds, env_inds, env)
         obs = self._normalize_obs(self.observations[batch_inds, env_inds], env)
         next_obs = self._normalize_obs(self.next_observations[last, env_inds], env)

@@ -81,6 +81,9 @@ def learn_offline(
         # the model's n-step returns (its buffer's n, or Q2Opt's n_steps), as online
         n_steps=int(getattr(model.replay_buffer, "n_steps", getattr(model, "n_steps", 1)) or 1),
         gamma=float(getattr(model, "gamma", 0.99)),
+        # and its replay's switch sampling (Q2Opt's switch_share), as online
+        switch_dims=tuple(getattr(model, "switch_dims", ())),
+        switch_share=float(getattr(model, "switch_share", 0.0)),
     )
     if getattr(model, "_logger", None) is None:
         model.set_logger(configure_logger(model.verbose, model.tensorboard_log, "offline", True))

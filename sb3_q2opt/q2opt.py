@@ -19,7 +19,12 @@ from sb3_q2opt.augment import shift_observations
 from sb3_q2opt.bellman import BellmanUpdater
 from sb3_q2opt.exploration import Exploration
 from sb3_q2opt.losses import check_kappa
-from sb3_q2opt.nstep import NStepBoxReplayBuffer, NStepDictReplayBuffer, check_n_steps_on
+from sb3_q2opt.nstep import (
+    NStepBoxReplayBuffer,
+    NStepDictReplayBuffer,
+    check_n_steps_on,
+    check_switch,
+)
 from sb3_q2opt.offline import learn_offline
 from sb3_q2opt.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, Q2OptPolicy
 from sb3_q2opt.protocol import binary_action_dims
@@ -146,6 +151,11 @@ class Q2Opt(OffPolicyAlgorithm):
         every transition or only on the exploration policy's steps (before the hand-over, its
         ``exploration_mix`` episodes, and datasets filled with ``teacher=True``), one-step
         returns on the agent's own (:mod:`sb3_q2opt.nstep`; docs/results.md 1k)
+    :param switch_share: expected share of each batch drawn from the transitions where a binary
+        action dimension of ``switch_dims`` switches (the gripper closes or opens); 0 (default):
+        uniform replay. The rest of the batch stays uniform (docs/results.md 1k)
+    :param switch_dims: the binary action dimensions ``switch_share`` watches (None: all of the
+        env's ``binary_action_dims``)
     :param image_shift: DrQ's random shift of the train batch's images, in pixels (0: none)
     :param n_quantiles: N: q2r outputs (default 100), q2f online τ samples (default 32)
     :param n_target_quantiles: N' of q2f (default 32)
@@ -209,6 +219,8 @@ class Q2Opt(OffPolicyAlgorithm):
         gradient_steps: int = 1,
         n_steps: int = 1,
         n_steps_on: str = "all",
+        switch_share: float = 0.0,
+        switch_dims: tuple[int, ...] | None = None,
         image_shift: int = 0,
         n_quantiles: int | None = None,
         n_target_quantiles: int = 32,
@@ -266,6 +278,8 @@ class Q2Opt(OffPolicyAlgorithm):
         n_steps_on = check_n_steps_on(n_steps_on)
         if n_steps_on != "all" and n_steps == 1:
             raise ValueError(f"n_steps_on={n_steps_on!r} needs n_steps > 1 (got n_steps=1)")
+        if switch_share and optimize_memory_usage is None:
+            optimize_memory_usage = False  # the switch-sampling buffers store s' per transition
         optimize_memory_usage, replay_buffer_kwargs = _replay_settings(
             env, optimize_memory_usage, replay_buffer_class, replay_buffer_kwargs, n_steps
         )
@@ -301,6 +315,12 @@ class Q2Opt(OffPolicyAlgorithm):
         self.kappa = kappa
         self.target_lag = target_lag
         self.n_steps_on = n_steps_on
+        self.binary_action_dims = binary_action_dims(self.env) if self.env is not None else ()
+        dims = self.binary_action_dims if switch_dims is None else switch_dims
+        # without an env (Q2Opt.load builds the model first): checked against no action space
+        space = getattr(self, "action_space", None)
+        n_actions = int(np.prod(space.shape)) if space is not None else 1 << 30
+        self.switch_share, self.switch_dims = check_switch(switch_share, dims, n_actions)
         self.exploration_steps, self.epsilon = exploration.steps, exploration.epsilon
         self.exploration_policy = exploration.name
         self.random_binary_probs = tuple(float(p) for p in exploration.binary_probs)
@@ -311,7 +331,6 @@ class Q2Opt(OffPolicyAlgorithm):
         if isinstance(image_shift, bool) or not isinstance(image_shift, int) or image_shift < 0:
             raise ValueError(f"image_shift must be an int >= 0 (pixels), got {image_shift!r}")
         self.image_shift = image_shift
-        self.binary_action_dims = binary_action_dims(self.env) if self.env is not None else ()
         self._warned_reward_range = False
         if _init_setup_model:
             self._setup_model()
@@ -326,18 +345,23 @@ class Q2Opt(OffPolicyAlgorithm):
     def _setup_model(self) -> None:
         _settle_policy_kwargs(self)
         n_steps = self.n_steps
-        if n_steps > 1 and self.replay_buffer_class is None:
+        on = getattr(self, "n_steps_on", "all")  # models saved before the setting: "all"
+        share = getattr(self, "switch_share", 0.0)
+        if (n_steps > 1 or share) and self.replay_buffer_class is None:
             # SB3 sets up n-step returns for Box observations only: both chosen here
-            on = getattr(self, "n_steps_on", "all")  # models saved before the setting: "all"
             if isinstance(self.observation_space, spaces.Dict):
                 self.replay_buffer_class = NStepDictReplayBuffer
+            elif on == "all" and not share:
+                self.replay_buffer_class = NStepReplayBuffer
             else:
-                self.replay_buffer_class = (
-                    NStepReplayBuffer if on == "all" else NStepBoxReplayBuffer
-                )
+                self.replay_buffer_class = NStepBoxReplayBuffer
             self.replay_buffer_kwargs.update({"n_steps": n_steps, "gamma": self.gamma})
             if on != "all":
                 self.replay_buffer_kwargs["n_steps_on"] = on
+            if share:
+                self.replay_buffer_kwargs.update(
+                    {"switch_share": share, "switch_dims": tuple(self.switch_dims)}
+                )
         if self.replay_buffer_class in (
             NStepDictReplayBuffer,
             NStepReplayBuffer,

@@ -1005,6 +1005,43 @@ def test_learn_offline_uses_the_models_n_step_returns(datasets_path, monkeypatch
     assert [(r.n_steps, r.gamma) for r in made] == [(3, 0.8)]
 
 
+def test_learn_offline_samples_the_switches_as_the_models_replay(datasets_path, monkeypatch):
+    import sb3_q2opt.offline as offline
+
+    ds, model = _offline_setup(
+        "tiny/switch-v1", 12, variant="qtopt", switch_share=0.5, switch_dims=(4,)
+    )
+    made = []
+
+    class Spy(DatasetReplay):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            made.append(self)
+
+    monkeypatch.setattr(offline, "DatasetReplay", Spy)
+    learn_offline(model, ds, 2)
+    (spied,) = made
+    assert spied.switch_share == 0.5 and spied.switch_dims == model.switch_dims == (4,)
+    space, actions = model.observation_space, model.action_space
+    replay = DatasetReplay(ds, space, actions, device="cpu", switch_dims=(4,), switch_share=0.5)
+    # the marks are the transitions where a binary dimension differs from the step before
+    # (all off at an episode's start), as the online buffer marks them
+    buf = model.replay_buffer
+    assert replay.fill(buf) == replay.total_steps
+    np.testing.assert_array_equal(
+        np.flatnonzero(buf.switch[: replay.total_steps, 0]), replay._switches
+    )
+    assert 0 < len(replay._switches) < replay.total_steps
+    batch = 4000
+    replay.seed(3)
+    got = replay.sample(batch)
+    replay.close()
+    base = len(replay._switches) / replay.total_steps
+    # the batch's share of switches: ~0.5 + 0.5 * base (binomial: within 4 sd)
+    hit = np.isin(got.actions.numpy(), replay._actions[replay._switches]).all(axis=1).mean()
+    assert abs(hit - (0.5 + 0.5 * base)) < 4 * np.sqrt(0.25 / batch) + 0.02
+
+
 def _critic_params(model) -> th.Tensor:
     return th.cat([p.detach().flatten().clone() for p in model.policy.critic.parameters()])
 

@@ -151,6 +151,54 @@ def test_q2opt_marks_the_exploration_policys_steps_as_the_teachers(dict_obs, tmp
     assert mixed.replay_buffer.teacher[: mixed.replay_buffer.pos, 0].all()
 
 
+@pytest.mark.parametrize("dict_obs", [False, True])
+def test_switch_sampling_marks_switches_and_draws_their_share(dict_obs):
+    x_space = spaces.Box(-100, 100, (1,), np.float32)
+    space = spaces.Dict(x=x_space) if dict_obs else x_space
+    cls = NStepDictReplayBuffer if dict_obs else NStepBoxReplayBuffer
+    act = spaces.Box(-1, 1, (3,), np.float32)
+    buf = cls(64, space, act, n_steps=1, gamma=0.9, switch_dims=(1,), switch_share=0.5)
+    # dimension 1 per step, episodes of 5: closes at t=2, re-opens at t=4 / on from the start
+    episodes = [[-1, -1, 1, 1, -1], [1, 1, 1, 1, 1], [-1, -1, -1, -1, -1]]
+    row = 0
+    for ep in episodes:
+        for t, bit in enumerate(ep):
+            x = np.array([[row]], np.float32)
+            obs, nxt = ({"x": x}, {"x": x + 1}) if dict_obs else (x, x + 1)
+            a = np.array([[0.3, bit, 1.0]], np.float32)  # dimension 2 is not watched
+            buf.add(obs, nxt, a, np.array([0.0]), np.array([t == 4]), [{}])
+            row += 1
+    want = [2, 4, 5]  # the close, the re-open, and the next episode's first step (from off)
+    np.testing.assert_array_equal(np.flatnonzero(buf.switch[:row, 0]), want)
+    np.random.seed(0)
+    batch = buf.sample(20_000)
+    x = (batch.observations["x"] if dict_obs else batch.observations).numpy().ravel()
+    share = np.isin(x, want).mean()
+    assert abs(share - (0.5 + 0.5 * len(want) / row)) < 0.015  # 0.6 expected; sd 0.0035
+    off = cls(64, space, act, n_steps=1, gamma=0.9)  # no share: uniform, as SB3's
+    assert off.switch_share == 0.0 and off.switch_dims == ()
+
+
+@pytest.mark.parametrize("dict_obs", [False, True])
+def test_q2opt_switch_share_picks_a_switch_buffer_and_survives_save_load(dict_obs, tmp_path):
+    env = ReachEnv(max_steps=3, image=40, dict_obs=dict_obs)
+    policy = "MultiInputPolicy" if dict_obs else "CnnPolicy"
+    model = Q2Opt(policy, env, switch_share=0.4, **FAST)
+    assert model.switch_dims == (2,)  # ReachEnv's binary dimension (terminate)
+    assert type(model.replay_buffer) is (
+        NStepDictReplayBuffer if dict_obs else NStepBoxReplayBuffer
+    )
+    assert model.replay_buffer.switch_share == 0.4 and model.replay_buffer.n_steps == 1
+    model.learn(30)
+    assert model.replay_buffer.switch[: model.replay_buffer.pos].any()
+    model.save(tmp_path / "m")
+    loaded = Q2Opt.load(tmp_path / "m", env=env)
+    assert loaded.switch_share == 0.4 and tuple(loaded.switch_dims) == (2,)
+    assert loaded.replay_buffer.switch_share == 0.4
+    # without the setting the replay is SB3's, as before
+    assert type(Q2Opt(policy, env, **FAST).replay_buffer).__module__.startswith("stable_baselines3")
+
+
 def test_nstep_buffer_rejects_bad_settings():
     box = spaces.Dict(x=spaces.Box(-1, 1, (2,), np.float32))
     act = spaces.Box(-1, 1, (1,), np.float32)
@@ -168,6 +216,15 @@ def test_nstep_buffer_rejects_bad_settings():
         Q2Opt("MlpPolicy", ReachEnv(), n_steps_on="teacher", **FAST)
     with pytest.raises(ValueError, match="optimize_memory_usage=False"):
         NStepBoxReplayBuffer(10, box["x"], act, optimize_memory_usage=True)
+    for share in (1.0, -0.1, True, "0.5"):
+        with pytest.raises(ValueError, match="switch_share must be a number in"):
+            Q2Opt("MlpPolicy", ReachEnv(), switch_share=share, **FAST)
+    with pytest.raises(ValueError, match="outside the action's 3 dimensions"):
+        Q2Opt("MlpPolicy", ReachEnv(), switch_share=0.5, switch_dims=(3,), **FAST)
+    with pytest.raises(ValueError, match="switch_share > 0 needs switch_dims"):
+        Q2Opt("MlpPolicy", ReachEnv(), switch_share=0.5, switch_dims=(), **FAST)
+    with pytest.raises(ValueError, match="switch_dims must be action indices"):
+        NStepDictReplayBuffer(10, box, act, switch_dims=4, switch_share=0.5)
     with pytest.raises(ValueError, match="image_shift must be an int >= 0"):
         Q2Opt("MlpPolicy", ReachEnv(), image_shift=-1, **FAST)
 

@@ -17,7 +17,7 @@ from stable_baselines3.common.utils import get_device
 
 from sb3_q2opt.datasets.format import _MAIN_FILE, DatasetError
 from sb3_q2opt.datasets.validate import _layout_converter, _space_leaves, load, validate
-from sb3_q2opt.nstep import nstep_window
+from sb3_q2opt.nstep import check_switch, nstep_window
 
 __all__ = ["DatasetReplay"]
 
@@ -175,6 +175,9 @@ class DatasetReplay:
         ends (as :class:`~sb3_q2opt.nstep.NStepDictReplayBuffer` and SB3's NStepReplayBuffer do
         online)
     :param gamma: the discount of n-step returns
+    :param switch_dims: binary action dimensions whose switches (on where > 0, off at an
+        episode's start) mark a transition, as Q2Opt's replay buffers mark them
+    :param switch_share: expected share of each batch drawn from the marked transitions
     """
 
     def __init__(
@@ -188,6 +191,8 @@ class DatasetReplay:
         seed: int | None = None,
         n_steps: int = 1,
         gamma: float = 0.99,
+        switch_dims: tuple[int, ...] = (),
+        switch_share: float = 0.0,
     ):
         if isinstance(n_steps, bool) or not isinstance(n_steps, int | np.integer) or n_steps < 1:
             raise ValueError(f"n_steps must be an int >= 1, got {n_steps!r}")
@@ -247,6 +252,16 @@ class DatasetReplay:
         self._dones = np.concatenate(dones).astype(np.float32).reshape(-1, 1)
         self._episode_end = np.zeros(self.total_steps, dtype=bool)
         self._episode_end[np.cumsum(lengths_arr) - 1] = True
+        # the transitions where a binary action dimension of switch_dims switches (Q2Opt's
+        # switch_share, as its replay buffers sample them: all off at an episode's start)
+        self.switch_share, self.switch_dims = check_switch(
+            switch_share, switch_dims, self._actions.shape[1]
+        )
+        on = self._actions[:, list(self.switch_dims)] > 0
+        before = np.zeros_like(on)
+        before[1:] = on[:-1]
+        before[step_of == 0] = False
+        self._switches = np.flatnonzero((on != before).any(axis=1))
 
         ds_leaves = _space_leaves(self.dataset.observation_space)
         want_leaves = _space_leaves(self.observation_space)
@@ -326,6 +341,9 @@ class DatasetReplay:
         :return: ``ReplayBufferSamples`` or ``DictReplayBufferSamples``
         """
         idx = self.rng.integers(0, self.total_steps, size=int(batch_size))
+        k = self.rng.binomial(len(idx), self.switch_share) if len(self._switches) else 0
+        if k:  # switch_share of the batch from the switching transitions
+            idx[:k] = self._switches[self.rng.integers(0, len(self._switches), size=k)]
         discounts = None
         if self.n_steps > 1:  # every episode ends on its last row: windows never wrap
             returns, last, gammas = nstep_window(
