@@ -98,7 +98,11 @@ def split_episodes(episodes: list[Any], held_out: float, seed: int) -> tuple[lis
 
 
 def fill_buffer(
-    model: Q2Opt, episodes: list[Any], monte_carlo: bool = False, close_only: bool = False
+    model: Q2Opt,
+    episodes: list[Any],
+    monte_carlo: bool = False,
+    close_only: bool = False,
+    close_monte_carlo: bool = False,
 ) -> int:
     """Add every transition of ``episodes`` to ``model.replay_buffer``, actions as Q2Opt stores
     them (scaled, binary dimensions ±1).
@@ -108,6 +112,9 @@ def fill_buffer(
     (supervised, no bootstrapping) -- what the observation can tell at best with this data.
     With ``close_only`` (implies ``monte_carlo``) only each episode's close (its second-to-last
     transition) goes in: the critic's network on ``close_probe.py``'s classifier task.
+    With ``close_monte_carlo`` every transition goes in with its TD target except each episode's
+    close, which carries its return as a terminal reward: does an exact target at the close
+    alone make TD rank the close views?
     """
     monte_carlo = monte_carlo or close_only
     # the model's env transposes images to channels-first (VecTransposeImage), as its buffer holds
@@ -116,17 +123,22 @@ def fill_buffer(
     for ep in episodes:
         actions = model.policy.canonical(model.policy.scale_action(np.asarray(ep.actions)))
         rewards = np.asarray(ep.rewards, dtype=np.float64)
+        returns = np.zeros_like(rewards)
+        running = 0.0
+        for t in reversed(range(len(rewards))):
+            running = rewards[t] + model.gamma * running
+            returns[t] = running
+        close = len(ep.rewards) - 2
         if monte_carlo:
-            returns = np.zeros_like(rewards)
-            running = 0.0
-            for t in reversed(range(len(rewards))):
-                running = rewards[t] + model.gamma * running
-                returns[t] = running
             rewards = returns
+        elif close_monte_carlo and close >= 0:
+            rewards = rewards.copy()
+            rewards[close] = returns[close]
         for t in range(len(ep.rewards)):
-            if close_only and t != len(ep.rewards) - 2:
+            if close_only and t != close:
                 continue
             done = monte_carlo or bool(ep.terminations[t] or ep.truncations[t])
+            done = done or (close_monte_carlo and t == close)
             model.replay_buffer.add(
                 transpose(_stack([_at(ep.observations, t)])),
                 transpose(_stack([_at(ep.observations, t + 1)])),
@@ -177,6 +189,7 @@ def run_probe(
     monte_carlo: bool = False,
     save: Path | None = None,
     close_only: bool = False,
+    close_monte_carlo: bool = False,
 ) -> list[dict[str, Any]]:
     """Train one critic on ``train`` and score it on ``test`` every ``eval_every`` steps; with
     ``save`` the model after each evaluation is saved as ``save/<variant>_<steps>.zip`` (for
@@ -193,7 +206,7 @@ def run_probe(
         **{"buffer_size": n_transitions + 2, "learning_starts": 0, **settings},
     )
     model.set_logger(configure(None, []))
-    fill_buffer(model, train, monte_carlo, close_only)
+    fill_buffer(model, train, monte_carlo, close_only, close_monte_carlo)
     final, close = probe_points(test, 0), probe_points(test, 1)
     seen = probe_points(train[: len(test)], 1)  # the close on train episodes: fitted at all?
     rows, done, start = [], 0, time.perf_counter()
@@ -272,10 +285,11 @@ def main() -> None:
     )
     p.add_argument(
         "--targets",
-        choices=("td", "mc", "mc-close"),
+        choices=("td", "mc", "mc-close", "td-mc-close"),
         default="td",
         help="td: Q2Opt's Bellman targets; mc: regress on Monte Carlo returns (supervised); "
-        "mc-close: the same on each episode's close transition only (the classifier's task)",
+        "mc-close: the same on each episode's close transition only (the classifier's task); "
+        "td-mc-close: TD everywhere but at each close, which regresses on its return",
     )
     p.add_argument(
         "--camera",
@@ -314,6 +328,7 @@ def main() -> None:
             args.targets == "mc",
             args.save,
             args.targets == "mc-close",
+            args.targets == "td-mc-close",
         )
     env.close()
     if args.out:

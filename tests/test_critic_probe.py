@@ -45,17 +45,24 @@ def _episode(length: int, success: bool, offset: float) -> SimpleNamespace:
     )
 
 
-@pytest.mark.parametrize("mode", ["td", "mc", "close"])
+@pytest.mark.parametrize("mode", ["td", "mc", "close", "td-mc-close"])
 def test_fill_buffer_stores_the_chosen_targets(mode):
     model = Q2Opt("MlpPolicy", _Env(), variant="qtopt", buffer_size=64, gamma=0.9)
     episodes = [_episode(4, True, 0.0), _episode(3, False, 0.5)]
-    n = critic_probe.fill_buffer(model, episodes, mode == "mc", mode == "close")
+    flags = (mode == "mc", mode == "close", mode == "td-mc-close")
+    n = critic_probe.fill_buffer(model, episodes, *flags)
     buf = model.replay_buffer
     rewards, dones = buf.rewards[:n, 0], buf.dones[:n, 0]
     if mode == "td":
         assert n == 7
         np.testing.assert_allclose(rewards, [-0.01, -0.01, -0.01, 1.0, -0.01, -0.01, 0.0])
         np.testing.assert_array_equal(dones, [0, 0, 0, 1, 0, 0, 1])
+    elif mode == "td-mc-close":  # TD, but each close (step before the end) ends with its return
+        assert n == 7
+        np.testing.assert_allclose(
+            rewards, [-0.01, -0.01, -0.01 + 0.9, 1.0, -0.01, -0.01, 0.0], rtol=1e-6
+        )
+        np.testing.assert_array_equal(dones, [0, 0, 1, 1, 0, 1, 1])
     elif mode == "mc":
         assert n == 7 and dones.all()
         np.testing.assert_allclose(
