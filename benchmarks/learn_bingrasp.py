@@ -293,13 +293,7 @@ def pretrain(model: Q2Opt, args: argparse.Namespace) -> dict[str, Any]:
     from sb3_q2opt import datasets
 
     ds = datasets.load(args.pretrain, data_path=args.data_path)
-    replay = datasets.DatasetReplay(ds, model.observation_space, model.action_space, device="cpu")
-    try:
-        added = replay.fill(model.replay_buffer, teacher=True)
-    finally:
-        replay.close()
-    if args.pretrain_steps:
-        model.learn_offline(ds, args.pretrain_steps)
+    added = model.warm_start(ds, args.pretrain_steps)
     return {"pretrain_episodes": int(ds.total_episodes), "pretrain_transitions": added}
 
 

@@ -8,6 +8,7 @@ Subcommands::
     q2opt train --env BinGrasp-v1 --variant q2f --risk "wang(-0.75)" --timesteps N \\
                 --image-size 64 --seed 0 --out DIR
     q2opt train --dataset ID --variant q2f --gradient-steps N --out DIR
+    q2opt train --pretrain ID [--pretrain-steps 1000] ...   (online, the replay starting with ID)
     q2opt eval MODEL.zip --episodes N [--protocol without-replacement] [--object-split test]
     q2opt collect --env BinGrasp-v1 --image-size 64 --policy scripted|oracle|random|MODEL.zip \\
                   [--epsilon 0.2] --episodes N --dataset-id bingrasp/NAME-v0 [--workers K]
@@ -220,12 +221,18 @@ def cmd_train(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.dataset:
+        if args.pretrain is not None:
+            raise CliError("--pretrain starts an online run, --dataset trains offline: use one")
         return _train_offline(args, out)
 
     recipe_env, recipe_model = env_recipe(args.env)
-    env_kwargs = {**recipe_env, **_env_kwargs(args)}
+    pretrain = _pretrain_dataset(args)  # before the env: its observation settings come first
+    dataset_env = {} if pretrain is None else datasets.dataset_env_kwargs(pretrain)
+    env_kwargs = {**recipe_env, **dataset_env, **_env_kwargs(args)}
     eval_env = _make_env(args.env, env_kwargs)  # validates the env arguments before anything else
     names = ("env", "variant", "risk", "timesteps", "preset", "n_envs", "device", "out")
+    if pretrain is not None:
+        names += ("pretrain", "pretrain_steps")
     _header("train", args, *names, env_kwargs=env_kwargs)
     model_kwargs: dict[str, Any] = {
         **(recipe_model if args.preset == "cpu" else {}),
@@ -251,7 +258,15 @@ def cmd_train(args: argparse.Namespace) -> int:
         else:
             env = make_vec_env(args.env, n_envs=args.n_envs, seed=args.seed, env_kwargs=env_kwargs)
             model = Q2Opt(_policy_name(env.observation_space), env, **model_kwargs)
-    except (ValueError, TypeError, ImportError) as exc:  # a bad value, an unknown --set name
+            if pretrain is not None:
+                added = model.warm_start(pretrain, args.pretrain_steps)
+                print(
+                    f"q2opt train: replay starts with {added} transitions of {args.pretrain}, "
+                    f"{args.pretrain_steps} offline gradient steps done",
+                    flush=True,
+                )
+    except (datasets.DatasetError, ValueError, TypeError, ImportError) as exc:
+        # a bad value, an unknown --set name, a --pretrain dataset that does not fit
         eval_env.close()
         raise CliError(str(exc).strip().splitlines()[0]) from exc
     setattr(model, ENV_INFO_KEY, {"id": args.env, "kwargs": env_kwargs})
@@ -344,6 +359,24 @@ def _print_regrasp(episodes: list[Episode]) -> None:
     empty, regrasp = regrasp_after_empty_close(episodes)
     again = "" if regrasp != regrasp else f", re-opened and tried again in {regrasp:.2f} of those"
     print(f"closed on nothing in {empty:.2f} of the episodes{again}")
+
+
+def _pretrain_dataset(args: argparse.Namespace) -> Any:
+    """The ``--pretrain`` dataset, opened (None without one); one-line errors for bad input."""
+    if args.pretrain is None:
+        if args.pretrain_steps is not None:
+            raise CliError("--pretrain-steps needs --pretrain DATASET")
+        return None
+    if args.pretrain_steps is None:
+        args.pretrain_steps = 1000
+    if args.pretrain_steps < 0:
+        raise CliError(f"--pretrain-steps must be >= 0, got {args.pretrain_steps}")
+    if args.distributed:
+        raise CliError("--pretrain starts a single-process run; drop --distributed")
+    try:
+        return datasets.load(args.pretrain)
+    except datasets.DatasetError as exc:
+        raise CliError(f"--pretrain: {exc}") from exc
 
 
 def _train_offline(args: argparse.Namespace, out: Path) -> int:
@@ -581,6 +614,20 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", default=MAIN_JOB["out"])
     t.add_argument("--dataset", default=None, help="train offline from this Minari dataset id")
     t.add_argument("--gradient-steps", type=positive_int, default=1000)
+    t.add_argument(
+        "--pretrain",
+        default=None,
+        metavar="DATASET",
+        help="online run whose replay starts with this Minari dataset's episodes, after "
+        "--pretrain-steps offline gradient steps on them (its observation settings are the env's "
+        "unless a flag says otherwise)",
+    )
+    t.add_argument(
+        "--pretrain-steps",
+        type=int,
+        default=None,
+        help="offline gradient steps of --pretrain (default 1000)",
+    )
     t.add_argument("--verbose", action="store_true", help="also print SB3's logger to stdout")
     add_distributed_arguments(t)
     t.set_defaults(func=cmd_train)

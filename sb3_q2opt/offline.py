@@ -1,7 +1,9 @@
 """Offline (batch) RL: train an SB3 off-policy model from a stored dataset, with no env step.
 
-``Q2Opt.learn_offline`` calls :func:`learn_offline`. This module knows the model only through
-SB3's ``OffPolicyAlgorithm`` interface (duck typing): it does not import :mod:`sb3_q2opt.q2opt`.
+``Q2Opt.learn_offline`` calls :func:`learn_offline`; :func:`warm_start` starts an online run
+from a dataset (its transitions in the replay, offline gradient steps first). This module knows
+the model only through SB3's ``OffPolicyAlgorithm`` interface (duck typing): it does not import
+:mod:`sb3_q2opt.q2opt`.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from sb3_q2opt.datasets.replay import DatasetReplay
 if TYPE_CHECKING:
     from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
-__all__ = ["learn_offline"]
+__all__ = ["learn_offline", "warm_start"]
 
 SelfModel = TypeVar("SelfModel", bound="OffPolicyAlgorithm")
 
@@ -123,3 +125,41 @@ def learn_offline(
         if pbar is not None:
             pbar.close()
     return model
+
+
+def warm_start(
+    model: OffPolicyAlgorithm,
+    dataset: Any,
+    gradient_steps: int = 0,
+    *,
+    teacher: bool = True,
+    progress_bar: bool = False,
+) -> int:
+    """Start an online run from a dataset, the paper's real-world recipe (offline data first,
+    then on-policy data joins it): the dataset's transitions go into ``model.replay_buffer``,
+    then the model takes ``gradient_steps`` offline gradient steps on the dataset
+    (:func:`learn_offline`). Call it before ``model.learn(...)``; the replay then holds the
+    dataset beside the model's own steps (a buffer smaller than the dataset keeps its last
+    transitions, as any full SB3 buffer does).
+
+    :param model: an SB3 off-policy model with an ``n_envs == 1`` replay buffer
+    :param dataset: a ``MinariDataset``, a dataset id or a dataset folder
+    :param gradient_steps: offline gradient steps after filling (0: none)
+    :param teacher: mark the transitions as the exploration policy's (a model with
+        ``n_steps_on="teacher"`` takes their n-step returns)
+    :param progress_bar: a tqdm bar over the offline gradient steps
+    :return: the number of transitions added
+    :raises ~sb3_q2opt.datasets.DatasetError: the dataset is unknown, corrupt, or does not fit
+        the model
+    :raises ValueError: ``gradient_steps`` is not an int >= 0, or the buffer has several envs
+    """
+    if gradient_steps != 0:
+        gradient_steps = _check_steps("gradient_steps", gradient_steps)
+    replay = DatasetReplay(dataset, model.observation_space, model.action_space, device="cpu")
+    try:
+        added = replay.fill(model.replay_buffer, teacher=teacher)
+    finally:
+        replay.close()
+    if gradient_steps:
+        learn_offline(model, dataset, gradient_steps, progress_bar=progress_bar)
+    return added

@@ -25,7 +25,7 @@ from sb3_q2opt.nstep import (
     check_n_steps_on,
     check_switch,
 )
-from sb3_q2opt.offline import learn_offline
+from sb3_q2opt.offline import learn_offline, warm_start
 from sb3_q2opt.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, Q2OptPolicy
 from sb3_q2opt.protocol import binary_action_dims
 from sb3_q2opt.replay_io import compact, restore
@@ -550,3 +550,10 @@ class Q2Opt(OffPolicyAlgorithm):
         losses, no env step; see :func:`sb3_q2opt.offline.learn_offline`. Returns this model."""
         learn_offline(self, dataset, gradient_steps, callback=callback, progress_bar=progress_bar)
         return self
+
+    def warm_start(self, dataset: Any, gradient_steps: int = 0, progress_bar: bool = False) -> int:
+        """Start the replay with a dataset's episodes (as the teacher's) and take
+        ``gradient_steps`` offline gradient steps on it, before ``learn()``: the paper's
+        real-world recipe; see :func:`sb3_q2opt.offline.warm_start`. Returns the transitions
+        added."""
+        return warm_start(self, dataset, gradient_steps, progress_bar=progress_bar)

@@ -134,6 +134,10 @@ def test_default_threads_is_half_the_cpus_at_most_four():
         (["train", "--image-size", "4", "--timesteps", "5", "--out", "{tmp}"], "image_size"),
         (["train", "--risk", "bogus(1)", "--image-size", "48", "--out", "{tmp}"], "bogus"),
         (["train", "--env", "NoSuchEnv-v9", "--out", "{tmp}"], "cannot make env"),
+        (["train", "--pretrain", "nobody/nothing-v0", "--out", "{tmp}"], "--pretrain: "),
+        (["train", "--pretrain-steps", "5", "--out", "{tmp}"], "needs --pretrain DATASET"),
+        (["train", "--pretrain", "a/b-v0", "--dataset", "a/b-v0", "--out", "{tmp}"], "use one"),
+        (["train", "--pretrain", "a/b-v0", "--pretrain-steps", "-1", "--out", "{tmp}"], ">= 0"),
     ],
 )
 def test_user_errors_are_one_line(tmp_path, capsys, monkeypatch, argv, message):
@@ -269,3 +273,25 @@ def test_collect_prints_progress_lines_off_a_terminal(tmp_path, capsys, monkeypa
     assert cli.main([*argv, "--threads", "1"]) == 0
     shown = capsys.readouterr().out
     assert "q2opt collect: 10/11 episodes" in shown and "q2opt collect: 11/11 episodes" in shown
+
+
+def test_train_pretrain_starts_the_replay_with_a_dataset(tmp_path, capsys, monkeypatch):
+    """--pretrain: the online run's replay starts with the dataset's transitions, after offline
+    gradient steps on them, and the env takes the dataset's observation settings."""
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
+    collect = ["collect", "--image-size", "48", "--obs-mode", "rgb_wrist_proprio"]
+    collect += ["--episodes", "3", "--dataset-id", "test/teacher-v0", "--threads", "1"]
+    assert cli.main(collect) == 0
+    steps = int(capsys.readouterr().out.rsplit("episodes, ", 1)[1].split()[0])
+    argv = [*TINY_TRAIN, "--pretrain", "test/teacher-v0", "--pretrain-steps", "7"]
+    argv[argv.index("--buffer-size") + 1] = "500"
+    assert cli.main([*argv, "--out", str(tmp_path / "run"), "--threads", "1"]) == 0
+    shown = capsys.readouterr().out
+    assert "pretrain test/teacher-v0, pretrain steps 7" in shown
+    assert f"replay starts with {steps} transitions of test/teacher-v0" in shown
+    from sb3_q2opt import Q2Opt
+
+    model = Q2Opt.load(tmp_path / "run" / "model.zip")
+    assert "wrist" in model.observation_space.spaces  # the dataset's obs_mode, not the recipe's
+    # 7 offline updates, then one per env step from step 10 of 40 (train_freq 1)
+    assert model._n_updates == 7 + (40 - 10)

@@ -1090,3 +1090,22 @@ def test_learn_offline_changes_the_critic_without_env_steps():
     assert th.equal(before, _critic_params(model))
     with pytest.raises(DatasetError, match="unknown dataset"):
         learn_offline(model, "tiny/none-v0", 2)
+
+
+def test_warm_start_fills_the_replay_then_trains_offline(datasets_path):
+    ds, model = _offline_setup("tiny/warm-v1", 4, variant="qtopt", n_steps=2, n_steps_on="teacher")
+    added = model.warm_start(ds, gradient_steps=3)
+    buf = model.replay_buffer
+    assert added == ds.total_steps == buf.size()
+    assert buf.teacher[:added, 0].all()  # the teacher's steps: n-step returns for them
+    assert model._n_updates == 3 and model.num_timesteps == 0
+    # bad input: nothing added, nothing trained
+    with pytest.raises(ValueError, match="gradient_steps must be an int >= 1"):
+        model.warm_start(ds, gradient_steps=-2)
+    other, _ = _offline_setup("tiny/warm-v2", 1, variant="qtopt")
+    env = make_vec_env(IMAGE_ID, n_envs=1, seed=0, env_kwargs={"image_size": 40})
+    small = Q2Opt("CnnPolicy", env, batch_size=8, cem_samples=8, cem_iterations=1, device="cpu")
+    with pytest.raises(DatasetError, match="36x36 images .* expects 40x40"):
+        small.warm_start(other, gradient_steps=1)
+    assert small.replay_buffer.size() == 0 and small._n_updates == 0
+    assert buf.size() == added and model._n_updates == 3
