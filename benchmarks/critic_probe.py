@@ -151,6 +151,29 @@ def fill_buffer(
     return n
 
 
+def mark_closes(model: Q2Opt, episodes: list[Any], rows: str = "second-to-last") -> int:
+    """After :func:`fill_buffer` (every transition, from an empty buffer): mark one close per
+    episode as the rows that ``switch_share`` draws from, and nothing else. ``rows``:
+    ``"second-to-last"``, each episode's second-to-last transition (the close this probe scores);
+    ``"last-on"``, the episode's last step whose gripper bit (``model.switch_dims``) turns on, a
+    rule that needs no knowledge of the scripted policy. Returns how many are marked."""
+    marked, start = [], 0
+    for ep in episodes:
+        n = len(ep.rewards)
+        if rows == "second-to-last":
+            if n >= 2:
+                marked.append(start + n - 2)
+        else:
+            on = np.asarray(ep.actions)[:, list(model.switch_dims)] > 0.5
+            turns_on = np.flatnonzero((on & ~np.vstack([np.zeros_like(on[:1]), on[:-1]])).any(1))
+            if len(turns_on):
+                marked.append(start + int(turns_on[-1]))
+        start += n
+    model.replay_buffer.switch[:] = False
+    model.replay_buffer.switch[np.asarray(marked, dtype=int), 0] = True
+    return len(marked)
+
+
 def probe_points(episodes: list[Any], back: int) -> tuple[Any, np.ndarray, np.ndarray]:
     """(observations, actions (B, 1, A), success) of each episode's transition ``back`` steps
     before its end (0: the final one); episodes shorter than that are skipped."""
@@ -190,14 +213,20 @@ def run_probe(
     save: Path | None = None,
     close_only: bool = False,
     close_monte_carlo: bool = False,
+    close_share: float = 0.0,
+    close_rows: str = "second-to-last",
 ) -> list[dict[str, Any]]:
     """Train one critic on ``train`` and score it on ``test`` every ``eval_every`` steps; with
     ``save`` the model after each evaluation is saved as ``save/<variant>_<steps>.zip`` (for
-    ``close_map.py --approach scripted``)."""
+    ``close_map.py --approach scripted``). With ``close_share`` a share of every batch comes
+    from each training episode's close (its second-to-last transition, the close this probe
+    scores): ``switch_share``'s sampling with those rows as the marked ones."""
     policy = (
         "MultiInputPolicy" if isinstance(env.observation_space, gym.spaces.Dict) else "CnnPolicy"
     )
     n_transitions = sum(len(ep.rewards) for ep in train)
+    if close_share:
+        settings = {**settings, "switch_share": close_share}
     model = Q2Opt(
         policy,
         env,
@@ -207,6 +236,8 @@ def run_probe(
     )
     model.set_logger(configure(None, []))
     fill_buffer(model, train, monte_carlo, close_only, close_monte_carlo)
+    if close_share:
+        mark_closes(model, train, close_rows)
     final, close = probe_points(test, 0), probe_points(test, 1)
     seen = probe_points(train[: len(test)], 1)  # the close on train episodes: fitted at all?
     rows, done, start = [], 0, time.perf_counter()
@@ -292,6 +323,20 @@ def main() -> None:
         "td-mc-close: TD everywhere but at each close, which regresses on its return",
     )
     p.add_argument(
+        "--close-share",
+        type=float,
+        default=0.0,
+        help="share of every batch drawn from the training episodes' closes (their "
+        "second-to-last transitions); switch_share draws from every gripper switch instead",
+    )
+    p.add_argument(
+        "--close-rows",
+        choices=("second-to-last", "last-on"),
+        default="second-to-last",
+        help="which transition of each episode --close-share draws: the second-to-last (the "
+        "probe's close) or the last whose gripper bit turns on",
+    )
+    p.add_argument(
         "--camera",
         type=json.loads,
         default=None,
@@ -329,6 +374,8 @@ def main() -> None:
             args.save,
             args.targets == "mc-close",
             args.targets == "td-mc-close",
+            args.close_share,
+            args.close_rows,
         )
     env.close()
     if args.out:

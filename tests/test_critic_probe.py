@@ -75,3 +75,18 @@ def test_fill_buffer_stores_the_chosen_targets(mode):
         assert n == 2 and dones.all()
         np.testing.assert_allclose(rewards, [-0.01 + 0.9, -0.01], rtol=1e-6)
         np.testing.assert_allclose(buf.observations[:2, 0], [[0.2] * 3, [0.6] * 3], rtol=1e-6)
+
+
+def test_close_share_marks_each_episodes_close_only():
+    model = Q2Opt(
+        "MlpPolicy", _Env(), variant="qtopt", buffer_size=64, switch_share=0.5, switch_dims=(1,)
+    )
+    episodes = [_episode(4, True, 0.0), _episode(1, False, 0.5), _episode(3, False, 0.2)]
+    n = critic_probe.fill_buffer(model, episodes)
+    assert critic_probe.mark_closes(model, episodes) == 2  # a 1-step episode has no close
+    np.testing.assert_array_equal(np.flatnonzero(model.replay_buffer.switch[:n, 0]), [2, 4 + 1 + 1])
+    # the last step whose bit 1 turns on: episode 0 closes at 1, opens, closes again at 3
+    episodes[0].actions[[1, 3], 1] = 1.0
+    episodes[2].actions[:, 1] = 1.0  # on from its first step
+    assert critic_probe.mark_closes(model, episodes, "last-on") == 2
+    np.testing.assert_array_equal(np.flatnonzero(model.replay_buffer.switch[:n, 0]), [3, 5])
