@@ -164,7 +164,7 @@ def mark_closes(model: Q2Opt, episodes: list[Any], rows: str = "second-to-last")
             if n >= 2:
                 marked.append(start + n - 2)
         else:
-            on = np.asarray(ep.actions)[:, list(model.switch_dims)] > 0.5
+            on = np.asarray(ep.actions)[:, list(model.switch_dims)] > 0  # the env's rule
             turns_on = np.flatnonzero((on & ~np.vstack([np.zeros_like(on[:1]), on[:-1]])).any(1))
             if len(turns_on):
                 marked.append(start + int(turns_on[-1]))

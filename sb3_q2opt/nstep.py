@@ -52,6 +52,18 @@ def check_n_steps_on(value: Any) -> str:
     return str(value)
 
 
+#: Which rows ``switch_share`` draws: every switch of a watched dimension, or per episode the
+#: last step at which one turns on (the decisive close; marked when the episode ends).
+SWITCH_ROWS = ("all", "last_on")
+
+
+def check_switch_rows(value: Any) -> str:
+    """Validate a ``switch_rows`` setting ("all" or "last_on")."""
+    if value not in SWITCH_ROWS:
+        raise ValueError(f"switch_rows must be one of {SWITCH_ROWS}, got {value!r}")
+    return str(value)
+
+
 def check_switch(share: Any, dims: Any, action_dim: int) -> tuple[float, tuple[int, ...]]:
     """Validate ``switch_share`` (in [0, 1)) and ``switch_dims`` (action indices); a share > 0
     needs at least one dimension."""
@@ -121,6 +133,7 @@ class _NStepReturns:
         n_steps_on: Any,
         switch_dims: Any = (),
         switch_share: Any = 0.0,
+        switch_rows: Any = "all",
     ) -> None:
         if isinstance(n_steps, bool) or not isinstance(n_steps, int | np.integer) or n_steps < 1:
             raise ValueError(f"n_steps must be an int >= 1, got {n_steps!r}")
@@ -132,6 +145,9 @@ class _NStepReturns:
         self.switch_share, self.switch_dims = check_switch(
             switch_share, switch_dims, int(np.prod(self.action_space.shape))
         )
+        self.switch_rows = check_switch_rows(switch_rows)
+        # "last_on": each env's row where a watched dimension last turned on in this episode
+        self._last_on = np.full(self.n_envs, -1, dtype=np.int64)
         # per row and env: added as the teacher's step (n-step return) or not (one-step)
         self.teacher = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
         # per row and env: a binary action dimension switched there (sampled with switch_share)
@@ -149,8 +165,17 @@ class _NStepReturns:
         dims = list(getattr(self, "switch_dims", ()))
         if dims:
             on = np.asarray(action).reshape(self.n_envs, -1)[:, dims] > 0
-            self.switch[self.pos] = (on != self._binary_on).any(axis=1)
-            self._binary_on = on & ~np.asarray(done, dtype=bool).reshape(-1, 1)
+            ended = np.asarray(done, dtype=bool).reshape(-1)
+            if getattr(self, "switch_rows", "all") == "all":
+                self.switch[self.pos] = (on != self._binary_on).any(axis=1)
+            else:  # mark the episode's last turn-on when it ends
+                self.switch[self.pos] = False
+                turned_on = (on & ~self._binary_on).any(axis=1)
+                last = np.where(turned_on, self.pos, self._last_on)
+                for e in np.flatnonzero(ended & (last >= 0)):
+                    self.switch[last[e], e] = True
+                self._last_on = np.where(ended, -1, last)
+            self._binary_on = on & ~ended.reshape(-1, 1)
         super().add(obs, next_obs, action, reward, done, infos)  # type: ignore[misc]
 
     def sample(self, batch_size: int, env: Any = None) -> Any:
@@ -208,6 +233,9 @@ class NStepDictReplayBuffer(_NStepReturns, DictReplayBuffer):
         whose switches mark a transition
     :param switch_share: expected share of each batch drawn from the marked transitions
         (0: uniform sampling)
+    :param switch_rows: which transitions are marked: "all" (every switch of a watched
+        dimension) or "last_on" (per episode, the last step at which one turns on: the close
+        the outcome followed; marked when the episode ends)
     :raises ValueError: ``n_steps`` < 1, ``gamma`` outside [0, 1], a bad ``n_steps_on`` or
         switch setting, or
         ``optimize_memory_usage=True`` (DictReplayBuffer has no such mode)
@@ -221,11 +249,12 @@ class NStepDictReplayBuffer(_NStepReturns, DictReplayBuffer):
         n_steps_on: str = "all",
         switch_dims: tuple[int, ...] = (),
         switch_share: float = 0.0,
+        switch_rows: str = "all",
         **kwargs: Any,
     ) -> None:
         check_n_steps_on(n_steps_on)
         super().__init__(*args, **kwargs)
-        self._setup_nstep(n_steps, gamma, n_steps_on, switch_dims, switch_share)
+        self._setup_nstep(n_steps, gamma, n_steps_on, switch_dims, switch_share, switch_rows)
 
     def _samples_at(
         self, batch_inds: np.ndarray, env_inds: np.ndarray, env: Any = None
@@ -258,6 +287,7 @@ class NStepBoxReplayBuffer(_NStepReturns, ReplayBuffer):
     :param n_steps_on: "all" or "teacher"
     :param switch_dims: as :class:`NStepDictReplayBuffer`
     :param switch_share: as :class:`NStepDictReplayBuffer`
+    :param switch_rows: as :class:`NStepDictReplayBuffer`
     :raises ValueError: as :class:`NStepDictReplayBuffer`, or ``optimize_memory_usage=True``
         (next observations are read from the window's last row)
     """
@@ -270,6 +300,7 @@ class NStepBoxReplayBuffer(_NStepReturns, ReplayBuffer):
         n_steps_on: str = "all",
         switch_dims: tuple[int, ...] = (),
         switch_share: float = 0.0,
+        switch_rows: str = "all",
         **kwargs: Any,
     ) -> None:
         check_n_steps_on(n_steps_on)
@@ -279,7 +310,7 @@ class NStepBoxReplayBuffer(_NStepReturns, ReplayBuffer):
                 "pass optimize_memory_usage=False"
             )
         super().__init__(*args, **kwargs)
-        self._setup_nstep(n_steps, gamma, n_steps_on, switch_dims, switch_share)
+        self._setup_nstep(n_steps, gamma, n_steps_on, switch_dims, switch_share, switch_rows)
 
     def _samples_at(
         self, batch_inds: np.ndarray, env_inds: np.ndarray, env: Any = None

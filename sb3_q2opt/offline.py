@@ -86,6 +86,7 @@ def learn_offline(
         # and its replay's switch sampling (Q2Opt's switch_share), as online
         switch_dims=tuple(getattr(model, "switch_dims", ())),
         switch_share=float(getattr(model, "switch_share", 0.0)),
+        switch_rows=str(getattr(model, "switch_rows", "all")),
     )
     if getattr(model, "_logger", None) is None:
         model.set_logger(configure_logger(model.verbose, model.tensorboard_log, "offline", True))

@@ -24,6 +24,7 @@ from sb3_q2opt.nstep import (
     NStepDictReplayBuffer,
     check_n_steps_on,
     check_switch,
+    check_switch_rows,
 )
 from sb3_q2opt.offline import learn_offline, warm_start
 from sb3_q2opt.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, Q2OptPolicy
@@ -156,6 +157,9 @@ class Q2Opt(OffPolicyAlgorithm):
         uniform replay. The rest of the batch stays uniform (docs/results.md 1k)
     :param switch_dims: the binary action dimensions ``switch_share`` watches (None: all of the
         env's ``binary_action_dims``)
+    :param switch_rows: the transitions ``switch_share`` draws: "all" (default; every switch of
+        a watched dimension) or "last_on" (per episode, the last step at which one turns on:
+        the close the episode's outcome followed, marked when the episode ends)
     :param image_shift: DrQ's random shift of the train batch's images, in pixels (0: none)
     :param n_quantiles: N: q2r outputs (default 100), q2f online τ samples (default 32)
     :param n_target_quantiles: N' of q2f (default 32)
@@ -221,6 +225,7 @@ class Q2Opt(OffPolicyAlgorithm):
         n_steps_on: str = "all",
         switch_share: float = 0.0,
         switch_dims: tuple[int, ...] | None = None,
+        switch_rows: str = "all",
         image_shift: int = 0,
         n_quantiles: int | None = None,
         n_target_quantiles: int = 32,
@@ -321,6 +326,7 @@ class Q2Opt(OffPolicyAlgorithm):
         space = getattr(self, "action_space", None)
         n_actions = int(np.prod(space.shape)) if space is not None else 1 << 30
         self.switch_share, self.switch_dims = check_switch(switch_share, dims, n_actions)
+        self.switch_rows = check_switch_rows(switch_rows)
         self.exploration_steps, self.epsilon = exploration.steps, exploration.epsilon
         self.exploration_policy = exploration.name
         self.random_binary_probs = tuple(float(p) for p in exploration.binary_probs)
@@ -362,6 +368,9 @@ class Q2Opt(OffPolicyAlgorithm):
                 self.replay_buffer_kwargs.update(
                     {"switch_share": share, "switch_dims": tuple(self.switch_dims)}
                 )
+                rows = getattr(self, "switch_rows", "all")  # models saved before it: "all"
+                if rows != "all":
+                    self.replay_buffer_kwargs["switch_rows"] = rows
         if self.replay_buffer_class in (
             NStepDictReplayBuffer,
             NStepReplayBuffer,

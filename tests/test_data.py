@@ -1005,11 +1005,17 @@ def test_learn_offline_uses_the_models_n_step_returns(datasets_path, monkeypatch
     assert [(r.n_steps, r.gamma) for r in made] == [(3, 0.8)]
 
 
-def test_learn_offline_samples_the_switches_as_the_models_replay(datasets_path, monkeypatch):
+@pytest.mark.parametrize("rows", ["all", "last_on"])
+def test_learn_offline_samples_the_switches_as_the_models_replay(datasets_path, monkeypatch, rows):
     import sb3_q2opt.offline as offline
 
     ds, model = _offline_setup(
-        "tiny/switch-v1", 12, variant="qtopt", switch_share=0.5, switch_dims=(4,)
+        f"tiny/switch-{rows.replace('_', '')}-v1",
+        12,
+        variant="qtopt",
+        switch_share=0.5,
+        switch_dims=(4,),
+        switch_rows=rows,
     )
     made = []
 
@@ -1022,8 +1028,11 @@ def test_learn_offline_samples_the_switches_as_the_models_replay(datasets_path, 
     learn_offline(model, ds, 2)
     (spied,) = made
     assert spied.switch_share == 0.5 and spied.switch_dims == model.switch_dims == (4,)
+    assert spied.switch_rows == rows
     space, actions = model.observation_space, model.action_space
-    replay = DatasetReplay(ds, space, actions, device="cpu", switch_dims=(4,), switch_share=0.5)
+    replay = DatasetReplay(
+        ds, space, actions, device="cpu", switch_dims=(4,), switch_share=0.5, switch_rows=rows
+    )
     # the marks are the transitions where a binary dimension differs from the step before
     # (all off at an episode's start), as the online buffer marks them
     buf = model.replay_buffer

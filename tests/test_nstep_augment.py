@@ -277,3 +277,40 @@ def test_shift_observations_touches_images_only():
     out = shift_observations(obs, space, 2, th.Generator().manual_seed(3))
     assert out["state"] is obs["state"]
     assert out["rgb"].shape == obs["rgb"].shape and not th.equal(out["rgb"], obs["rgb"])
+
+
+@pytest.mark.parametrize("dict_obs", [False, True])
+def test_switch_rows_last_on_marks_each_episodes_last_close_when_it_ends(dict_obs):
+    x_space = spaces.Box(-100, 100, (1,), np.float32)
+    space = spaces.Dict(x=x_space) if dict_obs else x_space
+    cls = NStepDictReplayBuffer if dict_obs else NStepBoxReplayBuffer
+    act = spaces.Box(-1, 1, (3,), np.float32)
+    buf = cls(
+        64, space, act, n_steps=1, gamma=0.9, switch_dims=(1,), switch_share=0.5,
+        switch_rows="last_on",
+    )  # fmt: skip
+    # closes at 1, re-opens, closes again at 3 / on from the start / never on / closes at 2 (open)
+    episodes = [[-1, 1, -1, 1, 1], [1, 1, 1, 1, 1], [-1, -1, -1, -1, -1], [-1, -1, 1, 1, 1]]
+    row = 0
+    for i, ep in enumerate(episodes):
+        for t, bit in enumerate(ep):
+            x = np.array([[row]], np.float32)
+            obs, nxt = ({"x": x}, {"x": x + 1}) if dict_obs else (x, x + 1)
+            a = np.array([[0.3, bit, 1.0]], np.float32)
+            done = t == 4 and i < 3  # the last episode has not ended yet: nothing marked
+            buf.add(obs, nxt, a, np.array([0.0]), np.array([done]), [{}])
+            row += 1
+    np.testing.assert_array_equal(np.flatnonzero(buf.switch[:row, 0]), [3, 5])
+    with pytest.raises(ValueError, match="switch_rows must be one of"):
+        cls(64, space, act, n_steps=1, switch_dims=(1,), switch_share=0.5, switch_rows="first")
+
+
+def test_q2opt_switch_rows_reaches_the_buffer_and_survives_save_load(tmp_path):
+    env = ReachEnv(max_steps=3, image=40, dict_obs=True)
+    model = Q2Opt("MultiInputPolicy", env, switch_share=0.4, switch_rows="last_on", **FAST)
+    assert model.replay_buffer.switch_rows == "last_on"
+    model.save(tmp_path / "m")
+    loaded = Q2Opt.load(tmp_path / "m", env=env)
+    assert loaded.switch_rows == "last_on" and loaded.replay_buffer.switch_rows == "last_on"
+    with pytest.raises(ValueError, match="switch_rows must be one of"):
+        Q2Opt("MultiInputPolicy", env, switch_share=0.4, switch_rows="every", **FAST)

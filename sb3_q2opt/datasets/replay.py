@@ -17,7 +17,7 @@ from stable_baselines3.common.utils import get_device
 
 from sb3_q2opt.datasets.format import _MAIN_FILE, DatasetError
 from sb3_q2opt.datasets.validate import _layout_converter, _space_leaves, load, validate
-from sb3_q2opt.nstep import check_switch, nstep_window
+from sb3_q2opt.nstep import check_switch, check_switch_rows, nstep_window
 
 __all__ = ["DatasetReplay"]
 
@@ -178,6 +178,8 @@ class DatasetReplay:
     :param switch_dims: binary action dimensions whose switches (on where > 0, off at an
         episode's start) mark a transition, as Q2Opt's replay buffers mark them
     :param switch_share: expected share of each batch drawn from the marked transitions
+    :param switch_rows: "all" (every switch) or "last_on" (per episode, the last step at which
+        a watched dimension turns on), as Q2Opt's replay buffers mark them
     """
 
     def __init__(
@@ -193,6 +195,7 @@ class DatasetReplay:
         gamma: float = 0.99,
         switch_dims: tuple[int, ...] = (),
         switch_share: float = 0.0,
+        switch_rows: str = "all",
     ):
         if isinstance(n_steps, bool) or not isinstance(n_steps, int | np.integer) or n_steps < 1:
             raise ValueError(f"n_steps must be an int >= 1, got {n_steps!r}")
@@ -261,7 +264,13 @@ class DatasetReplay:
         before = np.zeros_like(on)
         before[1:] = on[:-1]
         before[step_of == 0] = False
-        self._switches = np.flatnonzero((on != before).any(axis=1))
+        self.switch_rows = check_switch_rows(switch_rows)
+        if self.switch_rows == "all":
+            self._switches = np.flatnonzero((on != before).any(axis=1))
+        else:  # per episode, the last step at which a watched dimension turns on
+            turned_on = np.flatnonzero((on & ~before).any(axis=1))
+            ep = episode_of[turned_on]
+            self._switches = turned_on[np.r_[ep[1:] != ep[:-1], True]] if len(ep) else turned_on
 
         ds_leaves = _space_leaves(self.dataset.observation_space)
         want_leaves = _space_leaves(self.observation_space)
