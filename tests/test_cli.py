@@ -269,6 +269,8 @@ def test_paper_preset(tmp_path, capsys):
 
 def test_collect_prints_progress_lines_off_a_terminal(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    # lines by episode count only: on a starved machine a 30 s line may come first
+    monkeypatch.setattr(cli, "PROGRESS_SECONDS", 1e9)
     argv = ["collect", "--image-size", "32", "--episodes", "11", "--dataset-id", "test/scripted-v0"]
     assert cli.main([*argv, "--threads", "1"]) == 0
     shown = capsys.readouterr().out
