@@ -151,27 +151,17 @@ def fill_buffer(
     return n
 
 
-def mark_closes(model: Q2Opt, episodes: list[Any], rows: str = "second-to-last") -> int:
-    """After :func:`fill_buffer` (every transition, from an empty buffer): mark one close per
-    episode as the rows that ``switch_share`` draws from, and nothing else. ``rows``:
-    ``"second-to-last"``, each episode's second-to-last transition (the close this probe scores);
-    ``"last-on"``, the episode's last step whose gripper bit (``model.switch_dims``) turns on, a
-    rule that needs no knowledge of the scripted policy. Returns how many are marked."""
-    marked, start = [], 0
-    for ep in episodes:
-        n = len(ep.rewards)
-        if rows == "second-to-last":
-            if n >= 2:
-                marked.append(start + n - 2)
-        else:
-            on = np.asarray(ep.actions)[:, list(model.switch_dims)] > 0  # the env's rule
-            turns_on = np.flatnonzero((on & ~np.vstack([np.zeros_like(on[:1]), on[:-1]])).any(1))
-            if len(turns_on):
-                marked.append(start + int(turns_on[-1]))
-        start += n
+def mark_closes(model: Q2Opt, episodes: list[Any]) -> int:
+    """After :func:`fill_buffer` (every transition, from an empty buffer): mark each episode's
+    second-to-last transition (the close this probe scores), whatever its action, as the rows
+    that ``switch_share`` draws from, and nothing else. Returns how many are marked. (Each
+    episode's last close is the library's ``switch_rows="last_on"``: ``--set``.)"""
+    lengths = np.array([len(ep.rewards) for ep in episodes])
+    ends = np.cumsum(lengths)
+    rows = (ends - 2)[lengths >= 2]
     model.replay_buffer.switch[:] = False
-    model.replay_buffer.switch[np.asarray(marked, dtype=int), 0] = True
-    return len(marked)
+    model.replay_buffer.switch[rows, 0] = True
+    return len(rows)
 
 
 def probe_points(episodes: list[Any], back: int) -> tuple[Any, np.ndarray, np.ndarray]:
@@ -214,7 +204,6 @@ def run_probe(
     close_only: bool = False,
     close_monte_carlo: bool = False,
     close_share: float = 0.0,
-    close_rows: str = "second-to-last",
 ) -> list[dict[str, Any]]:
     """Train one critic on ``train`` and score it on ``test`` every ``eval_every`` steps; with
     ``save`` the model after each evaluation is saved as ``save/<variant>_<steps>.zip`` (for
@@ -237,7 +226,7 @@ def run_probe(
     model.set_logger(configure(None, []))
     fill_buffer(model, train, monte_carlo, close_only, close_monte_carlo)
     if close_share:
-        mark_closes(model, train, close_rows)
+        mark_closes(model, train)
     final, close = probe_points(test, 0), probe_points(test, 1)
     seen = probe_points(train[: len(test)], 1)  # the close on train episodes: fitted at all?
     rows, done, start = [], 0, time.perf_counter()
@@ -326,15 +315,9 @@ def main() -> None:
         "--close-share",
         type=float,
         default=0.0,
-        help="share of every batch drawn from the training episodes' closes (their "
-        "second-to-last transitions); switch_share draws from every gripper switch instead",
-    )
-    p.add_argument(
-        "--close-rows",
-        choices=("second-to-last", "last-on"),
-        default="second-to-last",
-        help="which transition of each episode --close-share draws: the second-to-last (the "
-        "probe's close) or the last whose gripper bit turns on",
+        help="share of every batch drawn from the training episodes' second-to-last "
+        "transitions (the close scored here); --set switch_share=P draws from the gripper's "
+        "switches instead, switch_rows=last_on from each episode's last close",
     )
     p.add_argument(
         "--camera",
@@ -375,7 +358,6 @@ def main() -> None:
             args.targets == "mc-close",
             args.targets == "td-mc-close",
             args.close_share,
-            args.close_rows,
         )
     env.close()
     if args.out:

@@ -85,8 +85,13 @@ def test_close_share_marks_each_episodes_close_only():
     n = critic_probe.fill_buffer(model, episodes)
     assert critic_probe.mark_closes(model, episodes) == 2  # a 1-step episode has no close
     np.testing.assert_array_equal(np.flatnonzero(model.replay_buffer.switch[:n, 0]), [2, 4 + 1 + 1])
-    # the last step whose bit 1 turns on: episode 0 closes at 1, opens, closes again at 3
+    # each episode's last close is the library's switch_rows="last_on", marked as the buffer
+    # takes the episodes: episode 0 closes at 1, opens, closes again at 3; episode 2 is on
     episodes[0].actions[[1, 3], 1] = 1.0
     episodes[2].actions[:, 1] = 1.0  # on from its first step
-    assert critic_probe.mark_closes(model, episodes, "last-on") == 2
-    np.testing.assert_array_equal(np.flatnonzero(model.replay_buffer.switch[:n, 0]), [3, 5])
+    last_on = Q2Opt(
+        "MlpPolicy", _Env(), variant="qtopt", buffer_size=64, switch_share=0.5, switch_dims=(1,),
+        switch_rows="last_on",
+    )  # fmt: skip
+    n = critic_probe.fill_buffer(last_on, episodes)
+    np.testing.assert_array_equal(np.flatnonzero(last_on.replay_buffer.switch[:n, 0]), [3, 5])

@@ -76,19 +76,28 @@ def test_nstep_window_per_sample_lengths():
     np.testing.assert_allclose(disc, [0.729, 0.9, 0.9, 0.729, 0.9], rtol=1e-6)
 
 
+def _x_space(dict_obs: bool, size: int, bound: float) -> tuple[spaces.Space, type]:
+    """An observation space of one Box ``x`` (bare or in a Dict) and the n-step buffer for it."""
+    x = spaces.Box(-bound, bound, (size,), np.float32)
+    return (spaces.Dict(x=x), NStepDictReplayBuffer) if dict_obs else (x, NStepBoxReplayBuffer)
+
+
+def _obs_pair(dict_obs: bool, x: np.ndarray) -> tuple:
+    """(observation, next observation) of ``x`` in :func:`_x_space`'s layout."""
+    return ({"x": x}, {"x": x + 1}) if dict_obs else (x, x + 1)
+
+
 @pytest.mark.parametrize("dict_obs", [False, True])
 def test_teacher_nstep_returns_only_on_marked_rows(dict_obs):
     # one env, two 4-step episodes: the first added as the teacher's, the second as the agent's
-    x_space = spaces.Box(-10, 10, (2,), np.float32)
-    space = spaces.Dict(x=x_space) if dict_obs else x_space
-    cls = NStepDictReplayBuffer if dict_obs else NStepBoxReplayBuffer
+    space, cls = _x_space(dict_obs, 2, 10)
     act = spaces.Box(-1, 1, (1,), np.float32)
     buf = cls(16, space, act, n_steps=3, gamma=0.5, n_steps_on="teacher")
     rewards = [1.0, 2.0, 4.0, 8.0]
     for episode, teacher in ((0, True), (1, False)):
         for t, r in enumerate(rewards):
             x = np.full((1, 2), 10 * episode + t, np.float32)
-            obs, nxt = ({"x": x}, {"x": x + 1}) if dict_obs else (x, x + 1)
+            obs, nxt = _obs_pair(dict_obs, x)
             info = {"teacher": True} if teacher else {}
             buf.add(
                 obs, nxt, np.zeros((1, 1), np.float32), np.array([r]), np.array([t == 3]), [info]
@@ -153,9 +162,7 @@ def test_q2opt_marks_the_exploration_policys_steps_as_the_teachers(dict_obs, tmp
 
 @pytest.mark.parametrize("dict_obs", [False, True])
 def test_switch_sampling_marks_switches_and_draws_their_share(dict_obs):
-    x_space = spaces.Box(-100, 100, (1,), np.float32)
-    space = spaces.Dict(x=x_space) if dict_obs else x_space
-    cls = NStepDictReplayBuffer if dict_obs else NStepBoxReplayBuffer
+    space, cls = _x_space(dict_obs, 1, 100)
     act = spaces.Box(-1, 1, (3,), np.float32)
     buf = cls(64, space, act, n_steps=1, gamma=0.9, switch_dims=(1,), switch_share=0.5)
     # dimension 1 per step, episodes of 5: closes at t=2, re-opens at t=4 / on from the start
@@ -164,7 +171,7 @@ def test_switch_sampling_marks_switches_and_draws_their_share(dict_obs):
     for ep in episodes:
         for t, bit in enumerate(ep):
             x = np.array([[row]], np.float32)
-            obs, nxt = ({"x": x}, {"x": x + 1}) if dict_obs else (x, x + 1)
+            obs, nxt = _obs_pair(dict_obs, x)
             a = np.array([[0.3, bit, 1.0]], np.float32)  # dimension 2 is not watched
             buf.add(obs, nxt, a, np.array([0.0]), np.array([t == 4]), [{}])
             row += 1
@@ -281,9 +288,7 @@ def test_shift_observations_touches_images_only():
 
 @pytest.mark.parametrize("dict_obs", [False, True])
 def test_switch_rows_last_on_marks_each_episodes_last_close_when_it_ends(dict_obs):
-    x_space = spaces.Box(-100, 100, (1,), np.float32)
-    space = spaces.Dict(x=x_space) if dict_obs else x_space
-    cls = NStepDictReplayBuffer if dict_obs else NStepBoxReplayBuffer
+    space, cls = _x_space(dict_obs, 1, 100)
     act = spaces.Box(-1, 1, (3,), np.float32)
     buf = cls(
         64, space, act, n_steps=1, gamma=0.9, switch_dims=(1,), switch_share=0.5,
@@ -295,7 +300,7 @@ def test_switch_rows_last_on_marks_each_episodes_last_close_when_it_ends(dict_ob
     for i, ep in enumerate(episodes):
         for t, bit in enumerate(ep):
             x = np.array([[row]], np.float32)
-            obs, nxt = ({"x": x}, {"x": x + 1}) if dict_obs else (x, x + 1)
+            obs, nxt = _obs_pair(dict_obs, x)
             a = np.array([[0.3, bit, 1.0]], np.float32)
             done = t == 4 and i < 3  # the last episode has not ended yet: nothing marked
             buf.add(obs, nxt, a, np.array([0.0]), np.array([done]), [{}])
