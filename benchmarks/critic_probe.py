@@ -151,19 +151,6 @@ def fill_buffer(
     return n
 
 
-def mark_closes(model: Q2Opt, episodes: list[Any]) -> int:
-    """After :func:`fill_buffer` (every transition, from an empty buffer): mark each episode's
-    second-to-last transition (the close this probe scores), whatever its action, as the rows
-    that ``switch_share`` draws from, and nothing else. Returns how many are marked. (Each
-    episode's last close is the library's ``switch_rows="last_on"``: ``--set``.)"""
-    lengths = np.array([len(ep.rewards) for ep in episodes])
-    ends = np.cumsum(lengths)
-    rows = (ends - 2)[lengths >= 2]
-    model.replay_buffer.switch[:] = False
-    model.replay_buffer.switch[rows, 0] = True
-    return len(rows)
-
-
 def probe_points(episodes: list[Any], back: int) -> tuple[Any, np.ndarray, np.ndarray]:
     """(observations, actions (B, 1, A), success) of each episode's transition ``back`` steps
     before its end (0: the final one); episodes shorter than that are skipped."""
@@ -209,13 +196,13 @@ def run_probe(
     ``save`` the model after each evaluation is saved as ``save/<variant>_<steps>.zip`` (for
     ``close_map.py --approach scripted``). With ``close_share`` a share of every batch comes
     from each training episode's close (its second-to-last transition, the close this probe
-    scores): ``switch_share``'s sampling with those rows as the marked ones."""
+    scores): ``switch_share`` with ``switch_rows="before_end"``."""
     policy = (
         "MultiInputPolicy" if isinstance(env.observation_space, gym.spaces.Dict) else "CnnPolicy"
     )
     n_transitions = sum(len(ep.rewards) for ep in train)
-    if close_share:
-        settings = {**settings, "switch_share": close_share}
+    if close_share:  # the library's rows one backup from the outcome, marked as they go in
+        settings = {**settings, "switch_share": close_share, "switch_rows": "before_end"}
     model = Q2Opt(
         policy,
         env,
@@ -225,8 +212,6 @@ def run_probe(
     )
     model.set_logger(configure(None, []))
     fill_buffer(model, train, monte_carlo, close_only, close_monte_carlo)
-    if close_share:
-        mark_closes(model, train)
     final, close = probe_points(test, 0), probe_points(test, 1)
     seen = probe_points(train[: len(test)], 1)  # the close on train episodes: fitted at all?
     rows, done, start = [], 0, time.perf_counter()
@@ -316,8 +301,9 @@ def main() -> None:
         type=float,
         default=0.0,
         help="share of every batch drawn from the training episodes' second-to-last "
-        "transitions (the close scored here); --set switch_share=P draws from the gripper's "
-        "switches instead, switch_rows=last_on from each episode's last close",
+        "transitions (the close scored here): --set switch_share=P switch_rows=before_end; "
+        "switch_rows=all draws from the gripper's switches, last_on from each episode's "
+        "last close",
     )
     p.add_argument(
         "--camera",

@@ -52,21 +52,26 @@ def check_n_steps_on(value: Any) -> str:
     return str(value)
 
 
-#: Which rows ``switch_share`` draws: every switch of a watched dimension, or per episode the
-#: last step at which one turns on (the decisive close; marked when the episode ends).
-SWITCH_ROWS = ("all", "last_on")
+#: Which rows ``switch_share`` draws: every switch of a watched dimension; per episode the
+#: last step at which one turns on (the decisive close); or per episode its second-to-last
+#: transition, whatever its action (the one whose target bootstraps from the last state's
+#: value: one TD backup from the outcome; any env, no binary dimension needed). The last two
+#: are marked when the episode ends.
+SWITCH_ROWS = ("all", "last_on", "before_end")
 
 
 def check_switch_rows(value: Any) -> str:
-    """Validate a ``switch_rows`` setting ("all" or "last_on")."""
+    """Validate a ``switch_rows`` setting ("all", "last_on" or "before_end")."""
     if value not in SWITCH_ROWS:
         raise ValueError(f"switch_rows must be one of {SWITCH_ROWS}, got {value!r}")
     return str(value)
 
 
-def check_switch(share: Any, dims: Any, action_dim: int) -> tuple[float, tuple[int, ...]]:
+def check_switch(
+    share: Any, dims: Any, action_dim: int, rows: str = "all"
+) -> tuple[float, tuple[int, ...]]:
     """Validate ``switch_share`` (in [0, 1)) and ``switch_dims`` (action indices); a share > 0
-    needs at least one dimension."""
+    needs at least one dimension unless ``rows`` is "before_end" (which watches none)."""
     if isinstance(share, bool) or not isinstance(share, int | float) or not 0.0 <= share < 1.0:
         raise ValueError(f"switch_share must be a number in [0, 1), got {share!r}")
     try:
@@ -75,7 +80,7 @@ def check_switch(share: Any, dims: Any, action_dim: int) -> tuple[float, tuple[i
         raise ValueError(f"switch_dims must be action indices, got {dims!r}") from None
     if any(not 0 <= d < action_dim for d in out):
         raise ValueError(f"switch_dims {out} outside the action's {action_dim} dimensions")
-    if share > 0.0 and not out:
+    if share > 0.0 and not out and rows != "before_end":
         raise ValueError("switch_share > 0 needs switch_dims (the env has no binary action dims)")
     return float(share), out
 
@@ -142,12 +147,14 @@ class _NStepReturns:
         self.n_steps = int(n_steps)
         self.gamma = float(gamma)
         self.n_steps_on = check_n_steps_on(n_steps_on)
-        self.switch_share, self.switch_dims = check_switch(
-            switch_share, switch_dims, int(np.prod(self.action_space.shape))
-        )
         self.switch_rows = check_switch_rows(switch_rows)
+        self.switch_share, self.switch_dims = check_switch(
+            switch_share, switch_dims, int(np.prod(self.action_space.shape)), self.switch_rows
+        )
         # "last_on": each env's row where a watched dimension last turned on in this episode
         self._last_on = np.full(self.n_envs, -1, dtype=np.int64)
+        # "before_end": each env's steps so far in this episode
+        self._episode_steps = np.zeros(self.n_envs, dtype=np.int64)
         # per row and env: added as the teacher's step (n-step return) or not (one-step)
         self.teacher = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
         # per row and env: a binary action dimension switched there (sampled with switch_share)
@@ -163,10 +170,16 @@ class _NStepReturns:
     def add(self, obs: Any, next_obs: Any, action: Any, reward: Any, done: Any, infos: Any) -> None:
         self._marks()[self.pos] = [bool(info.get("teacher", False)) for info in infos]
         dims = list(getattr(self, "switch_dims", ()))
-        if dims:
+        rows = getattr(self, "switch_rows", "all")
+        ended = np.asarray(done, dtype=bool).reshape(-1)
+        if rows == "before_end":  # mark the episode's step before this one when it ends
+            self.switch[self.pos] = False
+            steps = self._episode_steps + 1
+            self.switch[(self.pos - 1) % self.buffer_size, ended & (steps >= 2)] = True
+            self._episode_steps = np.where(ended, 0, steps)
+        elif dims:
             on = np.asarray(action).reshape(self.n_envs, -1)[:, dims] > 0
-            ended = np.asarray(done, dtype=bool).reshape(-1)
-            if getattr(self, "switch_rows", "all") == "all":
+            if rows == "all":
                 self.switch[self.pos] = (on != self._binary_on).any(axis=1)
             else:  # mark the episode's last turn-on when it ends
                 self.switch[self.pos] = False
@@ -179,8 +192,8 @@ class _NStepReturns:
         super().add(obs, next_obs, action, reward, done, infos)  # type: ignore[misc]
 
     def sample(self, batch_size: int, env: Any = None) -> Any:
-        """A batch: ``switch_share`` of it (binomially) from the rows where a binary action
-        dimension of ``switch_dims`` switched, the rest uniform over the filled rows."""
+        """A batch: ``switch_share`` of it (binomially) from the marked rows (``switch_rows``),
+        the rest uniform over the filled rows."""
         upper = self.buffer_size if self.full else self.pos
         rows = np.random.randint(0, upper, size=batch_size)
         env_inds = np.random.randint(0, high=self.n_envs, size=batch_size)
@@ -234,8 +247,10 @@ class NStepDictReplayBuffer(_NStepReturns, DictReplayBuffer):
     :param switch_share: expected share of each batch drawn from the marked transitions
         (0: uniform sampling)
     :param switch_rows: which transitions are marked: "all" (every switch of a watched
-        dimension) or "last_on" (per episode, the last step at which one turns on: the close
-        the outcome followed; marked when the episode ends)
+        dimension), "last_on" (per episode, the last step at which one turns on: the close
+        the outcome followed) or "before_end" (per episode, its second-to-last transition,
+        whatever its action; no ``switch_dims`` needed); the last two marked when the episode
+        ends
     :raises ValueError: ``n_steps`` < 1, ``gamma`` outside [0, 1], a bad ``n_steps_on`` or
         switch setting, or
         ``optimize_memory_usage=True`` (DictReplayBuffer has no such mode)

@@ -158,8 +158,10 @@ class Q2Opt(OffPolicyAlgorithm):
     :param switch_dims: the binary action dimensions ``switch_share`` watches (None: all of the
         env's ``binary_action_dims``)
     :param switch_rows: the transitions ``switch_share`` draws: "all" (default; every switch of
-        a watched dimension) or "last_on" (per episode, the last step at which one turns on:
-        the close the episode's outcome followed, marked when the episode ends)
+        a watched dimension), "last_on" (per episode, the last step at which one turns on:
+        the close the episode's outcome followed) or "before_end" (per episode, its
+        second-to-last transition, whatever its action: one TD backup from the outcome; any
+        env, ``switch_dims`` unused); the last two marked when the episode ends
     :param image_shift: DrQ's random shift of the train batch's images, in pixels (0: none)
     :param n_quantiles: N: q2r outputs (default 100), q2f online τ samples (default 32)
     :param n_target_quantiles: N' of q2f (default 32)
@@ -325,8 +327,10 @@ class Q2Opt(OffPolicyAlgorithm):
         # without an env (Q2Opt.load builds the model first): checked against no action space
         space = getattr(self, "action_space", None)
         n_actions = int(np.prod(space.shape)) if space is not None else 1 << 30
-        self.switch_share, self.switch_dims = check_switch(switch_share, dims, n_actions)
         self.switch_rows = check_switch_rows(switch_rows)
+        self.switch_share, self.switch_dims = check_switch(
+            switch_share, dims, n_actions, self.switch_rows
+        )
         self.exploration_steps, self.epsilon = exploration.steps, exploration.epsilon
         self.exploration_policy = exploration.name
         self.random_binary_probs = tuple(float(p) for p in exploration.binary_probs)

@@ -78,12 +78,14 @@ def test_fill_buffer_stores_the_chosen_targets(mode):
 
 
 def test_close_share_marks_each_episodes_close_only():
+    # the probe's close (each episode's second-to-last transition) is the library's
+    # switch_rows="before_end", whatever the action; a 1-step episode has none
     model = Q2Opt(
-        "MlpPolicy", _Env(), variant="qtopt", buffer_size=64, switch_share=0.5, switch_dims=(1,)
-    )
+        "MlpPolicy", _Env(), variant="qtopt", buffer_size=64, switch_share=0.5,
+        switch_rows="before_end",
+    )  # fmt: skip
     episodes = [_episode(4, True, 0.0), _episode(1, False, 0.5), _episode(3, False, 0.2)]
     n = critic_probe.fill_buffer(model, episodes)
-    assert critic_probe.mark_closes(model, episodes) == 2  # a 1-step episode has no close
     np.testing.assert_array_equal(np.flatnonzero(model.replay_buffer.switch[:n, 0]), [2, 4 + 1 + 1])
     # each episode's last close is the library's switch_rows="last_on", marked as the buffer
     # takes the episodes: episode 0 closes at 1, opens, closes again at 3; episode 2 is on

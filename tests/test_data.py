@@ -1005,7 +1005,7 @@ def test_learn_offline_uses_the_models_n_step_returns(datasets_path, monkeypatch
     assert [(r.n_steps, r.gamma) for r in made] == [(3, 0.8)]
 
 
-@pytest.mark.parametrize("rows", ["all", "last_on"])
+@pytest.mark.parametrize("rows", ["all", "last_on", "before_end"])
 def test_learn_offline_samples_the_switches_as_the_models_replay(datasets_path, monkeypatch, rows):
     import sb3_q2opt.offline as offline
 
@@ -1033,8 +1033,8 @@ def test_learn_offline_samples_the_switches_as_the_models_replay(datasets_path, 
     replay = DatasetReplay(
         ds, space, actions, device="cpu", switch_dims=(4,), switch_share=0.5, switch_rows=rows
     )
-    # the marks are the transitions where a binary dimension differs from the step before
-    # (all off at an episode's start), as the online buffer marks them
+    # the marks (the switches, the last turn-ons or the steps before the ends) are the rows
+    # the online buffer marks as it takes the same episodes
     buf = model.replay_buffer
     assert replay.fill(buf) == replay.total_steps
     np.testing.assert_array_equal(

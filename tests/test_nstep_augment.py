@@ -310,6 +310,54 @@ def test_switch_rows_last_on_marks_each_episodes_last_close_when_it_ends(dict_ob
         cls(64, space, act, n_steps=1, switch_dims=(1,), switch_share=0.5, switch_rows="first")
 
 
+@pytest.mark.parametrize("dict_obs", [False, True])
+def test_switch_rows_before_end_marks_each_episodes_second_to_last_step(dict_obs):
+    space, cls = _x_space(dict_obs, 1, 100)
+    act = spaces.Box(-1, 1, (3,), np.float32)
+    # no binary dimension watched: the rows depend on the episode ends only
+    # 16 transitions over 2 envs: 8 rows
+    buf = cls(16, space, act, n_steps=1, switch_share=0.5, switch_rows="before_end", n_envs=2)
+
+    def add(row, done):
+        x = (2 * row + np.arange(2, dtype=np.float32)).reshape(2, 1)  # row and env in x
+        obs, nxt = _obs_pair(dict_obs, x)
+        buf.add(obs, nxt, np.zeros((2, 3), np.float32), np.zeros(2), np.array(done), [{}, {}])
+
+    # env 0: episodes of 3, 1 (no second-to-last step) and 4 steps; env 1: 2 and 6
+    ends = [[False, False], [False, True], [True, False], [True, False], [False, False],
+            [False, False], [False, False]]  # fmt: skip
+    for row, done in enumerate(ends):
+        add(row, done)
+    np.testing.assert_array_equal(np.argwhere(buf.switch[:7]), [[0, 1], [1, 0]])
+    add(7, [True, True])
+    np.testing.assert_array_equal(np.argwhere(buf.switch), [[0, 1], [1, 0], [6, 0], [6, 1]])
+    # the ring wraps: row 0 loses its old mark (env 1's new 1-step episode has none)
+    add(8, [False, True])
+    np.testing.assert_array_equal(np.argwhere(buf.switch), [[1, 0], [6, 0], [6, 1]])
+    np.random.seed(0)
+    got = buf.sample(2000)
+    x = (got.observations["x"] if dict_obs else got.observations).numpy().ravel()
+    assert 0.54 < np.isin(x, [2, 12, 13]).mean() < 0.65  # 0.5 + 0.5 * 3/16 marked
+
+
+def test_before_end_needs_no_binary_dimension():
+    env = ReachEnv(max_steps=3)
+    with pytest.raises(ValueError, match="switch_share > 0 needs switch_dims"):
+        Q2Opt("MlpPolicy", env, switch_share=0.5, switch_dims=(), **FAST)
+    model = Q2Opt(
+        "MlpPolicy", env, switch_share=0.5, switch_dims=(), switch_rows="before_end", **FAST
+    )
+    model.learn(12)
+    buf = model.replay_buffer
+    assert type(buf) is NStepBoxReplayBuffer and buf.switch_dims == ()
+    # the step before each episode end (episodes of one step have none)
+    ends = np.flatnonzero(buf.dones[: buf.pos, 0])
+    starts = np.r_[0, ends[:-1] + 1]
+    want = (ends - 1)[ends > starts]
+    assert len(want) >= 2
+    np.testing.assert_array_equal(np.flatnonzero(buf.switch[: buf.pos, 0]), want)
+
+
 def test_q2opt_switch_rows_reaches_the_buffer_and_survives_save_load(tmp_path):
     env = ReachEnv(max_steps=3, image=40, dict_obs=True)
     model = Q2Opt("MultiInputPolicy", env, switch_share=0.4, switch_rows="last_on", **FAST)

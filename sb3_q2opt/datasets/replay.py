@@ -178,8 +178,9 @@ class DatasetReplay:
     :param switch_dims: binary action dimensions whose switches (on where > 0, off at an
         episode's start) mark a transition, as Q2Opt's replay buffers mark them
     :param switch_share: expected share of each batch drawn from the marked transitions
-    :param switch_rows: "all" (every switch) or "last_on" (per episode, the last step at which
-        a watched dimension turns on), as Q2Opt's replay buffers mark them
+    :param switch_rows: "all" (every switch), "last_on" (per episode, the last step at which
+        a watched dimension turns on) or "before_end" (per episode, its second-to-last
+        transition), as Q2Opt's replay buffers mark them
     """
 
     def __init__(
@@ -257,15 +258,17 @@ class DatasetReplay:
         self._episode_end[np.cumsum(lengths_arr) - 1] = True
         # the transitions where a binary action dimension of switch_dims switches (Q2Opt's
         # switch_share, as its replay buffers sample them: all off at an episode's start)
+        self.switch_rows = check_switch_rows(switch_rows)
         self.switch_share, self.switch_dims = check_switch(
-            switch_share, switch_dims, self._actions.shape[1]
+            switch_share, switch_dims, self._actions.shape[1], self.switch_rows
         )
         on = self._actions[:, list(self.switch_dims)] > 0
         before = np.zeros_like(on)
         before[1:] = on[:-1]
         before[step_of == 0] = False
-        self.switch_rows = check_switch_rows(switch_rows)
-        if self.switch_rows == "all":
+        if self.switch_rows == "before_end":  # per episode, its second-to-last transition
+            self._switches = (np.cumsum(lengths_arr) - 2)[lengths_arr >= 2]
+        elif self.switch_rows == "all":
             self._switches = np.flatnonzero((on != before).any(axis=1))
         else:  # per episode, the last step at which a watched dimension turns on
             turned_on = np.flatnonzero((on & ~before).any(axis=1))
