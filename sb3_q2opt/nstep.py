@@ -153,8 +153,6 @@ class _NStepReturns:
         )
         # "last_on": each env's row where a watched dimension last turned on in this episode
         self._last_on = np.full(self.n_envs, -1, dtype=np.int64)
-        # "before_end": each env's steps so far in this episode
-        self._episode_steps = np.zeros(self.n_envs, dtype=np.int64)
         # per row and env: added as the teacher's step (n-step return) or not (one-step)
         self.teacher = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
         # per row and env: a binary action dimension switched there (sampled with switch_share)
@@ -174,9 +172,9 @@ class _NStepReturns:
         ended = np.asarray(done, dtype=bool).reshape(-1)
         if rows == "before_end":  # mark the episode's step before this one when it ends
             self.switch[self.pos] = False
-            steps = self._episode_steps + 1
-            self.switch[(self.pos - 1) % self.buffer_size, ended & (steps >= 2)] = True
-            self._episode_steps = np.where(ended, 0, steps)
+            if self.full or self.pos > 0:  # the row before, unless it ended an episode
+                prev = (self.pos - 1) % self.buffer_size
+                self.switch[prev, ended & ~self.dones[prev].astype(bool)] = True
         elif dims:
             on = np.asarray(action).reshape(self.n_envs, -1)[:, dims] > 0
             if rows == "all":
