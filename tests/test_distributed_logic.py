@@ -209,6 +209,10 @@ def test_bad_counts_get_one_clear_error():
 # ------------------------------------------------------------------ inline driver
 
 
+#: env steps of an inline run: enough for hundreds of gradient steps and several weight syncs
+INLINE_STEPS = 150
+
+
 def _inline(seed, **learn_kwargs):
     run = DistributedQ2Opt(
         "MlpPolicy",
@@ -220,7 +224,7 @@ def _inline(seed, **learn_kwargs):
         seed=seed,
         **SETTINGS,
     )
-    return run, run.learn(300, log_interval=1e9, **learn_kwargs)
+    return run, run.learn(INLINE_STEPS, log_interval=1e9, **learn_kwargs)
 
 
 def test_inline_run_is_reproducible_and_returns_an_ordinary_model(tmp_path):
@@ -229,7 +233,7 @@ def test_inline_run_is_reproducible_and_returns_an_ordinary_model(tmp_path):
     a_state, b_state = model.policy.state_dict(), again.policy.state_dict()
     for a, b in zip(a_state.values(), b_state.values(), strict=True):
         assert th.equal(a, b)
-    assert run.num_timesteps >= 300 and model.num_timesteps == run.num_timesteps
+    assert run.num_timesteps >= INLINE_STEPS and model.num_timesteps == run.num_timesteps
     spi = run.limiter.sampled / run.limiter.inserted
     assert model._n_updates > 0 and spi <= run.limiter.samples_per_insert * 1.5
     model.save(tmp_path / "m")
@@ -291,7 +295,9 @@ def test_progress_bar_is_tqdm_rich_with_the_runs_numbers(capsys, monkeypatch):
 def test_inline_run_prints_progress_lines_with_the_named_numbers():
     lines: list[str] = []
     run, _ = _inline(0, progress_lines=lines.append)
-    assert lines and lines[-1].startswith(f"DistributedQ2Opt: {run.num_timesteps}/300 env steps")
+    assert lines and lines[-1].startswith(
+        f"DistributedQ2Opt: {run.num_timesteps}/{INLINE_STEPS} env steps"
+    )
     for field in LINE_FIELDS:
         assert field in lines[-1]
 

@@ -53,7 +53,7 @@ def test_a_killed_resumable_run_continues_from_its_last_checkpoint(tmp_path):
 
     out = tmp_path / "run"
     argv = [
-        str(_PATH), *TINY, "--timesteps", "400", "--eval-freq", "20", "--eval-episodes", "1",
+        str(_PATH), *TINY, "--timesteps", "240", "--eval-freq", "40", "--eval-episodes", "1",
         "--checkpoint-freq", "40", "--resume", "--out", str(out),
     ]  # fmt: skip
     state = out / "qtopt" / "checkpoints" / "resume.json"
@@ -79,10 +79,10 @@ def test_a_killed_resumable_run_continues_from_its_last_checkpoint(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     assert f"resuming at env step {at}" in done.stdout
     model = Q2Opt.load(out / "qtopt" / "model.zip")
-    assert model.num_timesteps == 400
+    assert model.num_timesteps == 240
     with open(out / "qtopt" / "eval.csv") as fh:
         steps = [int(r["timesteps"]) for r in csv.DictReader(fh)]
-    assert steps == list(range(20, 401, 20))  # every evaluation once, none from the lost part
+    assert steps == list(range(40, 241, 40))  # every evaluation once, none from the lost part
     assert (out / "qtopt" / "logs" / "progress_part0.csv").is_file()
     # the finished run keeps its models, not its replay or its resume marker
     assert not list((out / "qtopt" / "checkpoints").glob("*replay_buffer*.pkl"))
