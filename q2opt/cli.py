@@ -9,9 +9,15 @@ Subcommands::
                 --image-size 64 --seed 0 --out DIR
     q2opt train --dataset ID --variant q2f --gradient-steps N --out DIR
     q2opt train --pretrain ID [--pretrain-steps 1000] ...   (online, the replay starting with ID)
+    q2opt train --pretrain-episodes 0 ...   (BinGrasp without the recipe's warm start)
     q2opt eval MODEL.zip --episodes N [--protocol without-replacement] [--object-split test]
     q2opt collect --env BinGrasp-v1 --image-size 64 --policy scripted|oracle|random|MODEL.zip \\
                   [--epsilon 0.2] --episodes N --dataset-id bingrasp/NAME-v0 [--workers K]
+
+``train`` uses the CPU recipe of :mod:`q2opt.recipe` unless a flag says otherwise: on BinGrasp
+the wrist view, and a warm start on 2000 scripted episodes that the first run records (under
+``MINARI_DATASETS_PATH``, ~12 minutes on 2 cores) and later runs reuse. ``--preset paper`` is the
+paper's settings and observation, with no warm start.
 
 Each command first prints a header line with its settings (``threads N`` among them). Progress:
 on a terminal a progress bar; otherwise (a pipe, a log file) a plain line every 500 env steps or
@@ -32,6 +38,7 @@ import os
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -54,7 +61,7 @@ from q2opt.evaluation import (
     success_rate,
 )
 from q2opt.progress import ProgressLine, ProgressLogCallback
-from q2opt.recipe import env_recipe, parse_settings, positive_int
+from q2opt.recipe import Recipe, WarmStart, env_recipe, parse_settings, positive_int
 from sb3_q2opt import Q2Opt, datasets
 from sb3_q2opt.presets import PRESETS
 from sb3_q2opt.rollout import Episode
@@ -65,12 +72,13 @@ __all__ = ["CliError", "ENV_INFO_KEY", "MAIN_JOB", "build_parser", "default_thre
 MAIN_JOB = {
     "env": "BinGrasp-v1",
     "variant": "q2f",
-    "timesteps": 3000,
-    "exploration_steps": 1500,
+    "timesteps": 1000,
+    "pretrain_episodes": 200,  # the recipe's warm start, a tenth of it
+    "pretrain_steps": 500,
     "image_size": 64,
     "seed": 0,
     "out": "runs/q2opt-main",
-    "eval_freq": 1000,
+    "eval_freq": 500,
     "eval_episodes": 20,
 }
 
@@ -101,11 +109,15 @@ def default_threads() -> int:
     jobs running (load 4-6): Q2F-Opt training on BinGrasp at 64x64 ran at 6-8 env steps/s with
     1 thread against 1.1 with torch's default of 2.
     """
+    return max(1, min(4, _cpus() // 2))
+
+
+def _cpus() -> int:
+    """The CPUs this process may use."""
     try:
-        cpus = len(os.sched_getaffinity(0))
+        return len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
-        cpus = os.cpu_count() or 1
-    return max(1, min(4, cpus // 2))
+        return os.cpu_count() or 1
 
 
 def _set_threads(n: int) -> None:
@@ -181,24 +193,21 @@ def _episode_log(
     return on_episode
 
 
-def _collect_log(args: argparse.Namespace) -> Callable[[dict[str, Any]], None] | None:
-    """``collect``'s ``on_episode`` hook: a progress line every :data:`PROGRESS_EPISODES`
-    episodes (or 30 s) off a terminal; None where no lines are due."""
+def _collect_log(
+    args: argparse.Namespace, total: int, label: str = "q2opt collect"
+) -> Callable[[dict[str, Any]], None] | None:
+    """``datasets.collect``'s ``on_episode`` hook: a progress line every
+    :data:`PROGRESS_EPISODES` episodes (or 30 s) off a terminal; None where no lines are due."""
     write = _line_writer(args)
     if write is None:
         return None
     line = ProgressLine(
-        "q2opt collect",
-        args.episodes,
-        "episodes",
-        every=PROGRESS_EPISODES,
-        every_s=PROGRESS_SECONDS,
-        write=write,
+        label, total, "episodes", every=PROGRESS_EPISODES, every_s=PROGRESS_SECONDS, write=write
     )
 
     def on_episode(summary: dict[str, Any]) -> None:
         n = summary["episodes"]
-        line.update(n, success=summary["successes"] / n, force=n == args.episodes)
+        line.update(n, success=summary["successes"] / n, force=n == total)
 
     return on_episode
 
@@ -221,21 +230,23 @@ def cmd_train(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.dataset:
-        if args.pretrain is not None:
+        if args.pretrain is not None or args.pretrain_episodes is not None:
             raise CliError("--pretrain starts an online run, --dataset trains offline: use one")
         return _train_offline(args, out)
 
-    recipe_env, recipe_model = env_recipe(args.env)
+    recipe = env_recipe(args.env, args.preset)
     pretrain = _pretrain_dataset(args)  # before the env: its observation settings come first
     dataset_env = {} if pretrain is None else datasets.dataset_env_kwargs(pretrain)
-    env_kwargs = {**recipe_env, **dataset_env, **_env_kwargs(args)}
+    env_kwargs = {**recipe.env_kwargs, **dataset_env, **_env_kwargs(args)}
     eval_env = _make_env(args.env, env_kwargs)  # validates the env arguments before anything else
+    warm = None if pretrain is not None else _recipe_warm_start(args, recipe, env_kwargs)
     names = ("env", "variant", "risk", "timesteps", "preset", "n_envs", "device", "out")
-    if pretrain is not None:
+    if pretrain is not None or warm is not None:
         names += ("pretrain", "pretrain_steps")
     _header("train", args, *names, env_kwargs=env_kwargs)
     model_kwargs: dict[str, Any] = {
-        **(recipe_model if args.preset == "cpu" else {}),
+        **recipe.settings,
+        **(warm.settings if warm is not None else {}),
         **PRESETS[args.preset],
         "variant": args.variant,
         "risk": args.risk,
@@ -258,6 +269,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         else:
             env = make_vec_env(args.env, n_envs=args.n_envs, seed=args.seed, env_kwargs=env_kwargs)
             model = Q2Opt(_policy_name(env.observation_space), env, **model_kwargs)
+            if warm is not None:  # after the model: its settings are checked before the work
+                pretrain = _record_warm_start(args, warm, env_kwargs, eval_env)
             if pretrain is not None:
                 added = model.warm_start(pretrain, args.pretrain_steps)
                 print(
@@ -363,20 +376,93 @@ def _print_regrasp(episodes: list[Episode]) -> None:
 
 def _pretrain_dataset(args: argparse.Namespace) -> Any:
     """The ``--pretrain`` dataset, opened (None without one); one-line errors for bad input."""
+    if args.pretrain_steps is not None and args.pretrain_steps < 0:
+        raise CliError(f"--pretrain-steps must be >= 0, got {args.pretrain_steps}")
     if args.pretrain is None:
-        if args.pretrain_steps is not None:
-            raise CliError("--pretrain-steps needs --pretrain DATASET")
         return None
+    if args.pretrain_episodes is not None:
+        raise CliError(
+            "--pretrain-episodes records the recipe's dataset, --pretrain uses yours: use one"
+        )
     if args.pretrain_steps is None:
         args.pretrain_steps = 1000
-    if args.pretrain_steps < 0:
-        raise CliError(f"--pretrain-steps must be >= 0, got {args.pretrain_steps}")
     if args.distributed:
         raise CliError("--pretrain starts a single-process run; drop --distributed")
     try:
         return datasets.load(args.pretrain)
     except datasets.DatasetError as exc:
         raise CliError(f"--pretrain: {exc}") from exc
+
+
+def _recipe_warm_start(
+    args: argparse.Namespace, recipe: Recipe, env_kwargs: dict[str, Any]
+) -> WarmStart | None:
+    """The recipe's warm start as this run takes it (its episodes and steps set from the flags;
+    ``args.pretrain`` and ``args.pretrain_steps`` filled in for the header), or None."""
+    episodes = args.pretrain_episodes
+    warm = recipe.warm_start
+    if warm is None or episodes == 0:
+        if args.pretrain_steps is not None:
+            raise CliError(
+                "--pretrain-steps needs --pretrain DATASET or the recipe's warm start "
+                f"({args.env}, --preset {args.preset}: "
+                + ("--pretrain-episodes 0 turns it off)" if warm else "it has none)")
+            )
+        if episodes:
+            raise CliError(
+                f"--pretrain-episodes: the recipe of {args.env} under --preset {args.preset} has "
+                "no warm start; record a dataset with q2opt collect and pass --pretrain DATASET"
+            )
+        return None
+    if episodes is not None and episodes < 0:
+        raise CliError(f"--pretrain-episodes must be >= 0, got {episodes}")
+    if args.distributed:  # its actors start from an empty replay
+        if episodes is not None or args.pretrain_steps is not None:
+            raise CliError("the recipe's warm start runs in one process; drop --distributed")
+        print(
+            "q2opt train: --distributed runs without the recipe's warm start (one process only)",
+            flush=True,
+        )
+        return None
+    warm = replace(
+        warm,
+        episodes=warm.episodes if episodes is None else episodes,
+        gradient_steps=warm.gradient_steps if args.pretrain_steps is None else args.pretrain_steps,
+    )
+    args.pretrain = warm.dataset_id(args.env, env_kwargs)
+    args.pretrain_steps = warm.gradient_steps
+    return warm
+
+
+def _record_warm_start(
+    args: argparse.Namespace, warm: WarmStart, env_kwargs: dict[str, Any], env: gym.Env
+) -> Any:
+    """The recipe's warm-start dataset: loaded if an earlier run recorded it, else recorded now."""
+    try:
+        dataset = warm.load(args.pretrain)
+        if dataset is not None:
+            print(f"q2opt train: the recipe's dataset {args.pretrain} is here, reused", flush=True)
+            return dataset
+        print(
+            f"q2opt train: recording the recipe's dataset {args.pretrain}: {warm.episodes} "
+            f"{warm.policy} episodes, {warm.epsilon:.0%} random steps, {args.pretrain_workers} "
+            "workers (once; later runs reuse it)",
+            flush=True,
+        )
+        return warm.record(
+            args.env,
+            env_kwargs,
+            args.pretrain,
+            workers=args.pretrain_workers,
+            progress_bar=_show_bar(args),
+            on_episode=_collect_log(args, warm.episodes, "q2opt train: recording"),
+        )
+    except (datasets.DatasetError, OSError) as exc:
+        env.close()
+        raise CliError(str(exc)) from exc
+    except datasets.CollectionInterrupted:
+        env.close()
+        raise
 
 
 def _train_offline(args: argparse.Namespace, out: Path) -> int:
@@ -522,7 +608,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
             workers=args.workers,
             seed=args.seed,
             progress_bar=_show_bar(args),
-            on_episode=_collect_log(args),
+            on_episode=_collect_log(args, args.episodes),
         )
     except datasets.CollectionInterrupted as exc:
         print(f"q2opt: {exc}", file=sys.stderr)
@@ -556,7 +642,8 @@ def build_parser() -> argparse.ArgumentParser:
             "--obs-mode",
             choices=["rgb", "rgb_proprio", "rgb_wrist_proprio"],
             default=None,
-            help="BinGrasp's observation (train: the recipe's rgb_proprio; eval: the model's)",
+            help="BinGrasp's observation (train: the recipe's rgb_wrist_proprio, --preset paper's "
+            "rgb_proprio; eval: the model's)",
         )
         p.add_argument("--seed", type=int, default=0)
         p.add_argument("--device", default="auto")
@@ -580,9 +667,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--preset",
         choices=sorted(PRESETS),
         default="cpu",
-        help="cpu: the recipe measured for a CPU (Q2Opt's defaults; for BinGrasp also the "
-        "rgb_proprio observation); paper: the paper's settings (batch 4096, kappa 0.002, "
-        "Adam 1e-4)",
+        help="cpu: the recipe measured for a CPU (Q2Opt's defaults; for BinGrasp also the wrist "
+        "view and a warm start on recorded scripted episodes, q2opt/recipe.py); paper: the "
+        "paper's settings and observation (batch 4096, kappa 0.002, Adam 1e-4, no warm start)",
     )
     t.add_argument("--timesteps", type=positive_int, default=MAIN_JOB["timesteps"])
     t.add_argument(
@@ -626,7 +713,21 @@ def build_parser() -> argparse.ArgumentParser:
         "--pretrain-steps",
         type=int,
         default=None,
-        help="offline gradient steps of --pretrain (default 1000)",
+        help="offline gradient steps on --pretrain or the recipe's dataset (default 1000)",
+    )
+    t.add_argument(
+        "--pretrain-episodes",
+        type=int,
+        default=None,
+        help="episodes of the recipe's warm-start dataset, recorded once under "
+        "MINARI_DATASETS_PATH and reused (BinGrasp: 2000 scripted, 20%% random steps; "
+        "0: no warm start, then the scripted hand-over of Q2Opt's defaults)",
+    )
+    t.add_argument(
+        "--pretrain-workers",
+        type=positive_int,
+        default=_cpus(),
+        help="env processes that record the recipe's dataset (default: the CPUs, here %(default)s)",
     )
     t.add_argument("--verbose", action="store_true", help="also print SB3's logger to stdout")
     add_distributed_arguments(t)
@@ -669,8 +770,10 @@ def main(argv: list[str] | None = None) -> int:
             MAIN_JOB["variant"],
             "--timesteps",
             str(MAIN_JOB["timesteps"]),
-            "--exploration-steps",
-            str(MAIN_JOB["exploration_steps"]),
+            "--pretrain-episodes",
+            str(MAIN_JOB["pretrain_episodes"]),
+            "--pretrain-steps",
+            str(MAIN_JOB["pretrain_steps"]),
             "--image-size",
             str(MAIN_JOB["image_size"]),
             "--seed",

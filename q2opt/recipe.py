@@ -1,34 +1,190 @@
 """What ``q2opt train`` uses when no flag says otherwise: the CPU recipe, per env.
 
 ``Q2Opt``'s own defaults are the recipe's generic part (:mod:`sb3_q2opt.presets`). What depends on
-the env lives here, in the app layer that knows both packages: for BinGrasp, QT-Opt's
-low-dimensional state with the image (``obs_mode="rgb_proprio"``, whose measured finger closure
-tells a held object from an empty close). docs/results.md has the measurements behind each item.
+the env lives here, in the app layer that knows both packages. For BinGrasp (docs/results.md,
+1e-1g and 1l have the measurements; the 10k protocol there is this recipe):
+
+- the observation: the image, the gripper state with its measured finger closure, and a wrist
+  camera (``obs_mode="rgb_wrist_proprio"``; the paper's over-the-shoulder view alone is
+  ``--obs-mode rgb_proprio``): only the wrist view lets a critic tell a good close from the
+  image (1c);
+- a warm start, the paper's own real-world recipe: a dataset of 2000 scripted episodes with
+  20% random steps, recorded once and reused, starts the replay, and the critic takes 1000
+  offline gradient steps on it before the online phase, which then has no scripted hand-over
+  (1e);
+- after it, 20% of the episodes are still the teacher's, itself 20% random, and random actions
+  terminate with probability 0.05 (not 0.5) so that exploration does not end half the episodes
+  (issue 11, item 3).
+
+Q2F-Opt with this recipe grasps 0.51 ± 0.12 of the unseen objects over seven draws at 10 000
+online steps, Q2R-Opt 0.52 ± 0.07 over three, against the scripted teacher's 0.34-0.39.
+``--preset paper`` is the paper's: its settings, its observation, no warm start.
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
-from collections.abc import Iterable
+import hashlib
+import json
+import os
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any
 
-__all__ = ["env_recipe", "parse_settings", "positive_int"]
+from sb3_q2opt import datasets
 
-#: By env family (the id without its version): env kwargs, then Q2Opt settings.
-_RECIPES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
-    "BinGrasp": ({"obs_mode": "rgb_proprio"}, {}),
-}
+__all__ = ["Recipe", "WarmStart", "env_recipe", "parse_settings", "positive_int"]
 
 
-def env_recipe(env_id: str) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(env kwargs, ``Q2Opt`` settings) of the recipe for ``env_id``; empty for other envs.
+@dataclass(frozen=True)
+class WarmStart:
+    """A dataset of the env's own ``policy`` (one of its ``named_policies``) that starts the
+    replay, recorded on first use under an id that names what it holds, then reused.
+
+    :param episodes: episodes recorded (``--pretrain-episodes``)
+    :param epsilon: share of the policy's steps replaced by uniformly random ones
+    :param gradient_steps: offline gradient steps on it before the online phase
+    :param settings: ``Q2Opt`` settings that hold only with the warm start (no scripted hand-over
+        after one)
+    :param policy: the env's named policy that records it
+    :param seed: the recording's seed, fixed: every training seed starts from the same data
+    """
+
+    episodes: int
+    epsilon: float
+    gradient_steps: int
+    settings: Mapping[str, Any] = field(default_factory=dict)
+    policy: str = "scripted"
+    seed: int = 0
+
+    def dataset_id(self, env_id: str, env_kwargs: Mapping[str, Any]) -> str:
+        """The Minari id of its dataset for this env: readable, and a hash of everything the
+        episodes depend on (another image size, split or camera is another dataset)."""
+        family = _family(env_id)
+        what = [env_id.split(":")[-1], dict(env_kwargs), self.policy, self.epsilon]
+        key = json.dumps(
+            [*what, self.episodes, self.seed],
+            sort_keys=True,
+            default=str,
+        )
+        digest = hashlib.sha1(key.encode()).hexdigest()[:8]
+        obs = env_kwargs.get("obs_mode", "")
+        size = env_kwargs.get("image_size", "")
+        name = "_".join(
+            str(p)
+            for p in (
+                family.lower(),
+                obs,
+                f"{size}px" if size else "",
+                f"{self.policy}{self.episodes}",
+                f"eps{round(100 * self.epsilon)}",
+                f"s{self.seed}",
+                digest,
+            )
+            if p
+        )
+        return f"q2opt-recipe/{name}-v0"
+
+    def load(self, dataset_id: str, data_path: str | os.PathLike | None = None) -> Any:
+        """Its dataset if an earlier run recorded it whole, else None.
+
+        :raises DatasetError: it is there with fewer episodes (an interrupted recording)
+        """
+        try:
+            dataset = datasets.load(dataset_id, data_path=data_path)
+        except datasets.DatasetError:
+            return None
+        if dataset.total_episodes != self.episodes:
+            raise datasets.DatasetError(
+                f"the recipe's dataset {dataset_id} has {dataset.total_episodes} of "
+                f"{self.episodes} episodes (an interrupted recording?): delete it "
+                f"(minari delete {dataset_id}) to record it again, or pass it as --pretrain "
+                "to use it as it is"
+            )
+        return dataset
+
+    def record(
+        self,
+        env_id: str,
+        env_kwargs: Mapping[str, Any],
+        dataset_id: str,
+        workers: int = 1,
+        data_path: str | os.PathLike | None = None,
+        progress_bar: bool = False,
+        on_episode: Callable[[dict[str, Any]], None] | None = None,
+    ) -> Any:
+        """Record its dataset (:func:`sb3_q2opt.datasets.collect`: the same episodes with any
+        number of workers; every finished one kept on Ctrl-C)."""
+        return datasets.collect(
+            env_id,
+            env_kwargs=dict(env_kwargs),
+            policy=self.policy,
+            epsilon=self.epsilon,
+            episodes=self.episodes,
+            dataset_id=dataset_id,
+            workers=workers,
+            seed=self.seed,
+            data_path=data_path,
+            progress_bar=progress_bar,
+            on_episode=on_episode,
+            description="the q2opt recipe's warm start (q2opt/recipe.py)",
+        )
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """env kwargs, ``Q2Opt`` settings and an optional warm start."""
+
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    settings: Mapping[str, Any] = field(default_factory=dict)
+    warm_start: WarmStart | None = None
+
+
+#: By env id and preset.
+_RECIPES: Mapping[str, Mapping[str, Recipe]] = MappingProxyType(
+    {
+        "BinGrasp-v1": {
+            "cpu": Recipe(
+                env_kwargs={"obs_mode": "rgb_wrist_proprio"},
+                settings={
+                    "random_binary_probs": (0.5, 0.05),
+                    "exploration_epsilon": 0.2,
+                    "exploration_mix": 0.2,
+                },
+                warm_start=WarmStart(
+                    episodes=2000,
+                    epsilon=0.2,
+                    gradient_steps=1000,
+                    settings={"exploration_steps": 0, "learning_starts": 0},
+                ),
+            ),
+            # the paper's state: the over-the-shoulder image, gripper status and height
+            "paper": Recipe(env_kwargs={"obs_mode": "rgb_proprio"}),
+        },
+        # v0 has no wrist camera: the recipe before the warm start (docs/results.md 1a)
+        "BinGrasp-v0": {
+            "cpu": Recipe(env_kwargs={"obs_mode": "rgb_proprio"}),
+            "paper": Recipe(env_kwargs={"obs_mode": "rgb_proprio"}),
+        },
+    }
+)
+
+
+def _family(env_id: str) -> str:
+    return env_id.split(":")[-1].rsplit("-v", 1)[0]
+
+
+def env_recipe(env_id: str, preset: str = "cpu") -> Recipe:
+    """The recipe for ``env_id`` under ``preset`` (``"cpu"`` or ``"paper"``); empty for other envs.
 
     :param env_id: a Gymnasium id, e.g. ``"BinGrasp-v1"`` or ``"grasp_gym:BinGrasp-v1"``
+        (``"BinGrasp-v0"``, which has no wrist camera, gets the over-the-shoulder view and no
+        warm start)
+    :param preset: a name of :data:`sb3_q2opt.presets.PRESETS`
     """
-    family = env_id.split(":")[-1].rsplit("-v", 1)[0]
-    env_kwargs, settings = _RECIPES.get(family, ({}, {}))
-    return dict(env_kwargs), dict(settings)
+    return _RECIPES.get(env_id.split(":")[-1], {}).get(preset, Recipe())
 
 
 def parse_settings(pairs: Iterable[str]) -> dict[str, Any]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import io
 import os
 
@@ -15,7 +16,7 @@ import torch
 
 import grasp_gym  # noqa: F401 - registers BinGrasp-v1
 from grasp_gym import ScriptedGraspPolicy
-from q2opt import cli
+from q2opt import cli, recipe
 from q2opt.evaluation import (
     EVAL_CSV_FIELDS,
     evaluate,
@@ -23,15 +24,41 @@ from q2opt.evaluation import (
     success_rate,
 )
 from q2opt.progress import ProgressLine, ProgressLogCallback
+from sb3_q2opt import Q2Opt, datasets
 from sb3_q2opt.rollout import Episode
 
 #: A training run of a few seconds.
 TINY_TRAIN = [
-    "train", "--env", "BinGrasp-v1", "--image-size", "48", "--timesteps", "40",
-    "--exploration-steps", "20", "--learning-starts", "10", "--batch-size", "8",
-    "--buffer-size", "200", "--eval-freq", "20", "--eval-episodes", "1", "--final-episodes", "2",
-    "--seed", "3",
-]  # fmt: skip
+    "train",
+    "--env",
+    "BinGrasp-v1",
+    "--image-size",
+    "48",
+    "--timesteps",
+    "40",
+    "--exploration-steps",
+    "20",
+    "--learning-starts",
+    "10",
+    "--batch-size",
+    "8",
+    "--buffer-size",
+    "200",
+    "--eval-freq",
+    "20",
+    "--eval-episodes",
+    "1",
+    "--final-episodes",
+    "2",
+    "--seed",
+    "3",
+    "--pretrain-episodes",
+    "2",
+    "--pretrain-steps",
+    "3",
+    "--pretrain-workers",
+    "1",
+]  # fmt: skip  (the recipe's warm start, at 2 episodes and 3 offline steps)
 
 
 @pytest.fixture(autouse=True)
@@ -49,12 +76,18 @@ def trained(tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
     threads = torch.get_num_threads()
     printed = io.StringIO()
+    minari_path = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(out / "datasets")  # where the warm start is recorded
     try:
         with contextlib.redirect_stdout(printed):
             rc = cli.main([*TINY_TRAIN, "--out", str(out), "--threads", "1"])
     finally:
         torch.set_num_threads(threads)
         os.environ.pop("OMP_NUM_THREADS", None)
+        if minari_path is None:
+            os.environ.pop("MINARI_DATASETS_PATH")
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = minari_path
     return rc, out, printed.getvalue()
 
 
@@ -116,7 +149,12 @@ def test_main_job_is_the_default(monkeypatch, capsys):
     monkeypatch.setattr(cli, "cmd_train", fake_train)
     assert cli.main([]) == 0
     assert "running the main job" in capsys.readouterr().out
-    assert (seen["timesteps"], seen["image_size"], seen["variant"]) == (3000, 64, "q2f")
+    job = cli.MAIN_JOB
+    assert (seen["timesteps"], seen["image_size"], seen["variant"]) == (job["timesteps"], 64, "q2f")
+    assert (seen["pretrain_episodes"], seen["pretrain_steps"]) == (
+        job["pretrain_episodes"],
+        job["pretrain_steps"],
+    )
     assert seen["threads"] == cli.default_threads() == torch.get_num_threads()
 
 
@@ -135,9 +173,15 @@ def test_default_threads_is_half_the_cpus_at_most_four():
         (["train", "--risk", "bogus(1)", "--image-size", "48", "--out", "{tmp}"], "bogus"),
         (["train", "--env", "NoSuchEnv-v9", "--out", "{tmp}"], "cannot make env"),
         (["train", "--pretrain", "nobody/nothing-v0", "--out", "{tmp}"], "--pretrain: "),
-        (["train", "--pretrain-steps", "5", "--out", "{tmp}"], "needs --pretrain DATASET"),
+        (["train", "--pretrain-steps", "5", "--preset", "paper", "--out", "{tmp}"], "has none"),
+        (["train", "--pretrain-steps", "5", "--pretrain-episodes", "0", "--out", "{tmp}"], "off"),
         (["train", "--pretrain", "a/b-v0", "--dataset", "a/b-v0", "--out", "{tmp}"], "use one"),
+        (["train", "--pretrain-episodes", "3", "--dataset", "a/b-v0", "--out", "{tmp}"], "use one"),
+        (["train", "--pretrain", "a/b-v0", "--pretrain-episodes", "3", "--out", "{tmp}"], "yours"),
         (["train", "--pretrain", "a/b-v0", "--pretrain-steps", "-1", "--out", "{tmp}"], ">= 0"),
+        (["train", "--pretrain-episodes", "-1", "--out", "{tmp}"], ">= 0"),
+        (["train", "--env", "CartPole-v1", "--pretrain-episodes", "3", "--out", "{tmp}"], "no wa"),
+        (["train", "--pretrain-episodes", "3", "--distributed", "--out", "{tmp}"], "one process"),
     ],
 )
 def test_user_errors_are_one_line(tmp_path, capsys, monkeypatch, argv, message):
@@ -149,6 +193,7 @@ def test_user_errors_are_one_line(tmp_path, capsys, monkeypatch, argv, message):
     assert err.startswith("q2opt: error:") and err.count("\n") == 1
     assert message in err
     assert "Traceback" not in err
+    assert not list((tmp_path / "datasets").glob("q2opt-recipe/*"))  # nothing recorded first
 
 
 @pytest.mark.parametrize("flag", ["--timesteps", "--threads"])
@@ -238,13 +283,21 @@ def test_progress_callback_counts_episodes_and_recent_success():
 
 def test_train_uses_the_recipe_and_eval_reads_the_model(trained, capsys):
     rc, out, printed = trained
-    from sb3_q2opt import Q2Opt
-
     model = Q2Opt.load(out / "model.zip")
-    # the recipe: BinGrasp's rgb_proprio observation and Q2Opt's CPU defaults
-    assert set(model.observation_space.spaces) == {"image", "state"}
+    # the recipe: BinGrasp's wrist view, its exploration settings and Q2Opt's CPU defaults
+    assert set(model.observation_space.spaces) == {"image", "state", "wrist"}
     assert model.observation_space["state"].shape == (4,)
     assert (model.kappa, model.learning_rate, model.target_lag) == (1.0, 1e-3, 100)
+    assert tuple(model.random_binary_probs) == (0.5, 0.05)
+    assert (model.exploration_mix, model.exploration_epsilon) == (0.2, 0.2)
+    # its warm start: 2 scripted episodes recorded under the recipe's id, 3 offline steps, then
+    # one update per env step from --learning-starts 10 of 40
+    warm = dataclasses.replace(recipe.env_recipe("BinGrasp-v1").warm_start, episodes=2)
+    dataset_id = warm.dataset_id("BinGrasp-v1", {"obs_mode": "rgb_wrist_proprio", "image_size": 48})
+    assert dataset_id.startswith("q2opt-recipe/bingrasp_rgb_wrist_proprio_48px_scripted2_eps20_s0_")
+    assert f"recording the recipe's dataset {dataset_id}: 2 scripted episodes" in printed
+    assert datasets.load(dataset_id, data_path=out / "datasets").total_episodes == 2
+    assert model._n_updates == 3 + (40 - 10)
     assert "closed on nothing in" in printed  # the re-grasp count of the final evaluation
     assert cli.main(["eval", str(out / "model.zip"), "--episodes", "2", "--threads", "1"]) == 0
     shown = capsys.readouterr().out
@@ -254,9 +307,10 @@ def test_train_uses_the_recipe_and_eval_reads_the_model(trained, capsys):
 def test_paper_preset(tmp_path, capsys):
     argv = [*TINY_TRAIN, "--preset", "paper", "--out", str(tmp_path), "--threads", "1"]
     argv[argv.index("--batch-size") + 1] = "4"  # the preset's 4096, overridden for a tiny run
+    for flag in ("--pretrain-episodes", "--pretrain-steps"):  # the paper has no warm start
+        i = argv.index(flag)
+        del argv[i : i + 2]
     assert cli.main(argv) == 0
-    from sb3_q2opt import Q2Opt
-
     model = Q2Opt.load(tmp_path / "model.zip")
     assert (model.kappa, model.learning_rate, model.target_lag, model.batch_size) == (
         0.002,
@@ -264,7 +318,10 @@ def test_paper_preset(tmp_path, capsys):
         1000,
         4,
     )
-    assert "preset paper" in capsys.readouterr().out
+    assert set(model.observation_space.spaces) == {"image", "state"}  # the paper's observation
+    assert (tuple(model.random_binary_probs), model.exploration_mix) == ((0.5,), 0.0)
+    shown = capsys.readouterr().out
+    assert "preset paper" in shown and "pretrain" not in shown
 
 
 def test_collect_prints_progress_lines_off_a_terminal(tmp_path, capsys, monkeypatch):
@@ -285,15 +342,53 @@ def test_train_pretrain_starts_the_replay_with_a_dataset(tmp_path, capsys, monke
     collect += ["--episodes", "3", "--dataset-id", "test/teacher-v0", "--threads", "1"]
     assert cli.main(collect) == 0
     steps = int(capsys.readouterr().out.rsplit("episodes, ", 1)[1].split()[0])
-    argv = [*TINY_TRAIN, "--pretrain", "test/teacher-v0", "--pretrain-steps", "7"]
+    argv = [*TINY_TRAIN[: TINY_TRAIN.index("--pretrain-episodes")], "--pretrain", "test/teacher-v0"]
+    argv += ["--pretrain-steps", "7"]
     argv[argv.index("--buffer-size") + 1] = "500"
     assert cli.main([*argv, "--out", str(tmp_path / "run"), "--threads", "1"]) == 0
     shown = capsys.readouterr().out
     assert "pretrain test/teacher-v0, pretrain steps 7" in shown
     assert f"replay starts with {steps} transitions of test/teacher-v0" in shown
-    from sb3_q2opt import Q2Opt
-
     model = Q2Opt.load(tmp_path / "run" / "model.zip")
     assert "wrist" in model.observation_space.spaces  # the dataset's obs_mode, not the recipe's
     # 7 offline updates, then one per env step from step 10 of 40 (train_freq 1)
     assert model._n_updates == 7 + (40 - 10)
+
+
+def test_an_interrupted_recipe_dataset_is_one_line_and_kept(tmp_path, capsys, monkeypatch):
+    """A warm-start dataset with fewer episodes than asked (a recording stopped half-way) is
+    neither used nor overwritten: one line says what to do."""
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
+    warm = dataclasses.replace(recipe.env_recipe("BinGrasp-v1").warm_start, episodes=3)
+    dataset_id = warm.dataset_id("BinGrasp-v1", {"obs_mode": "rgb_wrist_proprio", "image_size": 48})
+    collect = ["collect", "--image-size", "48", "--obs-mode", "rgb_wrist_proprio", "--threads", "1"]
+    assert cli.main([*collect, "--episodes", "1", "--dataset-id", dataset_id]) == 0
+    capsys.readouterr()
+    argv = [*TINY_TRAIN, "--out", str(tmp_path / "run"), "--threads", "1"]
+    argv[argv.index("--pretrain-episodes") + 1] = "3"
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{dataset_id} has 1 of 3 episodes" in err
+    assert datasets.load(dataset_id).total_episodes == 1
+
+
+def test_recipe_by_env_id_and_preset():
+    v1 = recipe.env_recipe("grasp_gym:BinGrasp-v1")
+    assert v1.env_kwargs == {"obs_mode": "rgb_wrist_proprio"}
+    assert (v1.warm_start.episodes, v1.warm_start.epsilon, v1.warm_start.gradient_steps) == (
+        2000,
+        0.2,
+        1000,
+    )
+    assert recipe.env_recipe("BinGrasp-v1", "paper").warm_start is None
+    v0 = recipe.env_recipe("BinGrasp-v0")  # no wrist camera in v0
+    assert v0.env_kwargs == {"obs_mode": "rgb_proprio"} and v0.warm_start is None
+    assert recipe.env_recipe("CartPole-v1") == recipe.Recipe()
+    # the dataset's id reads what it holds, and another env setting is another dataset
+    kwargs = {"obs_mode": "rgb_wrist_proprio", "image_size": 64}
+    first = v1.warm_start.dataset_id("BinGrasp-v1", kwargs)
+    assert first.startswith("q2opt-recipe/bingrasp_rgb_wrist_proprio_64px_scripted2000_eps20_s0_")
+    assert first.endswith("-v0")
+    same = dict(reversed(kwargs.items()))
+    assert first == v1.warm_start.dataset_id("grasp_gym:BinGrasp-v1", same)
+    assert first != v1.warm_start.dataset_id("BinGrasp-v1", {**kwargs, "object_split": "test"})
