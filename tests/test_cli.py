@@ -392,3 +392,15 @@ def test_recipe_by_env_id_and_preset():
     same = dict(reversed(kwargs.items()))
     assert first == v1.warm_start.dataset_id("grasp_gym:BinGrasp-v1", same)
     assert first != v1.warm_start.dataset_id("BinGrasp-v1", {**kwargs, "object_split": "test"})
+
+
+def test_distributed_runs_without_the_recipes_warm_start(capsys):
+    """The warm start runs in one process: --distributed says so and goes on without it."""
+    args = cli.build_parser().parse_args(["train", "--distributed"])
+    bin_grasp = recipe.env_recipe("BinGrasp-v1")
+    assert cli._recipe_warm_start(args, bin_grasp, {"obs_mode": "rgb_wrist_proprio"}) is None
+    assert "runs without the recipe's warm start" in capsys.readouterr().out
+    args = cli.build_parser().parse_args(["train"])
+    warm = cli._recipe_warm_start(args, bin_grasp, {"obs_mode": "rgb_wrist_proprio"})
+    assert (warm.episodes, args.pretrain_steps) == (2000, 1000)
+    assert args.pretrain == warm.dataset_id("BinGrasp-v1", {"obs_mode": "rgb_wrist_proprio"})
