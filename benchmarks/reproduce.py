@@ -53,6 +53,7 @@ import csv
 import json
 import math
 import os
+import runpy
 import shlex
 import shutil
 import signal
@@ -692,10 +693,21 @@ def worker(folder: Path) -> None:
 
 
 def _run_tool(tool: Path, argv: list[str]) -> None:
-    """Run a benchmark script; on failure exit with its status (its error is the log's end)."""
-    code = subprocess.run([sys.executable, str(tool), *argv]).returncode
-    if code:
-        sys.exit(code)
+    """Run a benchmark script as ``__main__`` in this job's process (one Python start per job:
+    torch, pybullet and the env's imports are then shared with the evaluations that follow); on
+    failure exit with its status (its error is the log's end)."""
+    saved = sys.argv
+    sys.argv = [str(tool), *argv]
+    try:
+        runpy.run_path(str(tool), run_name="__main__")
+    except SystemExit as exc:  # as a process of its own would end: a message means status 1
+        if isinstance(exc.code, str):
+            print(exc.code, file=sys.stderr, flush=True)
+            sys.exit(1)
+        if exc.code:
+            sys.exit(exc.code)
+    finally:
+        sys.argv = saved
 
 
 def work_train(spec: dict[str, Any]) -> None:
