@@ -1,6 +1,6 @@
 """The ``q2opt`` command: train, evaluate and collect datasets from the shell.
 
-``q2opt`` with no arguments runs the README's main job: a short CPU training run of Q2F-Opt on
+``q2opt`` with no arguments runs the README's main job: a short CPU training run of QT-Opt on
 BinGrasp-v1 at 64x64 that ends with a success rate, a saved model and a learning-curve plot.
 
 Subcommands::
@@ -71,7 +71,7 @@ __all__ = ["CliError", "ENV_INFO_KEY", "MAIN_JOB", "build_parser", "default_thre
 # Defaults of the README's main job: small enough for a 2-core CPU in a few minutes.
 MAIN_JOB = {
     "env": "BinGrasp-v1",
-    "variant": "q2f",
+    "variant": "qtopt",  # CEM over one value per action: ~1.5x Q2F-Opt's env steps/s here
     "timesteps": 1000,
     "pretrain_episodes": 200,  # the recipe's warm start, a tenth of it
     "pretrain_steps": 500,
@@ -661,7 +661,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("train", help="train QT-Opt / Q2R-Opt / Q2F-Opt online or from a dataset")
     env_args(t)
-    t.add_argument("--variant", choices=["qtopt", "q2r", "q2f"], default=MAIN_JOB["variant"])
+    t.add_argument("--variant", choices=["qtopt", "q2r", "q2f"], default="q2f")
     t.add_argument("--risk", default=None, help='risk distortion, e.g. "wang(-0.75)", "cvar(0.4)"')
     t.add_argument(
         "--preset",

@@ -150,7 +150,9 @@ def test_main_job_is_the_default(monkeypatch, capsys):
     assert cli.main([]) == 0
     assert "running the main job" in capsys.readouterr().out
     job = cli.MAIN_JOB
-    assert (seen["timesteps"], seen["image_size"], seen["variant"]) == (job["timesteps"], 64, "q2f")
+    assert (seen["timesteps"], seen["image_size"]) == (job["timesteps"], 64)
+    assert seen["variant"] == job["variant"] == "qtopt"
+    assert cli.build_parser().parse_args(["train"]).variant == "q2f"  # train's own default
     assert (seen["pretrain_episodes"], seen["pretrain_steps"]) == (
         job["pretrain_episodes"],
         job["pretrain_steps"],
