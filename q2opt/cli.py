@@ -270,7 +270,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             env = make_vec_env(args.env, n_envs=args.n_envs, seed=args.seed, env_kwargs=env_kwargs)
             model = Q2Opt(_policy_name(env.observation_space), env, **model_kwargs)
             if warm is not None:  # after the model: its settings are checked before the work
-                pretrain = _record_warm_start(args, warm, env_kwargs, eval_env)
+                pretrain = _record_warm_start(args, warm, env_kwargs)
             if pretrain is not None:
                 added = model.warm_start(pretrain, args.pretrain_steps)
                 print(
@@ -278,8 +278,9 @@ def cmd_train(args: argparse.Namespace) -> int:
                     f"{args.pretrain_steps} offline gradient steps done",
                     flush=True,
                 )
-    except (datasets.DatasetError, ValueError, TypeError, ImportError) as exc:
-        # a bad value, an unknown --set name, a --pretrain dataset that does not fit
+    except (datasets.DatasetError, ValueError, TypeError, ImportError, OSError) as exc:
+        # a bad value, an unknown --set name, a --pretrain dataset that does not fit, the
+        # recipe's dataset interrupted or not recordable
         eval_env.close()
         raise CliError(str(exc).strip().splitlines()[0]) from exc
     setattr(model, ENV_INFO_KEY, {"id": args.env, "kwargs": env_kwargs})
@@ -435,34 +436,30 @@ def _recipe_warm_start(
 
 
 def _record_warm_start(
-    args: argparse.Namespace, warm: WarmStart, env_kwargs: dict[str, Any], env: gym.Env
+    args: argparse.Namespace, warm: WarmStart, env_kwargs: dict[str, Any]
 ) -> Any:
-    """The recipe's warm-start dataset: loaded if an earlier run recorded it, else recorded now."""
-    try:
-        dataset = warm.load(args.pretrain)
-        if dataset is not None:
-            print(f"q2opt train: the recipe's dataset {args.pretrain} is here, reused", flush=True)
-            return dataset
-        print(
-            f"q2opt train: recording the recipe's dataset {args.pretrain}: {warm.episodes} "
-            f"{warm.policy} episodes, {warm.epsilon:.0%} random steps, {args.pretrain_workers} "
-            "workers (once; later runs reuse it)",
-            flush=True,
-        )
-        return warm.record(
-            args.env,
-            env_kwargs,
-            args.pretrain,
-            workers=args.pretrain_workers,
-            progress_bar=_show_bar(args),
-            on_episode=_collect_log(args, warm.episodes, "q2opt train: recording"),
-        )
-    except (datasets.DatasetError, OSError) as exc:
-        env.close()
-        raise CliError(str(exc)) from exc
-    except datasets.CollectionInterrupted:
-        env.close()
-        raise
+    """The recipe's warm-start dataset: loaded if an earlier run recorded it, else recorded now.
+
+    :raises DatasetError: it is there with fewer episodes, or the recording failed
+    """
+    dataset = warm.load(args.pretrain)
+    if dataset is not None:
+        print(f"q2opt train: the recipe's dataset {args.pretrain} is here, reused", flush=True)
+        return dataset
+    print(
+        f"q2opt train: recording the recipe's dataset {args.pretrain}: {warm.episodes} "
+        f"{warm.policy} episodes, {warm.epsilon:.0%} random steps, {args.pretrain_workers} "
+        "workers (once; later runs reuse it)",
+        flush=True,
+    )
+    return warm.record(
+        args.env,
+        env_kwargs,
+        args.pretrain,
+        workers=args.pretrain_workers,
+        progress_bar=_show_bar(args),
+        on_episode=_collect_log(args, warm.episodes, "q2opt train: recording"),
+    )
 
 
 def _train_offline(args: argparse.Namespace, out: Path) -> int:

@@ -62,29 +62,18 @@ class WarmStart:
     def dataset_id(self, env_id: str, env_kwargs: Mapping[str, Any]) -> str:
         """The Minari id of its dataset for this env: readable, and a hash of everything the
         episodes depend on (another image size, split or camera is another dataset)."""
-        family = _family(env_id)
-        what = [env_id.split(":")[-1], dict(env_kwargs), self.policy, self.epsilon]
-        key = json.dumps(
-            [*what, self.episodes, self.seed],
-            sort_keys=True,
-            default=str,
-        )
-        digest = hashlib.sha1(key.encode()).hexdigest()[:8]
-        obs = env_kwargs.get("obs_mode", "")
-        size = env_kwargs.get("image_size", "")
-        name = "_".join(
-            str(p)
-            for p in (
-                family.lower(),
-                obs,
-                f"{size}px" if size else "",
-                f"{self.policy}{self.episodes}",
-                f"eps{round(100 * self.epsilon)}",
-                f"s{self.seed}",
-                digest,
-            )
-            if p
-        )
+        bare = _bare_id(env_id)
+        what = [bare, dict(env_kwargs), self.policy, self.epsilon, self.episodes, self.seed]
+        digest = hashlib.sha1(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()
+        size = env_kwargs.get("image_size")
+        parts = [
+            bare.rsplit("-v", 1)[0].lower(),
+            env_kwargs.get("obs_mode"),
+            f"{size}px" if size else None,
+            f"{self.policy}{self.episodes}_eps{round(100 * self.epsilon)}_s{self.seed}",
+            digest[:8],
+        ]
+        name = "_".join(str(p) for p in parts if p)
         return f"q2opt-recipe/{name}-v0"
 
     def load(self, dataset_id: str, data_path: str | os.PathLike | None = None) -> Any:
@@ -172,8 +161,9 @@ _RECIPES: Mapping[str, Mapping[str, Recipe]] = MappingProxyType(
 )
 
 
-def _family(env_id: str) -> str:
-    return env_id.split(":")[-1].rsplit("-v", 1)[0]
+def _bare_id(env_id: str) -> str:
+    """``"grasp_gym:BinGrasp-v1"`` -> ``"BinGrasp-v1"`` (the id without its module)."""
+    return env_id.split(":")[-1]
 
 
 def env_recipe(env_id: str, preset: str = "cpu") -> Recipe:
@@ -184,7 +174,7 @@ def env_recipe(env_id: str, preset: str = "cpu") -> Recipe:
         warm start)
     :param preset: a name of :data:`sb3_q2opt.presets.PRESETS`
     """
-    return _RECIPES.get(env_id.split(":")[-1], {}).get(preset, Recipe())
+    return _RECIPES.get(_bare_id(env_id), {}).get(preset, Recipe())
 
 
 def parse_settings(pairs: Iterable[str]) -> dict[str, Any]:
