@@ -278,6 +278,12 @@ def cmd_train(args: argparse.Namespace) -> int:
                     f"{args.pretrain_steps} offline gradient steps done",
                     flush=True,
                 )
+    except MemoryError as exc:  # numpy's replay arrays: the first line names their size
+        eval_env.close()
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else "out of memory"
+        raise CliError(
+            f"the model does not fit in memory ({first}): lower --buffer-size or --image-size"
+        ) from exc
     except (datasets.DatasetError, ValueError, TypeError, ImportError, OSError) as exc:
         # a bad value, an unknown --set name, a --pretrain dataset that does not fit, the
         # recipe's dataset interrupted or not recordable

@@ -4,6 +4,8 @@
 the env lives here, in the app layer that knows both packages. For BinGrasp (docs/results.md,
 1e-1g and 1l have the measurements; the 10k protocol there is this recipe):
 
+- 64 px images (the env's own default is the paper's 472 px, whose replay of 100 000
+  transitions would need ~62 GiB: ``--image-size`` picks another);
 - the observation: the image, the gripper state with its measured finger closure, and a wrist
   camera (``obs_mode="rgb_wrist_proprio"``; the paper's over-the-shoulder view alone is
   ``--obs-mode rgb_proprio``): only the wrist view lets a critic tell a good close from the
@@ -136,7 +138,7 @@ _RECIPES: Mapping[str, Mapping[str, Recipe]] = MappingProxyType(
     {
         "BinGrasp-v1": {
             "cpu": Recipe(
-                env_kwargs={"obs_mode": "rgb_wrist_proprio"},
+                env_kwargs={"obs_mode": "rgb_wrist_proprio", "image_size": 64},
                 settings={
                     "random_binary_probs": (0.5, 0.05),
                     "exploration_epsilon": 0.2,
@@ -154,7 +156,7 @@ _RECIPES: Mapping[str, Mapping[str, Recipe]] = MappingProxyType(
         },
         # v0 has no wrist camera: the recipe before the warm start (docs/results.md 1a)
         "BinGrasp-v0": {
-            "cpu": Recipe(env_kwargs={"obs_mode": "rgb_proprio"}),
+            "cpu": Recipe(env_kwargs={"obs_mode": "rgb_proprio", "image_size": 64}),
             "paper": Recipe(env_kwargs={"obs_mode": "rgb_proprio"}),
         },
     }

@@ -184,6 +184,7 @@ def test_default_threads_is_half_the_cpus_at_most_four():
         (["train", "--pretrain-episodes", "-1", "--out", "{tmp}"], ">= 0"),
         (["train", "--env", "CartPole-v1", "--pretrain-episodes", "3", "--out", "{tmp}"], "no wa"),
         (["train", "--pretrain-episodes", "3", "--distributed", "--out", "{tmp}"], "one process"),
+        (["train", "--buffer-size", str(10**9), "--out", "{tmp}"], "does not fit in memory"),
     ],
 )
 def test_user_errors_are_one_line(tmp_path, capsys, monkeypatch, argv, message):
@@ -376,7 +377,7 @@ def test_an_interrupted_recipe_dataset_is_one_line_and_kept(tmp_path, capsys, mo
 
 def test_recipe_by_env_id_and_preset():
     v1 = recipe.env_recipe("grasp_gym:BinGrasp-v1")
-    assert v1.env_kwargs == {"obs_mode": "rgb_wrist_proprio"}
+    assert v1.env_kwargs == {"obs_mode": "rgb_wrist_proprio", "image_size": 64}
     assert (v1.warm_start.episodes, v1.warm_start.epsilon, v1.warm_start.gradient_steps) == (
         2000,
         0.2,
@@ -384,7 +385,8 @@ def test_recipe_by_env_id_and_preset():
     )
     assert recipe.env_recipe("BinGrasp-v1", "paper").warm_start is None
     v0 = recipe.env_recipe("BinGrasp-v0")  # no wrist camera in v0
-    assert v0.env_kwargs == {"obs_mode": "rgb_proprio"} and v0.warm_start is None
+    assert v0.env_kwargs == {"obs_mode": "rgb_proprio", "image_size": 64}
+    assert v0.warm_start is None
     assert recipe.env_recipe("CartPole-v1") == recipe.Recipe()
     # the dataset's id reads what it holds, and another env setting is another dataset
     kwargs = {"obs_mode": "rgb_wrist_proprio", "image_size": 64}
