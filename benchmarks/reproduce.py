@@ -11,9 +11,16 @@ interrupted command, or the same command days later with more seeds, continues w
     python benchmarks/reproduce.py plot                   --out runs/repro
     python benchmarks/reproduce.py variants --seeds 0 1 --quick   # tiny budget: runs/repro_quick
 
-``--quick`` is a budget that checks the pipeline in about ten CPU-seconds a run (40 px, 60 env
-steps, 2 test episodes, 2 objects x 2 attempts x 1 round, batch_rl.py --quick, and three of the
-eight distortions unless ``--risks`` names them): its numbers mean nothing.
+The runs use ``q2opt train``'s recipe (q2opt/recipe.py): the wrist view, ``RECIPE``'s settings,
+and a warm start, 2000 scripted episodes (20% random steps) that the first job records into
+``<out>/datasets`` and every training run starts its replay with (1000 offline gradient steps,
+then no scripted hand-over). ``--pretrain-episodes 0`` turns it off, ``--pretrain DATASET`` uses
+a dataset of yours instead.
+
+``--quick`` is a budget that checks the pipeline in about ten CPU-seconds a run (40 px, a warm
+start of 3 episodes and 5 offline steps, 60 env steps, 2 test episodes, 2 objects x 2 attempts
+x 1 round, batch_rl.py --quick, and three of the eight distortions unless ``--risks`` names
+them): its numbers mean nothing.
 
 Experiments (``docs/reproduction.md`` has the paper's claims and numbers beside each):
 
@@ -33,7 +40,8 @@ Rows are mean ± std over seeds (sample std) with a 95% confidence interval from
 seeds, mean ± t(0.975, n - 1) · std / sqrt(n): with 2-3 seeds it is wide, and that is the point.
 
 Layout of ``--out``: ``settings.json`` (one ``--out`` holds one set of settings; the recipe of
-its runs), ``jobs.csv`` (every finished job's wall clock), ``train/<run>/seed<S>/``
+its runs), ``jobs.csv`` (every finished job's wall clock), ``datasets/`` (the warm start's
+Minari dataset) and ``warm_start/dataset.json`` (what it holds), ``train/<run>/seed<S>/``
 (learn_bingrasp's folder: ``result.csv``, ``<run>/eval.csv``, ``<run>/model.zip``, ...),
 ``acting/seed<S>/<distortion>.csv`` and ``safety/seed<S>/<policy>.csv`` (one row per episode),
 ``batch_rl/seed<S>/`` (batch_rl.py's folder), ``tables/*.md``, ``plots/*.png``, ``report.md``.
@@ -67,9 +75,10 @@ from typing import Any
 
 import numpy as np
 
-#: The current CPU recipe (docs/results.md), as learn_bingrasp.py's ``--set KEY=VALUE`` strings;
-#: ``--set`` adds to it or overrides it. Q2Opt's own defaults do the rest (exploration_steps=5000,
-#: the paper's scripted steps; batch 64; CEM 2 x 64).
+#: The settings of the CPU recipe (q2opt/recipe.py, docs/results.md), as learn_bingrasp.py's
+#: ``--set KEY=VALUE`` strings (the first three are Q2Opt's defaults, pinned so that a change of
+#: defaults does not change an ``--out``'s runs); ``--set`` adds to it or overrides it. With the
+#: warm start come its own settings (no scripted hand-over); Q2Opt's defaults do the rest.
 RECIPE: dict[str, str] = {
     "kappa": "1.0",
     "learning_rate": "0.001",
@@ -95,6 +104,8 @@ BUDGET: dict[str, dict[str, Any]] = {
         "gradient_steps": None,  # batch_rl: offline steps per method (None: --timesteps)
         "set": [],
         "risks": None,  # RISKS
+        "pretrain_episodes": None,  # the recipe's warm start (q2opt/recipe.py): 2000 episodes
+        "pretrain_steps": None,  # and its 1000 offline gradient steps
     },
     "quick": {
         "timesteps": 60,
@@ -109,6 +120,8 @@ BUDGET: dict[str, dict[str, Any]] = {
         "gradient_steps": None,
         "set": ["exploration_steps=30", "learning_starts=20", "batch_size=8", "buffer_size=500"],
         "risks": ("neutral", "cvar(0.4)", "wang(0.75)"),  # one averse, one seeking
+        "pretrain_episodes": 3,
+        "pretrain_steps": 5,
     },
 }
 
@@ -234,7 +247,7 @@ class Config:
     quick: bool = False
     jobs: int = 1
     dry_run: bool = False
-    obs_mode: str = "rgb_proprio"
+    obs_mode: str = "rgb_wrist_proprio"
     timesteps: int = 0
     image_size: int = 0
     eval_freq: int = 0
@@ -249,6 +262,9 @@ class Config:
     pretrain: str | None = None
     data_path: str | None = None
     pretrain_steps: int = 1000
+    #: the recipe's warm start, recorded by a job of its own: {"episodes", "epsilon", "policy",
+    #: "seed"} (None: none, or a dataset of the user's, ``pretrain``)
+    warm_start: dict[str, Any] | None = None
     variants: list[str] = field(default_factory=list)
     risks: list[str] = field(default_factory=list)
 
@@ -266,20 +282,29 @@ class Config:
             "quick": self.quick,
             # only when given, so that folders made before the flag existed still match
             **({"pretrain": self.pretrain_argv()} if self.pretrain else {}),
+            **({"warm_start": self.warm_start} if self.warm_start else {}),
         }
 
     def pretrain_argv(self, resolve: bool = False) -> list[str]:
         """learn_bingrasp.py's ``--pretrain`` flags: the replay starts with a dataset (none: []).
-        With ``resolve`` a relative ``--data-path`` is made absolute: a job runs in its own
-        folder, so a path given relative to where reproduce.py was started would not be found
-        (settings.json keeps it as given)."""
+        With ``resolve`` the datasets root is absolute (a relative ``--data-path``, or the
+        warm start's ``<out>/datasets``): a job runs in its own folder, so a path relative to
+        where reproduce.py was started would not be found (settings.json keeps it as given)."""
         if not self.pretrain:
             return []
         argv = ["--pretrain", self.pretrain, "--pretrain-steps", str(self.pretrain_steps)]
-        if not self.data_path:
-            return argv
-        path = os.path.abspath(self.data_path) if resolve else self.data_path
-        return [*argv, "--data-path", path]
+        if resolve and (self.data_path or self.warm_start):
+            return [*argv, "--data-path", str(self.datasets_root())]
+        return [*argv, "--data-path", self.data_path] if self.data_path else argv
+
+    def datasets_root(self) -> Path:
+        """Where the warm start's dataset is recorded and read: ``--data-path``, else
+        ``<out>/datasets`` (the ``--out`` then holds everything its runs need)."""
+        return Path(os.path.abspath(self.data_path or self.out / "datasets"))
+
+    def dataset_env_kwargs(self) -> dict[str, Any]:
+        """The env settings of the warm start's episodes (``q2opt train``'s: the same id)."""
+        return {"obs_mode": self.obs_mode, "image_size": self.image_size}
 
     def safety_settings(self) -> dict[str, Any]:
         return {
@@ -414,7 +439,26 @@ def train_job(cfg: Config, variant: str, risk: str | None, seed: int) -> Job:
     spec = {"kind": "train", "key": key, "variant": variant, "risk": risk, "seed": seed}
     spec["argv"] = argv
     spec["then"] = follow_ups(cfg, key, seed, folder)
-    return Job(f"train {label(key)} seed {seed}", folder, spec, [folder / "result.csv"])
+    needs = [warm_start_job(cfg).outputs[0]] if cfg.warm_start else []
+    return Job(f"train {label(key)} seed {seed}", folder, spec, [folder / "result.csv"], needs)
+
+
+def warm_start_job(cfg: Config) -> Job:
+    """Record the recipe's warm-start dataset that every training run of ``cfg`` starts from
+    (``q2opt.recipe.WarmStart``), or take it as it is when it is there whole already."""
+    ws = cfg.warm_start or {}
+    folder = cfg.out / "warm_start"
+    spec = {
+        "kind": "record",
+        "env": ENV_ID,
+        "env_kwargs": cfg.dataset_env_kwargs(),
+        "dataset_id": cfg.pretrain,
+        "data_path": str(cfg.datasets_root()),
+        **ws,
+        "workers": cfg.jobs,  # its phase has this one job: it may take every process allowed
+    }
+    name = f"record the warm start: {ws.get('episodes')} {ws.get('policy')} episodes"
+    return Job(name, folder, spec, [folder / "dataset.json"])
 
 
 def checkpoint_freq(cfg: Config) -> int:
@@ -509,12 +553,20 @@ def batch_job(cfg: Config, seed: int) -> Job:
 
 
 def plan(cfg: Config) -> list[list[Job]]:
-    """The jobs of ``cfg.experiment`` in phases (a phase starts when the one before is over)."""
+    """The jobs of ``cfg.experiment`` in phases (a phase starts when the one before is over);
+    with the recipe's warm start, its recording comes first unless every training is done."""
+    if cfg.experiment == "batch_rl":
+        return [[batch_job(cfg, s) for s in cfg.seeds]]
+    phases = _plan_training(cfg)
+    if cfg.warm_start and not all(j.done() for j in phases[0]):
+        phases.insert(0, [warm_start_job(cfg)])
+    return phases
+
+
+def _plan_training(cfg: Config) -> list[list[Job]]:
     seeds = cfg.seeds
     if cfg.experiment == "variants":
         return [[train_job(cfg, v, None, s) for v in cfg.variants for s in seeds]]
-    if cfg.experiment == "batch_rl":
-        return [[batch_job(cfg, s) for s in seeds]]
     trained = [("q2f", r) for r in cfg.risks]
     if "neutral" not in cfg.risks and cfg.experiment == "risk":
         trained.insert(0, ("q2f", "neutral"))  # the acting-time table evaluates it
@@ -871,7 +923,70 @@ def work_safety(spec: dict[str, Any]) -> None:
 
 
 #: What :func:`worker` runs for each job kind (and a training job for its follow-ups).
-WORK = {"train": work_train, "batch_rl": work_batch, "acting": work_acting, "safety": work_safety}
+def work_record(spec: dict[str, Any]) -> None:
+    """The recipe's warm-start dataset: reused when it is there whole, else recorded (a partial
+    one, from an interrupted recording, is deleted first: this job restarts from its beginning,
+    and the episodes are a function of the seed alone), then ``dataset.json`` says what it is."""
+    import grasp_gym  # noqa: F401 - registers BinGrasp
+    from q2opt.recipe import WarmStart
+    from sb3_q2opt import datasets
+
+    root, dataset_id = Path(spec["data_path"]), spec["dataset_id"]
+    warm = WarmStart(
+        episodes=int(spec["episodes"]),
+        epsilon=float(spec["epsilon"]),
+        gradient_steps=0,
+        policy=spec["policy"],
+        seed=int(spec["seed"]),
+    )
+    start, successes = time.time(), None
+    try:
+        dataset = warm.load(dataset_id, data_path=root)
+    except datasets.DatasetError as exc:
+        print(f"{exc}: recording it again", flush=True)
+        shutil.rmtree(root / dataset_id)
+        dataset = None
+    if dataset is None:
+        print(f"recording {dataset_id} under {root} ({spec['workers']} workers)", flush=True)
+        done = {"successes": 0}
+        every = max(1, warm.episodes // 20)
+
+        def on_episode(summary: dict[str, Any]) -> None:
+            done["successes"] = summary["successes"]
+            n = summary["episodes"]
+            if n % every == 0 or n == warm.episodes:
+                rate = summary["successes"] / n
+                print(f"  {n}/{warm.episodes} episodes, success {rate:.2f}", flush=True)
+
+        dataset = warm.record(
+            spec["env"],
+            spec["env_kwargs"],
+            dataset_id,
+            workers=int(spec["workers"]),
+            data_path=root,
+            on_episode=on_episode,
+        )
+        successes = done["successes"]
+    else:
+        print(f"{dataset_id} is under {root} already, whole: reused", flush=True)
+    about = {
+        "dataset_id": dataset_id,
+        "episodes": int(dataset.total_episodes),
+        "steps": int(dataset.total_steps),
+        # None when the dataset was there already (counting would read every episode)
+        "success": None if successes is None else successes / warm.episodes,
+        "wall_s": round(time.time() - start, 1),
+    }
+    _write_text(Path("dataset.json"), json.dumps(about, indent=1) + "\n")
+
+
+WORK = {
+    "train": work_train,
+    "batch_rl": work_batch,
+    "acting": work_acting,
+    "safety": work_safety,
+    "record": work_record,
+}
 
 
 def contact_log(env: Any) -> Any:
@@ -1517,22 +1632,100 @@ def _positive(text: str) -> int:
     return value
 
 
-def _pretrain_config(args: argparse.Namespace, saved: dict[str, Any]) -> dict[str, Any]:
-    """Config's pretrain fields: the flags, else what the ``--out``'s runs were made with."""
-    if args.pretrain is None and (args.data_path or args.pretrain_steps):
-        raise UserError("--data-path and --pretrain-steps need --pretrain DATASET")
-    if args.pretrain is not None:
-        steps = 1000 if args.pretrain_steps is None else args.pretrain_steps
-        return {"pretrain": args.pretrain, "data_path": args.data_path, "pretrain_steps": steps}
-    flags = saved.get("pretrain") or []
-    given = dict(zip(flags[::2], flags[1::2], strict=True))
-    if not given:
-        return {}
-    return {
-        "pretrain": given["--pretrain"],
-        "data_path": given.get("--data-path"),
-        "pretrain_steps": int(given["--pretrain-steps"]),
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def _flag_pairs(flags: Sequence[str]) -> dict[str, str]:
+    return dict(zip(flags[::2], flags[1::2], strict=True))
+
+
+def _pretrain_config(
+    args: argparse.Namespace,
+    saved_train: dict[str, Any] | None,
+    budget: dict[str, Any],
+    obs_mode: str,
+    image_size: int,
+) -> tuple[dict[str, Any], list[str]]:
+    """Config's pretrain fields, and the settings that hold with them: a dataset of the user's
+    (``--pretrain``), the recipe's warm start (``--pretrain-episodes N``; by default the
+    recipe's, q2opt/recipe.py) or none (``--pretrain-episodes 0``). On an ``--out`` that holds
+    runs, what they were made with (one made before the warm start existed had none)."""
+    given = [
+        flag
+        for flag, value in (
+            ("--pretrain", args.pretrain),
+            ("--pretrain-episodes", args.pretrain_episodes),
+            ("--pretrain-steps", args.pretrain_steps),
+            ("--data-path", args.data_path),
+        )
+        if value is not None
+    ]
+    if args.experiment == "batch_rl":
+        if given:
+            raise UserError(f"{given[0]} is for the training experiments, not batch_rl")
+        return {}, []
+    if args.pretrain is not None and args.pretrain_episodes is not None:
+        raise UserError(
+            "--pretrain is a dataset of yours, --pretrain-episodes sizes the recipe's warm "
+            "start: use one"
+        )
+    saved = _flag_pairs((saved_train or {}).get("pretrain") or [])
+    steps = args.pretrain_steps or (int(saved["--pretrain-steps"]) if saved else None)
+    data_path = args.data_path or saved.get("--data-path")
+    if args.pretrain is not None or (
+        saved and args.pretrain_episodes is None and ("warm_start" not in saved_train)
+    ):  # a dataset of the user's: the replay starts with it, the scripted hand-over follows
+        pretrain = args.pretrain or saved["--pretrain"]
+        return {"pretrain": pretrain, "data_path": data_path, "pretrain_steps": steps or 1000}, []
+    from q2opt.recipe import env_recipe  # lazily: it imports torch
+
+    recipe = env_recipe(ENV_ID).warm_start
+    episodes = args.pretrain_episodes
+    if episodes is None and saved_train is not None:
+        episodes = (saved_train.get("warm_start") or {}).get("episodes", 0)
+    if episodes is None:
+        episodes = budget["pretrain_episodes"] or recipe.episodes
+    if episodes == 0:
+        if args.pretrain_steps is not None or args.data_path is not None:
+            raise UserError(
+                "--pretrain-steps and --data-path need a warm start: --pretrain DATASET, or "
+                "--pretrain-episodes N above 0"
+            )
+        return {}, []
+    warm = replace(recipe, episodes=episodes)
+    env = {"obs_mode": obs_mode, "image_size": image_size}  # Config.dataset_env_kwargs
+    fields = {
+        "pretrain": warm.dataset_id(ENV_ID, env),
+        "data_path": data_path,
+        "pretrain_steps": steps or budget["pretrain_steps"] or warm.gradient_steps,
+        "warm_start": {
+            "episodes": warm.episodes,
+            "epsilon": warm.epsilon,
+            "policy": warm.policy,
+            "seed": warm.seed,
+        },
     }
+    return fields, [f"{k}={v}" for k, v in warm.settings.items()]
+
+
+def _saved_batch(saved: dict[str, Any]) -> tuple[str | None, list[str] | None]:
+    """The obs mode and ``--set`` of an ``--out``'s batch_rl runs (None, None: it has none)."""
+    argv = saved.get("batch_rl")
+    if not argv:
+        return None, None
+    obs = argv[argv.index("--obs-mode") + 1] if "--obs-mode" in argv else None
+    if "--set" not in argv:
+        return obs, None
+    rest = argv[argv.index("--set") + 1 :]
+    ends = [i for i, a in enumerate(rest) if a.startswith("--")]
+    return obs, rest[: ends[0] if ends else len(rest)]
 
 
 def parse_args(argv: Sequence[str] | None = None) -> Config:
@@ -1556,7 +1749,7 @@ def parse_args(argv: Sequence[str] | None = None) -> Config:
             "--obs-mode",
             choices=OBS_MODES,
             default=None,
-            help="learn_bingrasp.py's --obs-mode (rgb_proprio)",
+            help="learn_bingrasp.py's --obs-mode (the recipe's: rgb_wrist_proprio)",
         )
         p.add_argument("--timesteps", type=_positive, help="env steps per training run (50000)")
         p.add_argument("--image-size", type=_positive, help="pixels (64)")
@@ -1587,9 +1780,25 @@ def parse_args(argv: Sequence[str] | None = None) -> Config:
             help="training runs start their replay with this Minari dataset and train on it "
             "first (learn_bingrasp.py --pretrain)",
         )
-        p.add_argument("--data-path", default=None, help="where --pretrain's dataset lives")
         p.add_argument(
-            "--pretrain-steps", type=_positive, default=None, help="offline steps first (1000)"
+            "--pretrain-episodes",
+            type=_count,
+            default=None,
+            metavar="N",
+            help="the recipe's warm start: N scripted episodes (20%% random steps), recorded "
+            "once into the --out, start every training's replay (2000; --quick: 3; 0: none)",
+        )
+        p.add_argument(
+            "--data-path",
+            default=None,
+            help="the Minari root of --pretrain's dataset, or where the warm start is recorded "
+            "(<out>/datasets)",
+        )
+        p.add_argument(
+            "--pretrain-steps",
+            type=_positive,
+            default=None,
+            help="offline gradient steps on it first (1000; --quick: 5)",
         )
         p.add_argument("--objects", type=_positive, help="safety: objects per bin (6)")
         p.add_argument("--attempts", type=_positive, help="safety: attempts per round (6)")
@@ -1609,8 +1818,9 @@ def parse_args(argv: Sequence[str] | None = None) -> Config:
     if args.experiment == "plot":
         return Config("plot", out, quick=args.quick)
     # an --out that holds runs already: its settings are the defaults (one --out, one recipe)
-    saved = saved_settings(out)
-    saved = {**saved.get("safety", {}), **saved.get("train", {})}
+    saved_all = saved_settings(out)
+    saved = {**saved_all.get("safety", {}), **saved_all.get("train", {})}
+    batch_obs, batch_set = _saved_batch(saved_all)
 
     def pick(name: str) -> Any:
         value = getattr(args, name)
@@ -1633,10 +1843,21 @@ def parse_args(argv: Sequence[str] | None = None) -> Config:
     risks = []
     if args.experiment in ("risk", "safety"):
         risks = [canonical_risk(r) for r in (args.risks or budget["risks"] or RISKS)]
-    if args.set is not None:
-        settings = recipe_settings([*budget["set"], *args.set])
+    from q2opt.recipe import env_recipe  # lazily: it imports torch
+
+    if args.experiment == "batch_rl":
+        obs_mode = args.obs_mode or batch_obs
     else:
-        settings = saved.get("set") or recipe_settings(budget["set"])
+        obs_mode = args.obs_mode or saved.get("obs_mode")
+    obs_mode = obs_mode or env_recipe(ENV_ID).env_kwargs["obs_mode"]
+    pretrain, warm_set = _pretrain_config(
+        args, saved_all.get("train"), budget, obs_mode, pick("image_size")
+    )
+    saved_set = batch_set if args.experiment == "batch_rl" else saved.get("set")
+    if args.set is not None:
+        settings = recipe_settings([*budget["set"], *warm_set, *args.set])
+    else:
+        settings = saved_set or recipe_settings([*budget["set"], *warm_set])
     return Config(
         experiment=args.experiment,
         out=out,
@@ -1644,7 +1865,7 @@ def parse_args(argv: Sequence[str] | None = None) -> Config:
         quick=args.quick,
         jobs=args.jobs,
         dry_run=args.dry_run,
-        obs_mode=args.obs_mode or saved.get("obs_mode", "rgb_proprio"),
+        obs_mode=obs_mode,
         timesteps=pick("timesteps"),
         image_size=pick("image_size"),
         eval_freq=pick("eval_freq"),
@@ -1656,7 +1877,7 @@ def parse_args(argv: Sequence[str] | None = None) -> Config:
         episodes=pick("episodes"),
         gradient_steps=pick("gradient_steps"),
         settings=settings,
-        **_pretrain_config(args, saved),
+        **pretrain,
         variants=list(dict.fromkeys(variants)),
         risks=list(dict.fromkeys(risks)),
     )

@@ -9,6 +9,7 @@ xdist group so that the pipeline runs once. The rest are plain unit tests of the
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import shutil
 import subprocess
@@ -230,7 +231,13 @@ def test_a_training_records_the_safety_protocol_it_ran(capsys, tmp_path):
         (["variants", "--seeds", "0", "--risks", "cvar(0.4)"], "--risks is for the risk"),
         (["variants", "--seeds", "0", "--set", "kappa"], "settings are KEY=VALUE"),
         (["safety", "--seeds", "0", "--rounds", "0"], "expected an integer >= 1"),
-        (["variants", "--seeds", "0", "--data-path", "d"], "need --pretrain DATASET"),
+        (["variants", "--seeds", "0", "--pretrain-episodes", "0", "--data-path", "d"], "need a w"),
+        (
+            ["variants", "--seeds", "0", "--pretrain", "a/b-v0", "--pretrain-episodes", "3"],
+            "use one",
+        ),
+        (["variants", "--seeds", "0", "--pretrain-episodes", "-1"], "expected an integer >= 0"),
+        (["batch_rl", "--seeds", "0", "--pretrain-episodes", "5"], "not batch_rl"),
         ([], "name an experiment"),
     ],
 )
@@ -271,21 +278,27 @@ def test_recipe_and_obs_mode_reach_learn_bingrasp(tmp_path):
         "exploration_mix": "0.2",
     }
     argv = ["risk", "--seeds", "3", "--risks", "Pow(-2.0)", "--out", str(tmp_path)]
-    cfg = reproduce.parse_args([*argv, "--obs-mode", "rgb_wrist_proprio", "--set", "kappa=0.5"])
-    trains, acting = reproduce.plan(cfg)
+    cfg = reproduce.parse_args([*argv, "--obs-mode", "rgb_proprio", "--set", "kappa=0.5"])
+    (record,), trains, acting = reproduce.plan(cfg)  # the warm start's recording comes first
+    assert record.spec["env_kwargs"] == {"obs_mode": "rgb_proprio", "image_size": 64}
+    assert record.spec["episodes"] == 2000 and all(j.needs == record.outputs for j in trains)
     assert [j.name for j in trains] == ["train Q2F-Opt seed 3", "train Q2F-Opt Pow(-2) seed 3"]
     job = trains[1]
     assert job.folder == tmp_path / "train" / "q2f-pow-2" / "seed3"
     a = job.spec["argv"]
-    assert a[a.index("--obs-mode") + 1] == "rgb_wrist_proprio"
+    assert a[a.index("--obs-mode") + 1] == "rgb_proprio"
     assert a[a.index("--risk") + 1] == "pow(-2)" and a[a.index("--seed") + 1] == "3"
+    assert a[a.index("--pretrain") + 1] == record.spec["dataset_id"]
+    assert "_rgb_proprio_64px_scripted2000_eps20_s0_" in record.spec["dataset_id"]
+    assert a[a.index("--data-path") + 1] == str(tmp_path / "datasets")  # the --out holds it
     settings = a[a.index("--set") + 1 :]
     assert "kappa=0.5" in settings and "kappa=1.0" not in settings
+    assert "exploration_steps=0" in settings and "learning_starts=0" in settings  # no hand-over
     assert "random_binary_probs=(0.5,0.05)" in settings and "exploration_mix=0.2" in settings
     assert a[a.index("--timesteps") + 1] == "50000" and a[a.index("--test-episodes") + 1] == "100"
     assert a[a.index("--checkpoint-freq") + 1] == "5000" and "--resume" in a  # resumable
     assert "--risk" not in trains[0].spec["argv"]  # neutral: the variants run itself
-    assert acting[0].spec["env_kwargs"]["obs_mode"] == "rgb_wrist_proprio"
+    assert acting[0].spec["env_kwargs"]["obs_mode"] == "rgb_proprio"
     assert acting[0].spec["risks"] == ["neutral", "pow(-2)"]  # neutral: the reference row
     safety = reproduce.parse_args(["safety", "--seeds", "0", "--out", str(tmp_path)])
     assert safety.safety_settings() == {"objects": 6, "attempts": 6, "rounds": 5, "seed": 30_000}
@@ -304,6 +317,7 @@ def test_a_training_job_with_a_resumable_checkpoint_is_continued_not_deleted(
     the checkpoint it names is missing, so the resume itself stops with one line)."""
     cfg = reproduce.parse_args(
         ["variants", "--seeds", "0", "--variants", "qtopt", "--quick", "--out", str(tmp_path)]
+        + ["--pretrain-episodes", "0"]  # no dataset to record first
     )
     (job,) = reproduce.plan(cfg)[0]
     checkpoints = job.folder / "qtopt" / "checkpoints"
@@ -375,6 +389,84 @@ def test_pretrain_flags_reach_every_training_run_and_are_remembered_by_the_out(t
     assert cfg.train_settings()["pretrain"][-1] == "runs/cache"
     again = reproduce.parse_args(argv)  # the --out's runs were made with them
     assert again.pretrain_argv() == cfg.pretrain_argv() and again.pretrain_steps == 500
-    plain = reproduce.parse_args(["variants", "--seeds", "0", "--out", str(tmp_path / "new")])
+    plain = reproduce.parse_args(
+        ["variants", "--seeds", "0", "--pretrain-episodes", "0", "--out", str(tmp_path / "new")]
+    )
     assert plain.pretrain_argv() == [] and "pretrain" not in plain.train_settings()
+    assert len(reproduce.plan(plain)) == 1 and "warm_start" not in plain.train_settings()
     assert "--pretrain" not in reproduce.plan(plain)[0][0].spec["argv"]
+
+
+def test_the_recipe_is_q2opt_trains():
+    """reproduce.py's defaults are the recipe of q2opt/recipe.py: its observation, its
+    exploration settings, its warm start (2000 episodes, 1000 offline steps, no hand-over)."""
+    from q2opt.recipe import env_recipe, parse_settings
+
+    cpu = env_recipe(reproduce.ENV_ID)
+    recipe = parse_settings(f"{k}={v}" for k, v in reproduce.RECIPE.items())
+    assert {k: recipe[k] for k in cpu.settings} == dict(cpu.settings)
+    cfg = reproduce.parse_args(["variants", "--seeds", "0", "--out", "unused"])
+    assert cfg.obs_mode == cpu.env_kwargs["obs_mode"] and cfg.image_size == 64
+    assert cfg.warm_start["episodes"] == cpu.warm_start.episodes == 2000
+    assert cfg.pretrain_steps == cpu.warm_start.gradient_steps
+    # the same dataset id as q2opt train's: one recorded by either serves both (--data-path)
+    env = {"obs_mode": cfg.obs_mode, "image_size": 64}
+    assert cfg.pretrain == cpu.warm_start.dataset_id("BinGrasp-v1", env)
+    assert {"exploration_steps=0", "learning_starts=0"} <= set(cfg.settings)
+
+
+def test_an_out_made_before_the_warm_start_keeps_its_settings(tmp_path):
+    """An --out whose settings.json has no warm start (the earlier default: the shoulder view,
+    the scripted hand-over) goes on with what its runs were made with."""
+    old = reproduce.parse_args(
+        ["variants", "--seeds", "0", "--pretrain-episodes", "0", "--obs-mode", "rgb_proprio"]
+        + ["--out", str(tmp_path)]
+    )
+    reproduce.check_settings(tmp_path, "train", old.train_settings())
+    again = reproduce.parse_args(["variants", "--seeds", "0", "1", "--out", str(tmp_path)])
+    assert again.train_settings() == old.train_settings()
+    assert again.warm_start is None and again.obs_mode == "rgb_proprio"
+    assert len(reproduce.plan(again)) == 1  # no recording
+    warm = reproduce.parse_args(["variants", "--seeds", "0", "--out", str(tmp_path / "w")])
+    reproduce.check_settings(tmp_path / "w", "train", warm.train_settings())
+    warm_again = reproduce.parse_args(["risk", "--seeds", "4", "--out", str(tmp_path / "w")])
+    assert warm_again.train_settings() == warm.train_settings()
+    with pytest.raises(reproduce.UserError, match="warm_start"):
+        other = reproduce.parse_args(
+            ["variants", "--seeds", "0", "--pretrain-episodes", "10", "--out", str(tmp_path / "w")]
+        )
+        reproduce.check_settings(tmp_path / "w", "train", other.train_settings())
+
+
+@pytest.mark.slow
+def test_the_warm_start_job_records_reuses_and_redoes_a_partial_dataset(tmp_path, monkeypatch):
+    from sb3_q2opt import datasets
+
+    argv = ["variants", "--seeds", "0", "--quick", "--pretrain-episodes", "2"]
+    cfg = reproduce.parse_args([*argv, "--out", str(tmp_path)])
+    job = reproduce.warm_start_job(cfg)
+    job.folder.mkdir(parents=True)
+    monkeypatch.chdir(job.folder)
+    reproduce.work_record(job.spec)
+    about = json.loads((job.folder / "dataset.json").read_text())
+    root = tmp_path / "datasets"
+    assert about["dataset_id"] == cfg.pretrain and about["episodes"] == 2
+    assert datasets.load(cfg.pretrain, data_path=root).total_episodes == 2
+    assert 0.0 <= about["success"] <= 1.0
+    reproduce.work_record(job.spec)  # there whole: reused, not recorded again
+    assert json.loads((job.folder / "dataset.json").read_text())["success"] is None
+    # an interrupted recording (fewer episodes than asked) is recorded again from the start
+    spec = {**job.spec, "episodes": 3, "dataset_id": "q2opt-recipe/partial-v0"}
+    datasets.collect(
+        "BinGrasp-v1",
+        env_kwargs=spec["env_kwargs"],
+        policy="scripted",
+        epsilon=0.2,
+        episodes=1,
+        dataset_id=spec["dataset_id"],
+        data_path=root,
+        progress_bar=False,
+    )
+    reproduce.work_record(spec)
+    assert datasets.load(spec["dataset_id"], data_path=root).total_episodes == 3
+    assert json.loads((job.folder / "dataset.json").read_text())["episodes"] == 3
