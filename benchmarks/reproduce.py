@@ -9,6 +9,7 @@ interrupted command, or the same command days later with more seeds, continues w
     python benchmarks/reproduce.py safety   --seeds 0 1   --out runs/repro --jobs 2
     python benchmarks/reproduce.py batch_rl --seeds 0 1   --out runs/repro --jobs 2
     python benchmarks/reproduce.py plot                   --out runs/repro
+    python benchmarks/reproduce.py adopt RUN_DIR ...      --out runs/repro   # runs made by hand
     python benchmarks/reproduce.py variants --seeds 0 1 --quick   # tiny budget: runs/repro_quick
 
 The runs use ``q2opt train``'s recipe (q2opt/recipe.py): the wrist view, ``RECIPE``'s settings,
@@ -35,6 +36,8 @@ Experiments (``docs/reproduction.md`` has the paper's claims and numbers beside 
   ``info["high_force_contacts"]`` and ``info["max_contact_force"]``. Trains what is missing.
 - ``batch_rl``: ``benchmarks/batch_rl.py`` once per seed (three datasets x three methods).
 - ``plot``: every table (markdown) and plot (png) from the saved csvs alone, no model needed.
+- ``adopt``: finished ``learn_bingrasp.py`` runs made by hand with the ``--out``'s settings join
+  it as its training jobs of their variant and seed (:func:`adopt` checks the settings).
 
 Rows are mean ± std over seeds (sample std) with a 95% confidence interval from Student's t over
 seeds, mean ± t(0.975, n - 1) · std / sqrt(n): with 2-3 seeds it is wide, and that is the point.
@@ -57,10 +60,12 @@ acting-time distortions), so an ``--out`` copied without its models resumes else
 from __future__ import annotations
 
 import argparse
+import ast
 import csv
 import json
 import math
 import os
+import re
 import runpy
 import shlex
 import shutil
@@ -266,6 +271,7 @@ class Config:
     #: "seed"} (None: none, or a dataset of the user's, ``pretrain``)
     warm_start: dict[str, Any] | None = None
     variants: list[str] = field(default_factory=list)
+    adopt: list[Path] = field(default_factory=list)  # the adopt command's run folders
     risks: list[str] = field(default_factory=list)
 
     def train_settings(self) -> dict[str, Any]:
@@ -771,23 +777,8 @@ def work_train(spec: dict[str, Any]) -> None:
     start = time.time()
     _run_tool(LEARN, spec["argv"])
     saved = json.loads(Path("results.json").read_text())
-    r = saved["results"][0]
-    row = {
-        "key": spec["key"],
-        "variant": spec["variant"],
-        "risk": spec["risk"] or "neutral",
-        "seed": spec["seed"],
-        "test_success": r["test_success"],
-        "test_success_best": r.get("test_success_best", float("nan")),
-        "best_eval": r["best_eval"],
-        "scripted": saved["scripted"],
-        "empty_close": r.get("empty_close", float("nan")),
-        "regrasp": r.get("regrasp", float("nan")),
-        "mean_length": r.get("mean_length", float("nan")),
-        "train_s": r["train_s"],
-        "wall_s": time.time() - start,
-        "run": r["csv"].rsplit("/", 1)[0],
-    }
+    run = saved["results"][0]["csv"].rsplit("/", 1)[0]
+    row = _result_row(spec, saved, time.time() - start, run)
     write_csv(Path("result.csv"), [row])
     here = Path.cwd()
     for then in spec.get("then", []):  # while the model is here (see follow_ups)
@@ -800,6 +791,142 @@ def work_train(spec: dict[str, Any]) -> None:
             print(f"{then['kind']} evaluation after training failed: {exc!r}", flush=True)
         finally:
             os.chdir(here)
+
+
+def _result_row(spec: dict[str, Any], saved: dict[str, Any], wall: float, run: str) -> dict:
+    """A training's ``result.csv`` row from learn_bingrasp.py's results.json (``saved``)."""
+    r = saved["results"][0]
+    return {
+        "key": spec["key"],
+        "variant": spec["variant"],
+        "risk": spec["risk"] or "neutral",
+        "seed": spec["seed"],
+        "test_success": r["test_success"],
+        "test_success_best": r.get("test_success_best", float("nan")),
+        "best_eval": r["best_eval"],
+        "scripted": saved["scripted"],
+        "empty_close": r.get("empty_close", float("nan")),
+        "regrasp": r.get("regrasp", float("nan")),
+        "mean_length": r.get("mean_length", float("nan")),
+        "train_s": r["train_s"],
+        "wall_s": wall,
+        "run": run,
+    }
+
+
+#: learn_bingrasp.py's results.json header (its main()), what :func:`adopt` checks a run by.
+_HEADER = re.compile(
+    r"^(?P<env>\S+) (?P<size>\d+)x(?P=size), (?P<timesteps>\d+) env steps, obs (?P<obs>\S+), "
+    r"Q2Opt defaults \+ (?P<settings>\{.*\}|nothing), seed (?P<seed>\d+); test objects, "
+    r"(?P<test>\d+) episodes(?:; replay started with (?P<pre_n>\S+) episodes of "
+    r"(?P<pre_id>\S+), (?P<pre_steps>\d+) offline gradient steps first)?$"
+)
+
+
+def _effective(settings: dict[str, Any]) -> dict[str, Any]:
+    """``Q2Opt`` settings without those that equal its default now (``acting_critic="average"``
+    given explicitly is the same run as the default's)."""
+    import inspect
+
+    from sb3_q2opt import Q2Opt
+
+    params = inspect.signature(Q2Opt.__init__).parameters
+    return {
+        k: v
+        for k, v in settings.items()
+        if k not in params or params[k].default is inspect.Parameter.empty or params[k].default != v
+    }
+
+
+def adopt(out: Path, run_dir: Path) -> tuple[str, int, Path]:
+    """Join a finished ``learn_bingrasp.py`` run made outside reproduce.py (its ``--out``, or a
+    copy of its csvs: results.json, eval.csv, progress.csv) to ``out`` as the training job of
+    its variant and seed, if its settings are ``out``'s: env, image size, env steps, obs mode,
+    test episodes, ``--set`` settings, and the warm start's size and offline steps (its
+    dataset's id may differ: the header names it, and ``adopted.json`` keeps the header).
+
+    :return: its policy key, seed and new folder
+    :raises UserError: not such a run, other settings, or ``out`` has this run already
+    """
+    from q2opt.recipe import parse_settings  # lazily: it imports torch
+
+    saved = saved_settings(out).get("train")
+    if not saved:
+        raise UserError(
+            f"{out} has no training settings (settings.json): run an experiment there first; "
+            "adopted runs must match its settings"
+        )
+    path = run_dir / "results.json"
+    if not path.is_file():
+        raise UserError(f"{run_dir}: no results.json (a learn_bingrasp.py --out)")
+    data = json.loads(path.read_text())
+    rows = data.get("results") or []
+    match = _HEADER.match(str(data.get("header", "")))
+    if len(rows) != 1 or match is None:
+        raise UserError(
+            f"{path}: not the results of one learn_bingrasp.py run ({len(rows)} runs"
+            + (")" if match else ", header not learn_bingrasp.py's)")
+        )
+    row, m = rows[0], match
+    pre = _flag_pairs(saved.get("pretrain") or [])
+    warm = saved.get("warm_start")
+    theirs = {
+        "env": m["env"],
+        "image_size": int(m["size"]),
+        "timesteps": int(m["timesteps"]),
+        "obs_mode": m["obs"],
+        "test_episodes": int(m["test"]),
+        "set": {} if m["settings"] == "nothing" else ast.literal_eval(m["settings"]),
+        "pretrain_episodes": int(m["pre_n"]) if m["pre_n"] not in (None, "None") else None,
+        "pretrain_steps": int(m["pre_steps"]) if m["pre_steps"] else None,
+    }
+    ours = {
+        **{k: saved[k] for k in ("env", "image_size", "timesteps", "obs_mode", "test_episodes")},
+        "set": parse_settings(saved["set"]),
+        "pretrain_episodes": warm["episodes"] if warm else None,
+        "pretrain_steps": int(pre["--pretrain-steps"]) if pre else None,
+    }
+    if pre and not warm:  # a dataset of the user's: the same one
+        theirs["pretrain"], ours["pretrain"] = m["pre_id"], pre["--pretrain"]
+        theirs.pop("pretrain_episodes"), ours.pop("pretrain_episodes")
+    theirs["set"], ours["set"] = _effective(theirs["set"]), _effective(ours["set"])
+    diff = [f"{k} {theirs[k]!r} there, {ours[k]!r} here" for k in ours if theirs[k] != ours[k]]
+    if theirs["set"] != ours["set"]:  # name the settings that differ, not the whole dicts
+        a, b = theirs["set"], ours["set"]
+        keys = sorted(k for k in set(a) | set(b) if a.get(k, "default") != b.get(k, "default"))
+        diff = [d for d in diff if not d.startswith("set ")]
+        diff += [f"{k}={a.get(k, 'default')!r} there, {b.get(k, 'default')!r} here" for k in keys]
+    if diff:
+        raise UserError(f"{run_dir} was made with other settings than {out}'s: {'; '.join(diff)}")
+    variant, _, risk = str(row["name"]).partition("-")
+    if variant not in VARIANTS:
+        raise UserError(f"{path}: unknown variant {variant!r}")
+    risk = canonical_risk(risk) if risk else None
+    key, seed = run_key(variant, risk), int(m["seed"])
+    folder = out / "train" / slug(key) / f"seed{seed}"
+    if (folder / "result.csv").is_file():
+        raise UserError(f"{out} has {label(key)} seed {seed} already ({_rel(folder)})")
+    name = slug(str(row["name"]))
+    found = {
+        "eval.csv": [run_dir / str(row.get("csv", "")), run_dir / "eval.csv"],
+        "logs/progress.csv": [run_dir / name / "logs" / "progress.csv", run_dir / "progress.csv"],
+        "model.zip": [run_dir / name / "model.zip"],
+        "best_model.zip": [run_dir / name / "best_model.zip"],
+    }
+    run = folder / slug(key)
+    for target, sources in found.items():
+        source = next((p for p in sources if p.is_file()), None)
+        if source is None and target == "eval.csv":
+            raise UserError(f"{run_dir}: no eval.csv (its learning curve)")
+        if source is not None:
+            (run / target).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(source, run / target)
+    shutil.copy2(path, folder / "results.json")
+    about = {"adopted_from": str(run_dir), "header": data["header"]}
+    _write_text(folder / "adopted.json", json.dumps(about, indent=1) + "\n")
+    spec = {"key": key, "variant": variant, "risk": risk, "seed": seed}
+    write_csv(folder / "result.csv", [_result_row(spec, data, float("nan"), slug(key))])
+    return key, seed, folder
 
 
 def work_batch(spec: dict[str, Any]) -> None:
@@ -1810,6 +1937,12 @@ def parse_args(argv: Sequence[str] | None = None) -> Config:
             help="batch_rl: offline steps per method (--timesteps)",
         )
     sub.add_parser("plot", parents=[common], help="tables and plots from the saved csvs")
+    a = sub.add_parser(
+        "adopt",
+        parents=[common],
+        help="join finished learn_bingrasp.py runs with the --out's settings to it",
+    )
+    a.add_argument("runs", nargs="+", type=Path, metavar="RUN_DIR", help="learn_bingrasp --outs")
     args = parser.parse_args(argv)
     if args.experiment is None:
         raise UserError(f"name an experiment: {', '.join(EXPERIMENTS)} or plot (see --help)")
@@ -1817,6 +1950,8 @@ def parse_args(argv: Sequence[str] | None = None) -> Config:
     out = Path(args.out or ("runs/repro_quick" if args.quick else "runs/repro"))
     if args.experiment == "plot":
         return Config("plot", out, quick=args.quick)
+    if args.experiment == "adopt":
+        return Config("adopt", out, quick=args.quick, adopt=list(args.runs))
     # an --out that holds runs already: its settings are the defaults (one --out, one recipe)
     saved_all = saved_settings(out)
     saved = {**saved_all.get("safety", {}), **saved_all.get("train", {})}
@@ -1899,6 +2034,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                 (cfg.out / d).is_dir() for d in ("train", "acting", "safety", "batch_rl")
             ):
                 raise UserError(f"no results under {cfg.out} (run an experiment first)")
+            for path in report(cfg.out):
+                print(f"wrote {_rel(path)}")
+            return 0
+        if cfg.experiment == "adopt":
+            for run_dir in cfg.adopt:
+                key, seed, folder = adopt(cfg.out, run_dir)
+                print(f"adopted {label(key)} seed {seed}: {_rel(run_dir)} -> {_rel(folder)}")
             for path in report(cfg.out):
                 print(f"wrote {_rel(path)}")
             return 0

@@ -470,3 +470,64 @@ def test_the_warm_start_job_records_reuses_and_redoes_a_partial_dataset(tmp_path
     reproduce.work_record(spec)
     assert datasets.load(spec["dataset_id"], data_path=root).total_episodes == 3
     assert json.loads((job.folder / "dataset.json").read_text())["episodes"] == 3
+
+
+def _learn_bingrasp_run(folder: Path, cfg, seed: int, name: str = "q2r", **changes) -> Path:
+    """A finished learn_bingrasp.py --out as it writes it (no training): results.json with its
+    header for ``cfg``'s settings (``changes`` to them), <name>/eval.csv, <name>/logs/."""
+    from q2opt.recipe import parse_settings
+
+    settings = {**parse_settings(cfg.settings), **changes}
+    header = (
+        f"BinGrasp-v1 {cfg.image_size}x{cfg.image_size}, {cfg.timesteps} env steps, obs "
+        f"{cfg.obs_mode}, Q2Opt defaults + {settings}, seed {seed}; test objects, "
+        f"{cfg.test_episodes} episodes; replay started with {cfg.warm_start['episodes']} episodes "
+        f"of probe/elsewhere-v0, {cfg.pretrain_steps} offline gradient steps first"
+    )
+    row = {"name": name, "test_success": 0.47, "test_success_best": 0.4, "best_eval": 0.55}
+    row |= {"empty_close": 0.3, "regrasp": 0.9, "mean_length": 9.0, "train_s": 100.0}
+    row["csv"] = f"{name}/eval.csv"
+    (folder / name / "logs").mkdir(parents=True)
+    (folder / "results.json").write_text(
+        json.dumps({"header": header, "scripted": 0.34, "results": [row]})
+    )
+    (folder / name / "eval.csv").write_text(
+        "timesteps,success_rate,mean_reward,episodes,wall_s\n2500,0.3,0.2,20,1\n5000,0.5,0.4,20,2\n"
+    )
+    (folder / name / "logs" / "progress.csv").write_text(
+        "time/total_timesteps,time/episodes\n2500,200\n5000,410\n"
+    )
+    return folder
+
+
+def test_adopt_joins_a_run_made_by_hand_with_the_same_settings(tmp_path, capsys):
+    out = tmp_path / "out"
+    argv = ["variants", "--seeds", "0", "--timesteps", "5000", "--out", str(out)]
+    cfg = reproduce.parse_args(argv)
+    code, _, err = _run(capsys, ["adopt", str(tmp_path), "--out", str(out)])
+    assert code == 2 and err.count("\n") == 1 and "has no training settings" in err
+    reproduce.check_settings(out, "train", cfg.train_settings())
+    run = _learn_bingrasp_run(tmp_path / "run", cfg, seed=3, acting_critic="average")  # = default
+    code, stdout, err = _run(capsys, ["adopt", str(run), "--out", str(out)])
+    assert code == 0, err
+    assert "adopted Q2R-Opt seed 3" in stdout and "tables/variants.md" in stdout
+    (row,) = reproduce.read_csv(out / "train" / "q2r" / "seed3" / "result.csv")
+    assert (row["key"], row["seed"], row["test_success"], row["scripted"]) == (
+        "q2r",
+        "3",
+        "0.47",
+        "0.34",
+    )
+    assert (out / "train" / "q2r" / "seed3" / "q2r" / "logs" / "progress.csv").is_file()
+    rows = _table_rows(out / "tables" / "variants.md")
+    assert rows[0][:3] == ["Q2R-Opt", "1", "0.470 (1 seed)"]
+    # twice, other settings, not a run: one line each, nothing changed
+    code, _, err = _run(capsys, ["adopt", str(run), "--out", str(out)])
+    assert code == 2 and "has Q2R-Opt seed 3 already" in err
+    other = _learn_bingrasp_run(tmp_path / "other", cfg, seed=4, gradient_steps=2)
+    code, _, err = _run(capsys, ["adopt", str(other), "--out", str(out)])
+    assert code == 2 and err.count("\n") == 1
+    assert "other settings" in err and "gradient_steps=2 there, 'default' here" in err
+    code, _, err = _run(capsys, ["adopt", str(tmp_path / "nothing"), "--out", str(out)])
+    assert code == 2 and "no results.json" in err
+    assert sorted(p.name for p in (out / "train").glob("*/seed*")) == ["seed3"]
