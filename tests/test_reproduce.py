@@ -206,17 +206,23 @@ def test_other_settings_in_the_same_out_are_refused(pipeline, capsys):
     assert err.count("\n") == 1 and "timesteps 60 there, 300 now" in err
 
 
-@pytest.mark.slow
-def test_a_training_records_the_safety_protocol_it_ran(capsys, tmp_path):
+def test_a_training_records_the_safety_protocol_it_ran(capsys, tmp_path, monkeypatch):
     # a variants training evaluates its model under the safety protocol (follow_ups): a later
     # safety command with another protocol would mix two protocols in one table, so it is refused
+    # (the jobs themselves are not run here: the follow-ups are in the pipeline's tests)
+    ran = []
+    monkeypatch.setattr(reproduce, "run_jobs", lambda phases, *a, **k: ran.append(phases) or True)
     argv = ["variants", "--seeds", "0", "--variants", "qtopt", "--quick", "--out", str(tmp_path)]
     code, _, _ = _run(capsys, argv)
-    assert code == 0 and (tmp_path / "safety" / "seed0" / "qtopt.csv").is_file()
+    assert code == 0 and ran
+    ((train,),) = [p for p in ran[0] if p[0].spec["kind"] == "train"]
+    assert train.spec["then"][0]["kind"] == "safety"  # the training's own follow-up
+    assert reproduce.saved_settings(tmp_path)["safety"]["rounds"] == 1
     argv = ["safety", "--seeds", "0", "--variants", "qtopt", "--quick", "--rounds", "3"]
     code, stdout, err = _run(capsys, [*argv, "--out", str(tmp_path)])
     assert code == 2 and stdout == "" and err.count("\n") == 1
     assert "holds safety runs made with other settings (rounds 1 there, 3 now)" in err
+    assert len(ran) == 1
 
 
 @pytest.mark.parametrize(
