@@ -71,7 +71,9 @@ __all__ = ["CliError", "ENV_INFO_KEY", "MAIN_JOB", "build_parser", "default_thre
 # Defaults of the README's main job: small enough for a 2-core CPU in a few minutes.
 MAIN_JOB = {
     "env": "BinGrasp-v1",
-    "variant": "qtopt",  # CEM over one value per action: ~1.5x Q2F-Opt's env steps/s here
+    # Q2R-Opt: as fast as QT-Opt here (~1.5x Q2F-Opt's env steps/s) and, over four seeds of
+    # this job, the steadiest (0.22-0.26, where QT-Opt's ranged 0.00-0.28; docs/results.md 1n)
+    "variant": "q2r",
     "timesteps": 1000,
     "pretrain_episodes": 200,  # the recipe's warm start, a tenth of it
     "pretrain_steps": 500,

@@ -151,7 +151,7 @@ def test_main_job_is_the_default(monkeypatch, capsys):
     assert "running the main job" in capsys.readouterr().out
     job = cli.MAIN_JOB
     assert (seen["timesteps"], seen["image_size"]) == (job["timesteps"], 64)
-    assert seen["variant"] == job["variant"] == "qtopt"
+    assert seen["variant"] == job["variant"] == "q2r"
     assert cli.build_parser().parse_args(["train"]).variant == "q2f"  # train's own default
     assert (seen["pretrain_episodes"], seen["pretrain_steps"]) == (
         job["pretrain_episodes"],
