@@ -18,8 +18,9 @@ the env lives here, in the app layer that knows both packages. For BinGrasp (doc
   terminate with probability 0.05 (not 0.5) so that exploration does not end half the episodes
   (issue 11, item 3).
 
-Q2F-Opt with this recipe grasps 0.51 ± 0.12 of the unseen objects over seven draws at 10 000
-online steps, Q2R-Opt 0.52 ± 0.07 over three, against the scripted teacher's 0.34-0.39.
+At 10 000 online steps, over seeds 0-2, this recipe grasps 0.57 ± 0.09 of the unseen objects
+with Q2F-Opt, 0.52 ± 0.07 with Q2R-Opt and 0.38 ± 0.16 with QT-Opt, against the scripted
+teacher's 0.34-0.39 (docs/reproduction.md, experiment 1).
 ``--preset paper`` is the paper's: its settings, its observation, no warm start.
 """
 
