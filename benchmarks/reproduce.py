@@ -1989,10 +1989,12 @@ def parse_args(argv: Sequence[str] | None = None) -> Config:
         args, saved_all.get("train"), budget, obs_mode, pick("image_size")
     )
     saved_set = batch_set if args.experiment == "batch_rl" else saved.get("set")
+    # the budget's settings after the warm start's: --quick keeps its 30 scripted steps (the
+    # warm start's path is checked all the same, at the cost of the budget it had before)
     if args.set is not None:
-        settings = recipe_settings([*budget["set"], *warm_set, *args.set])
+        settings = recipe_settings([*warm_set, *budget["set"], *args.set])
     else:
-        settings = saved_set or recipe_settings([*budget["set"], *warm_set])
+        settings = saved_set or recipe_settings([*warm_set, *budget["set"]])
     return Config(
         experiment=args.experiment,
         out=out,
