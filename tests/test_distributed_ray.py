@@ -80,26 +80,27 @@ def _check_accounting(run):
     return ids
 
 
-class KillAt(BaseCallback):
-    """Kill one actor of the running ``run`` once, after ``at`` env steps (Ray restarts it);
-    the learner once it has written a checkpoint too (it starts beside the collectors, which
-    may run ahead of it by the rate limiter's slack)."""
+class KillInTurn(BaseCallback):
+    """Kill one actor of each role of the running ``run``, one role after the other, the next
+    ``every`` env steps after the last (Ray restarts each); the learner only once it has written
+    a checkpoint (it starts beside the collectors, which may run ahead of it by the rate
+    limiter's slack). One run survives all four losses, so the system is started once."""
 
-    def __init__(self, run, role: str, at: int = 150):
+    def __init__(self, run, roles, first: int = 100, every: int = 120):
         super().__init__()
-        self.run, self.role, self.at, self.killed_at = run, role, at, None
-
-    def _due(self) -> bool:
-        if self.run.num_timesteps < self.at:
-            return False
-        return self.role != "learner" or checkpoint_path(self.run.run_dir).is_file()
+        self.run, self.roles, self.due_at = run, list(roles), first
+        self.every, self.killed_at = every, {}
 
     def _on_step(self) -> bool:
-        if self.killed_at is None and self._due():
-            actor = self.run.actors[self.role]
-            actor = actor[0] if isinstance(actor, list) else actor
-            ray.kill(actor, no_restart=False)
-            self.killed_at = self.run.num_timesteps
+        if not self.roles or self.run.num_timesteps < self.due_at:
+            return True
+        role = self.roles[0]
+        if role == "learner" and not checkpoint_path(self.run.run_dir).is_file():
+            return True
+        actor = self.run.actors[role]
+        ray.kill(actor[0] if isinstance(actor, list) else actor, no_restart=False)
+        self.killed_at[self.roles.pop(0)] = self.run.num_timesteps
+        self.due_at = self.run.num_timesteps + self.every
         return True
 
 
@@ -127,26 +128,24 @@ def test_smoke_two_collectors_accounting_and_an_ordinary_model(tmp_path):
         assert field in last
 
 
-@pytest.mark.parametrize("role", ["collectors", "updaters", "learner", "replay"])
-def test_a_killed_role_restarts_and_loses_at_most_what_the_table_says(tmp_path, role):
-    run = _run(tmp_path, collectors=2, bellman_updaters=2 if role == "updaters" else 1)
-    kill = KillAt(run, role)
-    run.learn(500, callback=kill, log_interval=1e9)
-    assert kill.killed_at is not None and run.num_timesteps >= 500
+def test_each_killed_role_restarts_and_loses_at_most_what_the_table_says(tmp_path):
+    # one run, each role killed in turn (DESIGN.md's table of what a loss may cost): a collector
+    # comes back as a new incarnation with new episode ids, an updater and the learner restart
+    # (the learner from its last checkpoint), the replay is rebuilt from the episode database
+    run = _run(tmp_path, collectors=2, bellman_updaters=2)
+    kill = KillInTurn(run, ["collectors", "updaters", "learner", "replay"])
+    run.learn(620, callback=kill, log_interval=1e9)
+    assert list(kill.killed_at) == ["collectors", "updaters", "learner", "replay"], kill.killed_at
+    assert run.num_timesteps >= 620
     stats = run.stats
     _check_accounting(run)  # exactly once: nothing acknowledged was lost or doubled
-    if role == "collectors":
-        assert stats["incarnations"]["collector-0"] == 1  # a new incarnation, new episode ids
-        ids = _database(run).episode_ids()
-        assert any(inc == 1 for c, inc, _ in ids if c == 0)
-    elif role == "updaters":
-        assert stats["incarnations"]["updater-0"] == 1
-    elif role == "learner":
-        assert stats["incarnations"]["learner"] == 1
-        assert stats["restored_at"] is not None and stats["restored_at"] % 50 == 0
-        assert stats["gradient_steps"] > stats["restored_at"]
-    else:
-        assert stats["rebuilt_from_database"] > 0
+    assert stats["incarnations"]["collector-0"] == 1
+    assert any(inc == 1 for c, inc, _ in _database(run).episode_ids() if c == 0)
+    assert stats["incarnations"]["updater-0"] == 1
+    assert stats["incarnations"]["learner"] == 1
+    assert stats["restored_at"] is not None and stats["restored_at"] % 50 == 0
+    assert stats["gradient_steps"] > stats["restored_at"]
+    assert stats["rebuilt_from_database"] > 0
 
 
 def test_a_crashing_env_inside_a_collector_is_rebuilt(tmp_path):
