@@ -104,15 +104,24 @@ class KillInTurn(BaseCallback):
         return True
 
 
-def test_smoke_two_collectors_accounting_and_an_ordinary_model(tmp_path):
-    run = _run(tmp_path, collectors=2, bellman_updaters=1)
+def test_smoke_two_collectors_accounting_recycling_and_an_ordinary_model(tmp_path):
+    # the collectors' processes are also restarted every 40 episodes (planned, not faults):
+    # about 100 episodes each, so each one acts in three processes
+    run = _run(tmp_path, collectors=2, bellman_updaters=1, restart_collectors_every=40)
     lines: list[str] = []
     model = run.learn(400, log_interval=1e9, progress_lines=lines.append)
     stats = run.stats
     assert run.num_timesteps >= 400 and model.num_timesteps == run.num_timesteps
     assert stats["gradient_steps"] > 50 and stats["weights_version"] > 3
-    ids = _check_accounting(run)
+    ids = _check_accounting(run)  # every acknowledged episode exactly once, across recycles
     assert {c for c, _, _ in ids} == {0, 1}  # both collectors' episodes arrived
+    assert stats["collector_recycles"] >= 2 and stats["restarts_collector"] == 0
+    assert stats["incarnations"]["collector-0"] >= 2
+    assert len({inc for c, inc, _ in ids if c == 0}) >= 3  # new processes, new episode ids
+    per_process = {}
+    for c, inc, _ in ids:
+        per_process[c, inc] = per_process.get((c, inc), 0) + 1
+    assert max(per_process.values()) <= 40 + 1  # at most one call's episodes past N
     achieved = stats["sampled"] / stats["inserted"]
     assert 0.5 * run.limiter.samples_per_insert < achieved < 1.5 * run.limiter.samples_per_insert
     model.save(tmp_path / "model")
@@ -153,23 +162,6 @@ def test_a_crashing_env_inside_a_collector_is_rebuilt(tmp_path):
     run.learn(200, log_interval=1e9)
     assert run.stats["env_errors"] >= 3
     _check_accounting(run)
-
-
-def test_collectors_restarted_every_n_episodes_are_new_processes_and_lose_nothing(tmp_path):
-    run = _run(tmp_path, restart_collectors_every=40)
-    run.learn(300, log_interval=1e9)
-    stats = run.stats
-    _check_accounting(run)  # every acknowledged episode exactly once
-    assert stats["collector_recycles"] >= 2 and stats["restarts_collector"] == 0
-    ids = _database(run).episode_ids()
-    incarnations = sorted({inc for _, inc, _ in ids})
-    assert len(incarnations) >= 3 and stats["incarnations"]["collector-0"] >= 2
-    per_process = {inc: sum(1 for _, i, _ in ids if i == inc) for inc in incarnations}
-    assert max(per_process.values()) <= 40 + 1  # at most one call's episodes past N
-    with pytest.raises(ValueError, match="restart_collectors_every"):
-        _run(tmp_path, inline=True, restart_collectors_every=10)
-    with pytest.raises(ValueError, match="restart_collectors_every"):
-        _run(tmp_path, restart_collectors_every=0)
 
 
 def test_resume_continues_counts_weights_and_replay(tmp_path):
@@ -279,6 +271,10 @@ def test_bad_input_gets_one_line(tmp_path):
         DistributedQ2Opt("MlpPolicy", REACH_ID, bellman_updaters=0, **SETTINGS)
     with pytest.raises(ValueError, match="NoSuchEnv-v9"):
         DistributedQ2Opt("MlpPolicy", "NoSuchEnv-v9", **SETTINGS)
+    with pytest.raises(ValueError, match="restart_collectors_every"):
+        _run(tmp_path, inline=True, restart_collectors_every=10)
+    with pytest.raises(ValueError, match="restart_collectors_every"):
+        _run(tmp_path, restart_collectors_every=0)
     assert not (tmp_path / "run").exists()
 
 
