@@ -1373,9 +1373,9 @@ def table_acting(out: Path, runs: dict[str, list[dict[str, Any]]]) -> str | None
         "(so its neutral row repeats experiment 2's neutral score). " + CI_NOTE,
         "",
         "| distortion at acting time | attitude | seeds | test success | 95% CI (t) | "
-        "episode length | high-force contacts / episode | trained with it (experiment 2) | "
-        "paper, sim, trained with it |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "episode length | high-force contacts / episode | vs neutral, same episodes | "
+        "trained with it (experiment 2) | paper, sim, trained with it |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for risk in ordered(found, RISKS):
         per_seed = found[risk]
@@ -1389,9 +1389,40 @@ def table_acting(out: Path, runs: dict[str, list[dict[str, Any]]]) -> str | None
         paper = PAPER_SIM.get(key)
         lines.append(
             f"| {risk} | {_attitude(risk)} | {s.n} | {s.pm()} | {s.ci()} | {length.pm(1)} | "
-            f"{hf.pm(2)} | {trained.pm()} | {_num(paper[0]) if paper else '—'} |"
+            f"{hf.pm(2)} | {paired_vs_neutral(found, risk)} | {trained.pm()} | "
+            f"{_num(paper[0]) if paper else '—'} |"
         )
+    lines += [
+        "",
+        "*vs neutral, same episodes*: the episodes (over every seed, matched by reset seed) that "
+        "this distortion grasped and the neutral one did not (+), and the reverse (−), with the "
+        "exact McNemar p-value (two-sided binomial test on those two counts): with one seed, the "
+        "paired test that the per-seed CI cannot give.",
+    ]
     return "\n".join(lines)
+
+
+def paired_vs_neutral(found: dict[str, dict[int, list[dict[str, str]]]], risk: str) -> str:
+    """``+won / −lost, p P``: episodes of ``risk`` against the neutral row's, matched by seed and
+    reset seed; p is the exact McNemar test (``scipy.stats.binomtest`` on the discordant
+    pairs). "—" for neutral itself or where no episode matches."""
+    if risk == "neutral" or "neutral" not in found:
+        return "—"
+    won = lost = matched = 0
+    for seed, rows in found[risk].items():
+        neutral = {r["reset_seed"]: _float(r["success"]) for r in found["neutral"].get(seed, [])}
+        for r in rows:
+            if r["reset_seed"] in neutral:
+                mine, theirs = _float(r["success"]) > 0, neutral[r["reset_seed"]] > 0
+                won += mine and not theirs
+                lost += theirs and not mine
+                matched += 1
+    if not matched:
+        return "—"
+    from scipy.stats import binomtest
+
+    p = binomtest(won, won + lost, 0.5).pvalue if won + lost else 1.0
+    return f"+{won} / −{lost}, p {p:.2f}"
 
 
 def _safety_stats(rows_by_seed: dict[int, list[dict[str, str]]]) -> dict[str, Stat]:

@@ -351,6 +351,43 @@ def test_stats_are_mean_std_and_a_t_interval():
     assert reproduce.Stat([]).pm() == "—"
 
 
+def test_acting_table_pairs_each_distortion_with_neutral_on_the_same_episodes(tmp_path):
+    # seed 0: episodes 10..19; neutral grasps 10-14, cvar(0.4) grasps 12-19 (+5 / -2);
+    # seed 1: only reset seed 30 matches neutral's, and both grasp it
+    def rows(risk, seeds, grasped):
+        return [
+            {
+                "risk": risk,
+                "episode": k,
+                "reset_seed": r,
+                "success": int(r in grasped),
+                "length": 5,
+                "high_force_contacts": 0,
+            }
+            for k, r in enumerate(seeds)
+        ]
+
+    for seed, name, risk, seeds, grasped in [
+        (0, "neutral", "neutral", range(10, 20), range(10, 15)),
+        (0, "cvar0.4", "cvar(0.4)", range(10, 20), range(12, 20)),
+        (1, "neutral", "neutral", [30], [30]),
+        (1, "cvar0.4", "cvar(0.4)", [30, 31], [30, 31]),
+        (2, "wang0.75", "wang(0.75)", [40], []),  # no neutral row for seed 2
+    ]:
+        (tmp_path / "acting" / f"seed{seed}").mkdir(parents=True, exist_ok=True)
+        reproduce.write_csv(
+            tmp_path / "acting" / f"seed{seed}" / f"{name}.csv", rows(risk, seeds, grasped)
+        )
+    found = reproduce.load_episodes(tmp_path / "acting")
+    # exact two-sided binomial test on 5 vs 2: 2 * (1 + 7 + 21) / 2**7 = 0.453125
+    assert reproduce.paired_vs_neutral(found, "cvar(0.4)") == "+5 / −2, p 0.45"
+    assert reproduce.paired_vs_neutral(found, "neutral") == "—"
+    assert reproduce.paired_vs_neutral(found, "wang(0.75)") == "—"
+    table = reproduce.table_acting(tmp_path, {})
+    row = next(r for r in table.splitlines() if r.startswith("| cvar(0.4) |"))
+    assert "| +5 / −2, p 0.45 |" in row and "vs neutral, same episodes" in table
+
+
 def test_names_and_labels():
     assert reproduce.canonical_risk(" CVaR(0.40) ") == "cvar(0.4)"
     assert reproduce.run_key("q2f", "neutral") == "q2f"
