@@ -86,7 +86,7 @@ class KillInTurn(BaseCallback):
     a checkpoint (it starts beside the collectors, which may run ahead of it by the rate
     limiter's slack). One run survives all four losses, so the system is started once."""
 
-    def __init__(self, run, roles, first: int = 100, every: int = 120):
+    def __init__(self, run, roles, first: int = 100, every: int = 100):
         super().__init__()
         self.run, self.roles, self.due_at = run, list(roles), first
         self.every, self.killed_at = every, {}
