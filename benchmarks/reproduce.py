@@ -1663,12 +1663,13 @@ def plot_safety(out: Path, path: Path) -> bool:
     )
     for ax, (column, title) in zip(axes, columns, strict=True):
         means = [s[column].mean for s in stats]
-        errs = [0.0 if math.isnan(s[column].std) else s[column].std for s in stats]
+        # one seed has no spread: no error bar rather than a bar of zero width
+        errs = [s[column].std for s in stats]
         colors = [_attitude_color(n) for n in names]
-        ax.bar(range(len(names)), means, yerr=errs, color=colors, capsize=3)
-        ax.set_xticks(
-            range(len(names)), [label(n) for n in names], rotation=45, ha="right", fontsize=7
-        )
+        ax.bar(range(len(names)), means, color=colors)
+        ax.errorbar(range(len(names)), means, yerr=errs, fmt="none", ecolor="k", capsize=3)
+        ticks = [f"{label(n)} (n={s[column].n})" for n, s in zip(names, stats, strict=True)]
+        ax.set_xticks(range(len(names)), ticks, rotation=45, ha="right", fontsize=7)
         ax.set_title(title, fontsize=9)
         ax.grid(alpha=0.3, axis="y")
     fig.suptitle(
