@@ -12,7 +12,9 @@ the contacts can be put on one kind of motion:
 - ``open, other``: open, level or up.
 
 For each kind: its share of the steps, its share of the high-force steps, the high-force rate per
-step and the mean ``max_contact_force``.
+step and the mean ``max_contact_force``. Then: success among the episodes whose first close was
+above the threshold ("pressed"), at or below it ("light"), and those with no close before the
+last step, which tells whether pressing at the close pays.
 
     python benchmarks/contact_probe.py scripted runs/repro10k/train/q2f/seed2/q2f/model.zip \\
         --obs-mode rgb_wrist_proprio --episodes 30
@@ -65,6 +67,20 @@ def tally(episodes: list, threshold: float) -> dict[str, dict[str, float]]:
     return out
 
 
+def success_by_close_force(episodes: list, threshold: float) -> dict[str, tuple[int, int]]:
+    """(successes, episodes) among the episodes whose first close was above ``threshold``
+    ("pressed"), at or below it ("light"), and those that never closed before the last step."""
+    out = {"pressed": [0, 0], "light": [0, 0], "no close": [0, 0]}
+    for ep in episodes:
+        kinds = step_kinds(ep.actions, ep.terminations)
+        forces = [float(i["max_contact_force"]) for i in ep.infos[1:]]
+        first = next((f for k, f in zip(kinds, forces, strict=True) if k == "closing"), None)
+        key = "no close" if first is None else ("pressed" if first > threshold else "light")
+        out[key][0] += bool(ep.infos[-1].get("is_success"))
+        out[key][1] += 1
+    return {k: (v[0], v[1]) for k, v in out.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("policies", nargs="+", help="'scripted' or saved Q2Opt models (.zip)")
@@ -110,6 +126,13 @@ def main() -> None:
                 f"| {kind} | {c['steps'] / steps:.2f} | {c['high'] / max(high, 1):.2f} | "
                 f"{c['high'] / c['steps']:.2f} | {c['force'] / c['steps']:.0f} |"
             )
+        by_close = success_by_close_force(episodes, threshold)
+        print(
+            "success by the first close's force: "
+            + ", ".join(
+                f"{k} {w}/{n}" + (f" ({w / n:.2f})" if n else "") for k, (w, n) in by_close.items()
+            )
+        )
     env.close()
 
 
