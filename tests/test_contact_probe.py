@@ -71,3 +71,28 @@ def test_a_real_scripted_episode_has_one_kind_per_step():
     counts = contact_probe.tally([ep], env.unwrapped.high_force_threshold)
     assert sum(c["steps"] for c in counts.values()) == len(ep.actions)
     env.close()
+
+
+def test_success_is_split_by_the_first_close_force():
+    def episode(kinds_forces, success):
+        acts = {"down": _action(-1, False), "close": _action(-1, True), "stop": _action(0, True)}
+        names = [k for k, _ in kinds_forces]
+        return SimpleNamespace(
+            actions=np.array([acts[k] for k in names]),
+            terminations=np.array([k == "stop" for k in names]),
+            infos=[{}]
+            + [{"max_contact_force": f} for _, f in kinds_forces[:-1]]
+            + [{"max_contact_force": kinds_forces[-1][1], "is_success": success}],
+        )
+
+    episodes = [
+        episode([("down", 5.0), ("close", 90.0), ("stop", 10.0)], True),  # pressed, grasped
+        episode([("down", 5.0), ("close", 20.0), ("stop", 10.0)], False),  # light, missed
+        episode([("close", 60.0), ("stop", 10.0)], False),  # pressed, missed
+        episode([("down", 5.0), ("stop", 99.0)], True),  # closes only with the stop
+    ]
+    assert contact_probe.success_by_close_force(episodes, 50.0) == {
+        "pressed": (1, 2),
+        "light": (0, 1),
+        "no close": (1, 1),
+    }
