@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 import grasp_gym  # noqa: F401 - registers BinGrasp-v1
-from q2opt.evaluation import evaluate
+from q2opt.evaluation import evaluate, success_rate
 from sb3_q2opt import Q2Opt
 from sb3_q2opt.protocol import make_named_policy
 
@@ -76,7 +76,7 @@ def success_by_close_force(episodes: list, threshold: float) -> dict[str, tuple[
         forces = [float(i["max_contact_force"]) for i in ep.infos[1:]]
         first = next((f for k, f in zip(kinds, forces, strict=True) if k == "closing"), None)
         key = "no close" if first is None else ("pressed" if first > threshold else "light")
-        out[key][0] += bool(ep.infos[-1].get("is_success"))
+        out[key][0] += bool(ep.success)
         out[key][1] += 1
     return {k: (v[0], v[1]) for k, v in out.items()}
 
@@ -108,7 +108,7 @@ def main() -> None:
         counts = tally(episodes, threshold)
         steps = sum(c["steps"] for c in counts.values())
         high = sum(c["high"] for c in counts.values())
-        success = np.mean([bool(e.infos[-1].get("is_success")) for e in episodes])
+        success = success_rate(episodes)
         print(
             f"\n{name}: success {success:.2f}, {steps / len(episodes):.1f} steps/episode, "
             f"{high / steps:.2f} high-force contacts per step"

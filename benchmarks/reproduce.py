@@ -2019,8 +2019,8 @@ def parse_args(argv: Sequence[str] | None = None) -> Config:
         args, saved_all.get("train"), budget, obs_mode, pick("image_size")
     )
     saved_set = batch_set if args.experiment == "batch_rl" else saved.get("set")
-    # the budget's settings after the warm start's: --quick keeps its 30 scripted steps (the
-    # warm start's path is checked all the same, at the cost of the budget it had before)
+    # the budget's settings after the warm start's, so that --quick's 30 scripted steps and
+    # learning from step 20 override the warm start's 0 and 0 (its dataset is still loaded)
     if args.set is not None:
         settings = recipe_settings([*warm_set, *budget["set"], *args.set])
     else:

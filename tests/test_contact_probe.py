@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import importlib.util
 from pathlib import Path
-from types import SimpleNamespace
 
 import gymnasium as gym
 import numpy as np
@@ -13,6 +12,7 @@ import numpy as np
 import grasp_gym  # noqa: F401 - registers BinGrasp-v1
 from q2opt.evaluation import evaluate
 from sb3_q2opt.protocol import make_named_policy
+from sb3_q2opt.rollout import Episode
 
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "contact_probe.py"
 _spec = importlib.util.spec_from_file_location("contact_probe", _PATH)
@@ -22,6 +22,18 @@ _spec.loader.exec_module(contact_probe)
 
 def _action(dz: float, close: bool) -> list[float]:
     return [0.0, 0.0, dz, 0.0, 1.0 if close else -1.0, -1.0]
+
+
+def _episode(actions, terminations, step_infos) -> Episode:
+    """A finished episode of rollout.Episode's layout: the reset's info, then each step's."""
+    n = len(actions)
+    return Episode(
+        actions=np.asarray(actions),
+        rewards=np.zeros(n),
+        terminations=np.asarray(terminations),
+        truncations=np.zeros(n, bool),
+        infos=[{}, *step_infos],
+    )
 
 
 def test_each_step_gets_its_kind():
@@ -51,11 +63,7 @@ def test_each_step_gets_its_kind():
 def test_tally_counts_steps_high_force_steps_and_force_by_kind():
     actions = np.array([_action(-1, False), _action(-1, True), _action(0, True)])
     forces = [10.0, 80.0, 60.0]
-    ep = SimpleNamespace(
-        actions=actions,
-        terminations=np.array([False, False, True]),
-        infos=[{}] + [{"max_contact_force": f} for f in forces],
-    )
+    ep = _episode(actions, [False, False, True], [{"max_contact_force": f} for f in forces])
     counts = contact_probe.tally([ep, ep], threshold=50.0)
     assert dict(counts["open, down"]) == {"steps": 2, "high": 0, "force": 20.0}
     assert dict(counts["closing"]) == {"steps": 2, "high": 2, "force": 160.0}
@@ -77,11 +85,10 @@ def test_success_is_split_by_the_first_close_force():
     def episode(kinds_forces, success):
         acts = {"down": _action(-1, False), "close": _action(-1, True), "stop": _action(0, True)}
         names = [k for k, _ in kinds_forces]
-        return SimpleNamespace(
-            actions=np.array([acts[k] for k in names]),
-            terminations=np.array([k == "stop" for k in names]),
-            infos=[{}]
-            + [{"max_contact_force": f} for _, f in kinds_forces[:-1]]
+        return _episode(
+            np.array([acts[k] for k in names]),
+            [k == "stop" for k in names],
+            [{"max_contact_force": f} for _, f in kinds_forces[:-1]]
             + [{"max_contact_force": kinds_forces[-1][1], "is_success": success}],
         )
 
