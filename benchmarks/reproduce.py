@@ -445,7 +445,7 @@ def train_job(cfg: Config, variant: str, risk: str | None, seed: int) -> Job:
     spec = {"kind": "train", "key": key, "variant": variant, "risk": risk, "seed": seed}
     spec["argv"] = argv
     spec["then"] = follow_ups(cfg, key, seed, folder)
-    needs = [warm_start_job(cfg).outputs[0]] if cfg.warm_start else []
+    needs = warm_start_job(cfg).outputs if cfg.warm_start else []
     return Job(f"train {label(key)} seed {seed}", folder, spec, [folder / "result.csv"], needs)
 
 
@@ -464,7 +464,10 @@ def warm_start_job(cfg: Config) -> Job:
         "workers": cfg.jobs,  # its phase has this one job: it may take every process allowed
     }
     name = f"record the warm start: {ws.get('episodes')} {ws.get('policy')} episodes"
-    return Job(name, folder, spec, [folder / "dataset.json"])
+    # done when it was recorded whole (dataset.json) and is still there: an --out copied
+    # without its datasets (docs/data) records it again instead of failing every training
+    there = cfg.datasets_root() / str(cfg.pretrain) / "data" / "metadata.json"
+    return Job(name, folder, spec, [folder / "dataset.json", there])
 
 
 def checkpoint_freq(cfg: Config) -> int:

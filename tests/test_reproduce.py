@@ -513,6 +513,11 @@ def test_the_warm_start_job_records_reuses_and_redoes_a_partial_dataset(tmp_path
     reproduce.work_record(spec)
     assert datasets.load(spec["dataset_id"], data_path=root).total_episodes == 3
     assert json.loads((job.folder / "dataset.json").read_text())["episodes"] == 3
+    # done while the dataset is there; an --out copied without its datasets records it again
+    assert job.done()
+    shutil.rmtree(root / cfg.pretrain)
+    assert not job.done()
+    assert reproduce.plan(cfg)[0] == [job]
 
 
 def _learn_bingrasp_run(folder: Path, cfg, seed: int, name: str = "q2r", **changes) -> Path:
