@@ -57,6 +57,8 @@ from q2opt.evaluation import (
     evaluate,
     plot_learning_curve,
     regrasp_after_empty_close,
+    reports_success,
+    result_line,
     scripted_success,
     success_rate,
 )
@@ -190,7 +192,8 @@ def _episode_log(
 
     def on_episode(episode: Episode) -> None:
         done.append(episode)
-        line.update(len(done), success=success_rate(done), force=len(done) == episodes)
+        success = success_rate(done) if reports_success(done) else None
+        line.update(len(done), success=success, force=len(done) == episodes)
 
     return on_episode
 
@@ -360,13 +363,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     title = (
         f"{args.variant}"
         + (f" {args.risk}" if args.risk else "")
-        + f" on {args.env} {env_kwargs.get('image_size', '')}px"
+        + f" on {args.env}"
+        + (f" {env_kwargs['image_size']}px" if env_kwargs.get("image_size") else "")
     )
-    plot_learning_curve(out / "eval.csv", out / "learning_curve.png", title, baseline=scripted)
-    print(
-        f"success rate {final:.3f} over {args.final_episodes} episodes after "
-        f"{model.num_timesteps} steps ({time.time() - t0:.0f} s)"
+    metric = "success_rate" if reports_success(episodes) else "mean_reward"
+    plot_learning_curve(
+        out / "eval.csv", out / "learning_curve.png", title, baseline=scripted, metric=metric
     )
+    print(f"{result_line(episodes)} after {model.num_timesteps} steps ({time.time() - t0:.0f} s)")
     _print_regrasp(episodes)
     if scripted is not None:
         print(f"scripted exploration policy on the same episodes: {scripted:.3f}")
@@ -533,10 +537,7 @@ def _train_offline(args: argparse.Namespace, out: Path) -> int:
         on_episode=_episode_log(args, "q2opt final eval", args.final_episodes),
     )
     env.close()
-    print(
-        f"offline {args.variant} on {args.dataset}: success rate {success_rate(episodes):.3f} "
-        f"over {args.final_episodes} episodes"
-    )
+    print(f"offline {args.variant} on {args.dataset}: {result_line(episodes)}")
     print(f"model: {out / 'model.zip'}")
     return 0
 
@@ -588,7 +589,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         )
     finally:
         env.close()
-    print(f"success rate {success_rate(episodes):.3f} over {len(episodes)} episodes")
+    print(result_line(episodes))
     _print_regrasp(episodes)
     return 0
 

@@ -31,6 +31,8 @@ __all__ = [
     "evaluate",
     "plot_learning_curve",
     "regrasp_after_empty_close",
+    "reports_success",
+    "result_line",
     "scripted_success",
     "success_rate",
 ]
@@ -48,6 +50,25 @@ def success_rate(episodes: Sequence[Episode]) -> float:
     if not episodes:
         return float("nan")
     return float(np.mean([bool(ep.success) for ep in episodes]))
+
+
+def reports_success(episodes: Sequence[Episode]) -> bool:
+    """Whether the env reported ``info["is_success"]`` at the end of any of ``episodes``."""
+    return any(ep.success is not None for ep in episodes)
+
+
+def result_line(episodes: Sequence[Episode]) -> str:
+    """An evaluation in words: ``success rate 0.620 over 50 episodes``, or for an env that
+    reports no ``info["is_success"]`` (Pendulum, say), where a success rate would read 0 whatever
+    the policy does, ``mean return -152.3 ± 12.1 over 50 episodes (...)``."""
+    n = len(episodes)
+    if reports_success(episodes) or not episodes:
+        return f"success rate {success_rate(episodes):.3f} over {n} episodes"
+    returns = np.array([ep.total_reward for ep in episodes], dtype=float)
+    return (
+        f"mean return {returns.mean():.1f} ± {returns.std():.1f} over {n} episodes "
+        "(the env reports no info['is_success'])"
+    )
 
 
 #: BinGrasp's gripper action dimension (``> 0`` closes) and the closure that means "closed on
@@ -197,8 +218,13 @@ class EvalCsvCallback(EventCallback):
             len(episodes),
         )
         if self.write is not None:
+            measure = (
+                f"success {row['success_rate']:.2f}"
+                if reports_success(episodes)
+                else f"mean return {row['mean_reward']:.1f}"
+            )
             self.write(
-                f"q2opt eval at {row['timesteps']} env steps: success {row['success_rate']:.2f} "
+                f"q2opt eval at {row['timesteps']} env steps: {measure} "
                 f"over {row['episodes']} episodes"
             )
         return self._on_event()
@@ -227,15 +253,23 @@ class EvalCsvCallback(EventCallback):
 
 
 def plot_learning_curve(
-    csv_path: str | Path, png_path: str | Path, title: str, baseline: float | None = None
+    csv_path: str | Path,
+    png_path: str | Path,
+    title: str,
+    baseline: float | None = None,
+    metric: str = "success_rate",
 ) -> None:
-    """Plot evaluation success rate against environment steps from an ``eval.csv``.
+    """Plot evaluation success rate (or mean return) against environment steps from an
+    ``eval.csv``.
 
     :param csv_path: a csv with :data:`EVAL_CSV_FIELDS`
     :param png_path: the image to write
     :param title: the plot's title
     :param baseline: a horizontal line (the scripted policy's success rate), or None
+    :param metric: ``"success_rate"`` or ``"mean_reward"`` (for envs that report no success)
     """
+    if metric not in ("success_rate", "mean_reward"):
+        raise ValueError(f"metric must be 'success_rate' or 'mean_reward', got {metric!r}")
     # lazily: matplotlib takes about a second to import and only the plot needs it
     import matplotlib
 
@@ -245,14 +279,22 @@ def plot_learning_curve(
     with Path(csv_path).open() as fh:
         rows = list(csv.DictReader(fh))
     xs = [int(r["timesteps"]) for r in rows]
-    ys = [float(r["success_rate"]) for r in rows]
+    ys = [float(r[metric]) for r in rows]
     fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
+    final = None
+    if len(rows) >= 2 and xs[-1] == xs[-2]:  # q2opt train's final evaluation, on more episodes
+        final = (xs.pop(), ys.pop(), rows[-1]["episodes"])
     ax.plot(xs, ys, marker="o", label="evaluation (deterministic CEM)")
+    if final is not None:
+        ax.plot(final[0], final[1], marker="*", ms=11, ls="", label=f"final ({final[2]} episodes)")
     if baseline is not None:
         ax.axhline(baseline, color="gray", ls="--", label=f"scripted policy ({baseline:.0%})")
     ax.set_xlabel("environment steps")
-    ax.set_ylabel("grasp success rate")
-    ax.set_ylim(-0.02, 1.02)
+    if metric == "success_rate":
+        ax.set_ylabel("grasp success rate")
+        ax.set_ylim(-0.02, 1.02)
+    else:
+        ax.set_ylabel("mean return")
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper left")

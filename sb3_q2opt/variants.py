@@ -91,7 +91,8 @@ class Variant:
         warnings.warn(
             f"{self.name}'s critic assumes returns in [{self.return_range[0]:g}, "
             f"{self.return_range[1]:g}], but rewards in [{lo:g}, {hi:g}] were sampled; its "
-            "Bellman targets are clipped to that range",
+            "Bellman targets are clipped to that range (variant='q2r' or 'q2f' takes any "
+            "returns; or rescale the reward, e.g. gymnasium.wrappers.TransformReward)",
             stacklevel=4,
         )
         return True

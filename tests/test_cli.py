@@ -20,6 +20,7 @@ from q2opt import cli, recipe
 from q2opt.evaluation import (
     EVAL_CSV_FIELDS,
     evaluate,
+    result_line,
     scripted_success,
     success_rate,
 )
@@ -226,6 +227,31 @@ def _episode(success: bool | None, reward: float = 0.0) -> Episode:
 def test_success_rate():
     assert success_rate([_episode(True), _episode(False), _episode(True), _episode(None)]) == 0.5
     assert np.isnan(success_rate([]))
+
+
+def test_result_line_is_a_success_rate_or_for_envs_without_one_the_mean_return():
+    grasps = [_episode(True, 1.0), _episode(False), _episode(False), _episode(True, 1.0)]
+    assert result_line(grasps) == "success rate 0.500 over 4 episodes"
+    pendulum = [_episode(None, -100.0), _episode(None, -200.0)]
+    assert result_line(pendulum) == (
+        "mean return -150.0 ± 50.0 over 2 episodes (the env reports no info['is_success'])"
+    )
+
+
+def test_train_on_an_env_without_success_prints_and_plots_its_return(tmp_path, capsys):
+    out = tmp_path / "pendulum"
+    argv = ["train", "--env", "Pendulum-v1", "--variant", "q2r", "--timesteps", "40"]
+    argv += ["--eval-freq", "20", "--eval-episodes", "1", "--final-episodes", "2"]
+    assert cli.main([*argv, "--set", "learning_starts=10", "--out", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert any(ln.startswith("q2opt eval at 20 env steps: mean return -") for ln in lines)
+    final = [ln for ln in lines if ln.startswith("mean return ")]
+    assert len(final) == 1 and "over 2 episodes (the env reports no" in final[0], lines
+    assert not any("success" in ln for ln in lines if ln.startswith("q2opt final eval"))
+    assert (out / "learning_curve.png").is_file()
+    rows = list(csv.DictReader((out / "eval.csv").open()))
+    assert [int(r["timesteps"]) for r in rows] == [20, 40, 40]
+    assert all(float(r["mean_reward"]) < 0 for r in rows)
 
 
 def test_evaluate_and_scripted_success_run_the_same_seeded_episodes():

@@ -259,7 +259,7 @@ def test_qtopt_warns_once_on_rewards_outside_unit_interval(reach_env, fast):
         warnings.simplefilter("always")
         model.learn(20)
     msgs = [str(w.message) for w in caught if "[0, 1]" in str(w.message)]
-    assert len(msgs) == 1 and "clipped" in msgs[0]
+    assert len(msgs) == 1 and "clipped" in msgs[0] and "q2r" in msgs[0]
 
 
 def test_learn_offline_delegates_to_offline(monkeypatch, reach_env, fast):
