@@ -71,8 +71,11 @@ from sb3_q2opt.rollout import Episode
 __all__ = ["CliError", "ENV_INFO_KEY", "MAIN_JOB", "build_parser", "default_threads", "main"]
 
 # Defaults of the README's main job: small enough for a 2-core CPU in a few minutes.
+#: The env of ``train`` and ``collect`` when neither ``--env`` nor a dataset names one.
+DEFAULT_ENV = "BinGrasp-v1"
+
 MAIN_JOB = {
-    "env": "BinGrasp-v1",
+    "env": DEFAULT_ENV,
     # Q2R-Opt: as fast as QT-Opt here (~1.5x Q2F-Opt's env steps/s) and, over four seeds of
     # this job, the steadiest (0.22-0.26, where QT-Opt's ranged 0.00-0.28; docs/results.md 1n)
     "variant": "q2r",
@@ -239,8 +242,9 @@ def cmd_train(args: argparse.Namespace) -> int:
             raise CliError("--pretrain starts an online run, --dataset trains offline: use one")
         return _train_offline(args, out)
 
-    recipe = env_recipe(args.env, args.preset)
     pretrain = _pretrain_dataset(args)  # before the env: its observation settings come first
+    args.env = args.env or _dataset_env_id(pretrain) or DEFAULT_ENV
+    recipe = env_recipe(args.env, args.preset)
     dataset_env = {} if pretrain is None else datasets.dataset_env_kwargs(pretrain)
     env_kwargs = {**recipe.env_kwargs, **dataset_env, **_env_kwargs(args)}
     eval_env = _make_env(args.env, env_kwargs)  # validates the env arguments before anything else
@@ -387,6 +391,12 @@ def _print_regrasp(episodes: list[Episode]) -> None:
     print(f"closed on nothing in {empty:.2f} of the episodes{again}")
 
 
+def _dataset_env_id(dataset: Any) -> str | None:
+    """The env id a dataset was recorded on (its Minari ``env_spec``), None if unknown."""
+    spec = None if dataset is None else dataset.env_spec
+    return None if spec is None else spec.id
+
+
 def _pretrain_dataset(args: argparse.Namespace) -> Any:
     """The ``--pretrain`` dataset, opened (None without one); one-line errors for bad input."""
     if args.pretrain_steps is not None and args.pretrain_steps < 0:
@@ -479,6 +489,7 @@ def _train_offline(args: argparse.Namespace, out: Path) -> int:
         dataset = datasets.load(args.dataset)
     except datasets.DatasetError as exc:
         raise CliError(str(exc)) from exc
+    args.env = args.env or _dataset_env_id(dataset) or DEFAULT_ENV  # the env it was recorded on
     env_kwargs = {**datasets.dataset_env_kwargs(dataset), **_env_kwargs(args)}
     env = _make_env(args.env, env_kwargs)
     names = ("dataset", "env", "variant", "risk", "gradient_steps", "device", "out")
@@ -556,7 +567,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     except Exception as exc:  # noqa: BLE001 - a damaged or foreign zip: say so in one line
         raise CliError(f"cannot load model {path}: {exc}") from exc
     info = getattr(model, ENV_INFO_KEY, None) or {}
-    env_id = args.env or info.get("id", "BinGrasp-v1")
+    env_id = args.env or info.get("id", DEFAULT_ENV)
     env_kwargs = dict(info.get("kwargs", {}))
     if "image_size" not in env_kwargs:
         shape = getattr(model.observation_space, "shape", None)
@@ -639,8 +650,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command")
 
-    def env_args(p: argparse.ArgumentParser, default_env: str | None = "BinGrasp-v1") -> None:
-        p.add_argument("--env", default=default_env, help="Gymnasium env id (default %(default)s)")
+    def env_args(
+        p: argparse.ArgumentParser,
+        default_env: str | None = DEFAULT_ENV,
+        env_help: str = "Gymnasium env id (default %(default)s)",
+    ) -> None:
+        p.add_argument("--env", default=default_env, help=env_help)
         p.add_argument("--image-size", type=positive_int, default=None, help="square image size")
         p.add_argument("--object-split", choices=["train", "test"], default=None)
         p.add_argument("--object-set", choices=["procedural", "random_urdfs"], default=None)
@@ -666,7 +681,12 @@ def build_parser() -> argparse.ArgumentParser:
         )
 
     t = sub.add_parser("train", help="train QT-Opt / Q2R-Opt / Q2F-Opt online or from a dataset")
-    env_args(t)
+    env_args(
+        t,
+        default_env=None,  # resolved by cmd_train
+        env_help=f"Gymnasium env id (default: the env of --dataset or --pretrain, else "
+        f"{DEFAULT_ENV})",
+    )
     t.add_argument("--variant", choices=["qtopt", "q2r", "q2f"], default="q2f")
     t.add_argument("--risk", default=None, help='risk distortion, e.g. "wang(-0.75)", "cvar(0.4)"')
     t.add_argument(

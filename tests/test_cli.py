@@ -254,6 +254,42 @@ def test_train_on_an_env_without_success_prints_and_plots_its_return(tmp_path, c
     assert all(float(r["mean_reward"]) < 0 for r in rows)
 
 
+def test_offline_training_on_another_projects_dataset_takes_its_env(tmp_path, capsys, monkeypatch):
+    """A Minari dataset made without q2opt (Pendulum, random actions, Minari's own API) trains
+    offline with no --env: the env is the one the dataset was recorded on, not BinGrasp."""
+    import minari
+    from minari.data_collector import EpisodeBuffer
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
+    env = gym.make("Pendulum-v1", max_episode_steps=20)
+    episodes = []
+    for seed in range(2):
+        obs, _ = env.reset(seed=seed)
+        observations, actions = [obs], []
+        for _ in range(20):
+            actions.append(env.action_space.sample())
+            observations.append(env.step(actions[-1])[0])
+        episodes.append(
+            EpisodeBuffer(
+                observations=np.array(observations),
+                actions=np.array(actions),
+                rewards=[-1.0] * 20,
+                terminations=[False] * 20,
+                truncations=[False] * 19 + [True],
+            )
+        )
+    with pytest.warns(UserWarning):  # Minari asks for an author and a description
+        minari.create_dataset_from_buffers("test/pendulum-v0", episodes, env=env)
+    env.close()
+    argv = ["train", "--dataset", "test/pendulum-v0", "--variant", "q2r", "--gradient-steps", "5"]
+    assert cli.main([*argv, "--final-episodes", "1", "--out", str(tmp_path / "off")]) == 0
+    shown = capsys.readouterr().out
+    assert "env Pendulum-v1" in shown.splitlines()[0]
+    assert "offline q2r on test/pendulum-v0: mean return " in shown
+    model = Q2Opt.load(tmp_path / "off" / "model.zip")
+    assert model.observation_space.shape == (3,) and model.q2opt_env["id"] == "Pendulum-v1"
+
+
 def test_evaluate_and_scripted_success_run_the_same_seeded_episodes():
     env = gym.make("BinGrasp-v1", image_size=32, num_objects=3)
     try:
@@ -426,11 +462,11 @@ def test_recipe_by_env_id_and_preset():
 
 def test_distributed_runs_without_the_recipes_warm_start(capsys):
     """The warm start runs in one process: --distributed says so and goes on without it."""
-    args = cli.build_parser().parse_args(["train", "--distributed"])
+    args = cli.build_parser().parse_args(["train", "--distributed", "--env", "BinGrasp-v1"])
     bin_grasp = recipe.env_recipe("BinGrasp-v1")
     assert cli._recipe_warm_start(args, bin_grasp, {"obs_mode": "rgb_wrist_proprio"}) is None
     assert "runs without the recipe's warm start" in capsys.readouterr().out
-    args = cli.build_parser().parse_args(["train"])
+    args = cli.build_parser().parse_args(["train", "--env", "BinGrasp-v1"])
     warm = cli._recipe_warm_start(args, bin_grasp, {"obs_mode": "rgb_wrist_proprio"})
     assert (warm.episodes, args.pretrain_steps) == (2000, 1000)
     assert args.pretrain == warm.dataset_id("BinGrasp-v1", {"obs_mode": "rgb_wrist_proprio"})
