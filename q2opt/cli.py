@@ -287,12 +287,9 @@ def cmd_train(args: argparse.Namespace) -> int:
                     f"{args.pretrain_steps} offline gradient steps done",
                     flush=True,
                 )
-    except MemoryError as exc:  # numpy's replay arrays: the first line names their size
+    except MemoryError as exc:
         eval_env.close()
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else "out of memory"
-        raise CliError(
-            f"the model does not fit in memory ({first}): lower --buffer-size or --image-size"
-        ) from exc
+        raise _memory_error(exc) from exc
     except (datasets.DatasetError, ValueError, TypeError, ImportError, OSError) as exc:
         # a bad value, an unknown --set name, a --pretrain dataset that does not fit, the
         # recipe's dataset interrupted or not recordable
@@ -389,6 +386,14 @@ def _print_regrasp(episodes: list[Episode]) -> None:
     empty, regrasp = regrasp_after_empty_close(episodes)
     again = "" if regrasp != regrasp else f", re-opened and tried again in {regrasp:.2f} of those"
     print(f"closed on nothing in {empty:.2f} of the episodes{again}")
+
+
+def _memory_error(exc: MemoryError) -> CliError:
+    """The one line for a model whose replay does not fit (numpy's message names its size)."""
+    first = str(exc).strip().splitlines()[0] if str(exc).strip() else "out of memory"
+    return CliError(
+        f"the model does not fit in memory ({first}): lower --buffer-size or --image-size"
+    )
 
 
 def _dataset_env_id(dataset: Any) -> str | None:
@@ -492,6 +497,11 @@ def _train_offline(args: argparse.Namespace, out: Path) -> int:
     args.env = args.env or _dataset_env_id(dataset) or DEFAULT_ENV  # the env it was recorded on
     env_kwargs = {**datasets.dataset_env_kwargs(dataset), **_env_kwargs(args)}
     env = _make_env(args.env, env_kwargs)
+    try:  # before the model: a dataset of another env is one line, not a replay that fails
+        datasets.check_spaces(dataset, env.observation_space, env.action_space)
+    except datasets.DatasetError as exc:
+        env.close()
+        raise CliError(f"{exc} (is --env {args.env} the env it was recorded on?)") from exc
     names = ("dataset", "env", "variant", "risk", "gradient_steps", "device", "out")
     _header("train", args, *names, env_kwargs=env_kwargs)
     write = _line_writer(args)
@@ -536,6 +546,9 @@ def _train_offline(args: argparse.Namespace, out: Path) -> int:
                 callback=progress,
                 progress_bar=_show_bar(args),
             )
+    except MemoryError as exc:
+        env.close()
+        raise _memory_error(exc) from exc
     except (datasets.DatasetError, ValueError, ImportError) as exc:
         env.close()
         raise CliError(str(exc).strip().splitlines()[0]) from exc

@@ -288,6 +288,11 @@ def test_offline_training_on_another_projects_dataset_takes_its_env(tmp_path, ca
     assert "offline q2r on test/pendulum-v0: mean return " in shown
     model = Q2Opt.load(tmp_path / "off" / "model.zip")
     assert model.observation_space.shape == (3,) and model.q2opt_env["id"] == "Pendulum-v1"
+    # named another env: one line before any model is built (not a 472 px replay's MemoryError)
+    assert cli.main([*argv, "--env", "BinGrasp-v1", "--out", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("q2opt: error: dataset 'test/pendulum-v0': observation space")
+    assert err.count("\n") == 1 and "is --env BinGrasp-v1 the env it was recorded on?" in err
 
 
 def test_evaluate_and_scripted_success_run_the_same_seeded_episodes():
