@@ -25,6 +25,18 @@ def _check_unit(name: str, value: Any) -> float:
     return float(value)
 
 
+def _env_id(env: Any) -> str:
+    """The Gymnasium id of ``env`` or of a VecEnv's first env, else its class name."""
+    spec = getattr(env, "spec", None)
+    if spec is None and hasattr(env, "get_attr"):  # a VecEnv: ask its first env
+        try:
+            spec = env.get_attr("spec", [0])[0]
+        except Exception:  # noqa: BLE001 - a name for a warning, never an error
+            spec = None
+    first = getattr(env, "envs", [env])[0]  # DummyVecEnv's first env (SubprocVecEnv: its own)
+    return getattr(spec, "id", None) or type(getattr(first, "unwrapped", first)).__name__
+
+
 class Exploration:
     """
     Which actions the algorithm takes while it learns.
@@ -143,11 +155,10 @@ class Exploration:
             if self.policy in named_policies(env):
                 self.predictor = make_named_policy(env, self.policy, seed)
             elif self.steps > 0:
-                env_id = getattr(getattr(env, "spec", None), "id", None) or type(env).__name__
                 warnings.warn(
-                    f"exploration_policy={self.policy!r}: the env {env_id} offers no such policy "
-                    f"(see sb3_q2opt.protocol); the first {self.steps} steps act with uniform "
-                    "random actions instead",
+                    f"exploration_policy={self.policy!r}: the env {_env_id(env)} offers no such "
+                    f"policy (see sb3_q2opt.protocol); the first {self.steps} steps act with "
+                    "uniform random actions instead",
                     stacklevel=4,
                 )
 

@@ -185,7 +185,7 @@ def test_custom_exploration_policy_gets_episode_starts(reach_env, fast):
 
 def test_scripted_exploration_falls_back_to_random_with_a_warning(reach_env, fast):
     model = Q2Opt("MlpPolicy", reach_env(), **{**fast, "exploration_policy": "scripted"})
-    with pytest.warns(UserWarning, match="offers no such policy"):
+    with pytest.warns(UserWarning, match="the env ReachEnv offers no such policy"):
         model.learn(5)
     assert model._exploration.predictor is None  # uniform random actions
 
