@@ -1345,23 +1345,59 @@ def table_risk(out: Path, runs: dict[str, list[dict[str, Any]]]) -> str | None:
         _settings_line(out),
         CI_NOTE,
         "",
-        "| policy | attitude | seeds | test success | 95% CI (t) | median | test episode length "
-        "| paper, sim: success ± std (median) | paper, real robot |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| policy | attitude | seeds | test success | per seed | 95% CI (t) | median | "
+        "test episode length | scripted, same episodes | paper, sim: success ± std (median) "
+        "| paper, real robot |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for k in keys:
-        rows = runs[k]
+        rows = sorted(runs[k], key=lambda r: int(_float(r["seed"])))
         s = Stat([_float(r["test_success"]) for r in rows])
         length = Stat([_float(r["mean_length"]) for r in rows])
+        scripted = Stat([_float(r["scripted"]) for r in rows])
+        per_seed = " / ".join(_num(_float(r["test_success"]), 2) for r in rows)
         paper = PAPER_SIM.get(k)
         paper_text = f"{paper[0]:.3f} ± {paper[1]:.3f} ({paper[2]:.3f})" if paper else "—"
         real = f"{PAPER_REAL[k]:.3f}" if k in PAPER_REAL else "—"
         name = label(k) + (" (neutral)" if k == "q2f" else "")
         lines.append(
-            f"| {name} | {_attitude(_risk_of(k))} | {s.n} | {s.pm()} | {s.ci()} | "
-            f"{_num(s.median)} | {length.pm(1)} | {paper_text} | {real} |"
+            f"| {name} | {_attitude(_risk_of(k))} | {s.n} | {s.pm()} | {per_seed} | {s.ci()} | "
+            f"{_num(s.median)} | {length.pm(1)} | {scripted.pm()} | {paper_text} | {real} |"
         )
-    return "\n".join(lines)
+    return "\n".join(lines + by_attitude(runs, keys))
+
+
+def by_attitude(runs: dict[str, list[dict[str, Any]]], keys: Sequence[str]) -> list[str]:
+    """The paper's claim in one comparison: every run of a risk-averse distortion against every
+    run of a risk-seeking one (pooled over distortions and seeds), success and episode length,
+    with Welch's t-test over runs; [] until each side has two runs."""
+    from scipy import stats
+
+    groups: dict[str, dict[str, list[float]]] = {}
+    for k in keys:
+        g = groups.setdefault(_attitude(_risk_of(k)), {"success": [], "length": []})
+        g["success"] += [_float(r["test_success"]) for r in runs[k]]
+        g["length"] += [_float(r["mean_length"]) for r in runs[k]]
+    averse, seeking = groups.get("averse"), groups.get("seeking")
+    if not averse or not seeking or min(len(averse["success"]), len(seeking["success"])) < 2:
+        return []
+    lines = ["", "| attitude | runs | test success | test episode length |", "|---|---|---|---|"]
+    for name in ("averse", "neutral", "mixed", "seeking"):
+        if name in groups:
+            g = groups[name]
+            success, length = Stat(g["success"]), Stat(g["length"])
+            lines.append(f"| {name} | {success.n} | {success.pm()} | {length.pm(1)} |")
+    p = {
+        m: float(stats.ttest_ind(averse[m], seeking[m], equal_var=False).pvalue)
+        for m in ("success", "length")
+    }
+    lines += [
+        "",
+        f"Averse against seeking, Welch's t over runs: success p = {_num(p['success'])}, "
+        f"episode length p = {_num(p['length'])} (each run one sample, pooled over the "
+        "distortions of an attitude and their seeds).",
+    ]
+    return lines
 
 
 def table_acting(out: Path, runs: dict[str, list[dict[str, Any]]]) -> str | None:

@@ -16,6 +16,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "reproduce.py"
@@ -386,6 +387,50 @@ def test_acting_table_pairs_each_distortion_with_neutral_on_the_same_episodes(tm
     table = reproduce.table_acting(tmp_path, {})
     row = next(r for r in table.splitlines() if r.startswith("| cvar(0.4) |"))
     assert "| +5 / −2, p 0.45 |" in row and "vs neutral, same episodes" in table
+
+
+def test_risk_table_lists_each_seed_and_compares_averse_with_seeking(tmp_path):
+    def runs(successes, lengths):
+        return [
+            {"seed": str(seed), "test_success": str(x), "mean_length": str(n), "scripted": "0.4"}
+            for seed, (x, n) in enumerate(zip(successes, lengths, strict=True))
+        ]
+
+    averse = {"pow(-2)": ([0.5, 0.4], [11, 10]), "cvar(0.4)": ([0.6, 0.7], [9, 10])}
+    found = {reproduce.run_key("q2f", r): runs(*v) for r, v in averse.items()}
+    found["q2f-wang(0.75)"] = runs([0.55, 0.65], [7, 8])
+    found["q2f"] = runs([0.5, 0.6, 0.7], [8, 9, 10])
+    found["q2f"].reverse()  # the per-seed column is in seed order, whatever the csv order
+    table = reproduce.table_risk(tmp_path, found)
+    rows = {r[0]: r for r in _table_rows_of(table)}
+    assert rows["Q2F-Opt Pow(-2)"][4] == "0.50 / 0.40"
+    assert rows["Q2F-Opt (neutral)"][4] == "0.50 / 0.60 / 0.70"
+    assert rows["Q2F-Opt (neutral)"][8] == "0.400 ± 0.000"  # scripted, same episodes
+    assert "| averse | 4 | 0.550 ± 0.129 | 10.0 ± 0.8 |" in table
+    assert "| seeking | 2 | 0.600 ± 0.071 | 7.5 ± 0.7 |" in table
+    # Welch's t by hand: averse 0.5 0.4 0.6 0.7 against seeking 0.55 0.65
+    from scipy import stats
+
+    a, b = np.array([0.5, 0.4, 0.6, 0.7]), np.array([0.55, 0.65])
+    va, vb = a.var(ddof=1) / 4, b.var(ddof=1) / 2
+    t = (a.mean() - b.mean()) / np.sqrt(va + vb)
+    df = (va + vb) ** 2 / (va**2 / 3 + vb**2 / 1)
+    assert f"success p = {2 * stats.t.sf(abs(t), df):.3f}," in table
+    # one seeking run is not a comparison
+    found["q2f-wang(0.75)"] = found["q2f-wang(0.75)"][:1]
+    assert "Welch" not in reproduce.table_risk(tmp_path, found)
+
+
+def _table_rows_of(text: str) -> list[list[str]]:
+    """The body rows of the first markdown table in ``text``, as lists of cells."""
+    lines = text.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("| "))
+    table = []
+    for line in lines[start + 2 :]:
+        if not line.startswith("| "):
+            break
+        table.append([c.strip() for c in line.strip("|").split("|")])
+    return table
 
 
 def test_names_and_labels():
