@@ -1364,38 +1364,56 @@ def table_risk(out: Path, runs: dict[str, list[dict[str, Any]]]) -> str | None:
             f"| {name} | {_attitude(_risk_of(k))} | {s.n} | {s.pm()} | {per_seed} | {s.ci()} | "
             f"{_num(s.median)} | {length.pm(1)} | {scripted.pm()} | {paper_text} | {real} |"
         )
-    return "\n".join(lines + by_attitude(runs, keys))
+    values = {
+        k: {
+            "success": [_float(r["test_success"]) for r in runs[k]],
+            "length": [_float(r["mean_length"]) for r in runs[k]],
+        }
+        for k in keys
+    }
+    columns = [("success", "test success", 3), ("length", "test episode length", 1)]
+    return "\n".join(lines + by_attitude(values, columns))
 
 
-def by_attitude(runs: dict[str, list[dict[str, Any]]], keys: Sequence[str]) -> list[str]:
+def by_attitude(
+    values: dict[str, dict[str, list[float]]], columns: Sequence[tuple[str, str, int]]
+) -> list[str]:
     """The paper's claim in one comparison: every run of a risk-averse distortion against every
-    run of a risk-seeking one (pooled over distortions and seeds), success and episode length,
-    with Welch's t-test over runs; [] until each side has two runs."""
+    run of a risk-seeking one, pooled over distortions and seeds, with Welch's t-test over runs;
+    [] until each side has two runs.
+
+    :param values: per Q2F-Opt run key, per metric, one value per run (seed)
+    :param columns: (metric, heading, digits) of the table, in order
+    """
     from scipy import stats
 
     groups: dict[str, dict[str, list[float]]] = {}
-    for k in keys:
-        g = groups.setdefault(_attitude(_risk_of(k)), {"success": [], "length": []})
-        g["success"] += [_float(r["test_success"]) for r in runs[k]]
-        g["length"] += [_float(r["mean_length"]) for r in runs[k]]
+    for k, per_metric in values.items():
+        g = groups.setdefault(_attitude(_risk_of(k)), {m: [] for m, _, _ in columns})
+        for m, _, _ in columns:
+            g[m] += list(per_metric[m])
     averse, seeking = groups.get("averse"), groups.get("seeking")
-    if not averse or not seeking or min(len(averse["success"]), len(seeking["success"])) < 2:
+    first = columns[0][0]
+    if not averse or not seeking or min(len(averse[first]), len(seeking[first])) < 2:
         return []
-    lines = ["", "| attitude | runs | test success | test episode length |", "|---|---|---|---|"]
+    lines = [
+        "",
+        "| attitude | runs | " + " | ".join(h for _, h, _ in columns) + " |",
+        "|---|---|" + "---|" * len(columns),
+    ]
     for name in ("averse", "neutral", "mixed", "seeking"):
         if name in groups:
             g = groups[name]
-            success, length = Stat(g["success"]), Stat(g["length"])
-            lines.append(f"| {name} | {success.n} | {success.pm()} | {length.pm(1)} |")
-    p = {
-        m: float(stats.ttest_ind(averse[m], seeking[m], equal_var=False).pvalue)
-        for m in ("success", "length")
-    }
+            cells = [Stat(g[m]).pm(d) for m, _, d in columns]
+            lines.append(f"| {name} | {len(g[first])} | " + " | ".join(cells) + " |")
+    tests = [
+        f"{h} p = {_num(float(stats.ttest_ind(averse[m], seeking[m], equal_var=False).pvalue))}"
+        for m, h, _ in columns
+    ]
     lines += [
         "",
-        f"Averse against seeking, Welch's t over runs: success p = {_num(p['success'])}, "
-        f"episode length p = {_num(p['length'])} (each run one sample, pooled over the "
-        "distortions of an attitude and their seeds).",
+        f"Averse against seeking, Welch's t over runs: {', '.join(tests)} (each run one sample, "
+        "pooled over the distortions of an attitude and their seeds).",
     ]
     return lines
 
@@ -1501,7 +1519,18 @@ def table_safety(out: Path) -> str | None:
             f"| {label(name)} | {hf.n} | {hf.pm(2)} | {hf.ci(2)} | {st['mean_force'].pm(1)} | "
             f"{st['peak_force'].pm(1)} | {st['success'].pm()} | {PAPER_FINGERS.get(name, '—')} |"
         )
-    return "\n".join(lines)
+    values = {
+        name: {
+            c: _safety_stats(found[name])[c].values for c in ("high_force_contacts", "mean_force")
+        }
+        for name in found
+        if name.startswith("q2f")
+    }
+    columns = [
+        ("high_force_contacts", "high-force contacts / attempt", 2),
+        ("mean_force", "mean max_contact_force per step (N)", 1),
+    ]
+    return "\n".join(lines + by_attitude(values, columns))
 
 
 def _batch_values(found: dict[int, dict[str, Any]], kind: str, method: str, dataset: str) -> Stat:

@@ -419,6 +419,11 @@ def test_risk_table_lists_each_seed_and_compares_averse_with_seeking(tmp_path):
     # one seeking run is not a comparison
     found["q2f-wang(0.75)"] = found["q2f-wang(0.75)"][:1]
     assert "Welch" not in reproduce.table_risk(tmp_path, found)
+    # the same comparison of any per-run metric (the safety table's): t = -3 / sqrt(2), df 2
+    values = {"q2f-pow(-2)": {"hf": [1.0, 3.0]}, "q2f-wang(0.75)": {"hf": [4.0, 6.0]}}
+    lines = reproduce.by_attitude({**values, "q2f": {"hf": [2.0]}}, [("hf", "contacts", 2)])
+    assert "| averse | 2 | 2.00 ± 1.41 |" in lines and "| seeking | 2 | 5.00 ± 1.41 |" in lines
+    assert any(f"contacts p = {2 * stats.t.sf(3 / np.sqrt(2), 2):.3f} (" in x for x in lines)
 
 
 def _table_rows_of(text: str) -> list[list[str]]:
