@@ -10,6 +10,7 @@ interrupted command, or the same command days later with more seeds, continues w
     python benchmarks/reproduce.py batch_rl --seeds 0 1   --out runs/repro --jobs 2
     python benchmarks/reproduce.py plot                   --out runs/repro
     python benchmarks/reproduce.py adopt RUN_DIR ...      --out runs/repro   # runs made by hand
+    python benchmarks/reproduce.py export --to DIR        --out runs/repro   # results, no models
     python benchmarks/reproduce.py variants --seeds 0 1 --quick   # tiny budget: runs/repro_quick
 
 The runs use ``q2opt train``'s recipe (q2opt/recipe.py): the wrist view, ``RECIPE``'s settings,
@@ -36,6 +37,8 @@ Experiments (``docs/reproduction.md`` has the paper's claims and numbers beside 
   ``info["high_force_contacts"]`` and ``info["max_contact_force"]``. Trains what is missing.
 - ``batch_rl``: ``benchmarks/batch_rl.py`` once per seed (three datasets x three methods).
 - ``plot``: every table (markdown) and plot (png) from the saved csvs alone, no model needed.
+- ``export``: a copy of the results without models, replays or datasets, with this machine's
+  paths made relative (:func:`export`), to share or to keep in a repository.
 - ``adopt``: finished ``learn_bingrasp.py`` runs made by hand with the ``--out``'s settings join
   it as its training jobs of their variant and seed (:func:`adopt` checks the settings).
 
@@ -149,6 +152,7 @@ OBS_MODES = ("rgb_proprio", "rgb", "rgb_wrist_proprio")
 #: Seed of the first round of the safety protocol: the same bins for every policy and seed.
 SAFETY_SEED = 30_000
 HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent  # the repository
 LEARN = HERE / "learn_bingrasp.py"
 BATCH = HERE / "batch_rl.py"
 
@@ -272,6 +276,7 @@ class Config:
     warm_start: dict[str, Any] | None = None
     variants: list[str] = field(default_factory=list)
     adopt: list[Path] = field(default_factory=list)  # the adopt command's run folders
+    to: Path | None = None  # the export command's destination
     risks: list[str] = field(default_factory=list)
 
     def train_settings(self) -> dict[str, Any]:
@@ -2041,15 +2046,24 @@ def parse_args(argv: Sequence[str] | None = None) -> Config:
         help="join finished learn_bingrasp.py runs with the --out's settings to it",
     )
     a.add_argument("runs", nargs="+", type=Path, metavar="RUN_DIR", help="learn_bingrasp --outs")
+    e = sub.add_parser(
+        "export",
+        parents=[common],
+        help="copy the --out's results (csv, json, md, png, txt) without models or datasets",
+    )
+    e.add_argument("--to", type=Path, required=True, help="destination folder (created)")
     args = parser.parse_args(argv)
     if args.experiment is None:
-        raise UserError(f"name an experiment: {', '.join(EXPERIMENTS)} or plot (see --help)")
+        names = ", ".join(EXPERIMENTS)
+        raise UserError(f"name an experiment: {names}, plot, adopt or export (see --help)")
     budget = BUDGET["quick" if args.quick else "real"]
     out = Path(args.out or ("runs/repro_quick" if args.quick else "runs/repro"))
     if args.experiment == "plot":
         return Config("plot", out, quick=args.quick)
     if args.experiment == "adopt":
         return Config("adopt", out, quick=args.quick, adopt=list(args.runs))
+    if args.experiment == "export":
+        return Config("export", out, quick=args.quick, to=args.to)
     # an --out that holds runs already: its settings are the defaults (one --out, one recipe)
     saved_all = saved_settings(out)
     saved = {**saved_all.get("safety", {}), **saved_all.get("train", {})}
@@ -2118,6 +2132,45 @@ def parse_args(argv: Sequence[str] | None = None) -> Config:
     )
 
 
+#: what ``export`` copies: results, not models (``*.zip``), replays (``*.pkl``) or datasets
+EXPORT_SUFFIXES = (".csv", ".json", ".md", ".png", ".txt")
+
+
+def export(out: Path, to: Path) -> int:
+    """Copy ``out``'s results to ``to`` for sharing (a repository's docs): the files with
+    ``EXPORT_SUFFIXES`` outside ``datasets/`` and ``checkpoints/`` and outside job folders still
+    running, with the absolute paths into this repository made relative to it in the text
+    files (an ``out`` inside the repository leaves no path of this machine in the copy).
+    Returns how many files it copied; ``plot`` works on the copy."""
+    if not (out / "settings.json").is_file():
+        raise UserError(f"{out} is not a reproduce.py --out (no settings.json)")
+    to = Path(to)
+    if to.resolve() == out.resolve() or out.resolve() in to.resolve().parents:
+        raise UserError(f"--to {to} must lie outside --out {out}")
+    running = {p.parent for p in out.rglob("running.pid")}
+    root = str(ROOT) + os.sep  # an absolute path into the repository becomes relative to it
+    copied = 0
+    for path in sorted(out.rglob("*")):
+        rel = path.relative_to(out)
+        if (
+            not path.is_file()
+            or path.suffix not in EXPORT_SUFFIXES
+            or rel.parts[0] == "datasets"
+            or "checkpoints" in rel.parts
+            or any(folder in path.parents for folder in running)
+        ):
+            continue
+        dest = to / rel
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        if path.suffix == ".png":
+            shutil.copyfile(path, dest)
+        else:
+            text = path.read_text(encoding="utf-8", errors="replace").replace(root, "")
+            dest.write_text(text, encoding="utf-8")
+        copied += 1
+    return copied
+
+
 def _interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
@@ -2136,6 +2189,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 raise UserError(f"no results under {cfg.out} (run an experiment first)")
             for path in report(cfg.out):
                 print(f"wrote {_rel(path)}")
+            return 0
+        if cfg.experiment == "export":
+            copied = export(cfg.out, cfg.to)
+            print(f"copied {copied} files from {_rel(cfg.out)} to {_rel(cfg.to)}")
             return 0
         if cfg.experiment == "adopt":
             for run_dir in cfg.adopt:

@@ -166,11 +166,13 @@ def test_second_invocation_resumes(pipeline, capsys):
 def test_plot_rebuilds_from_csvs_alone(pipeline, capsys, tmp_path):
     out, _ = pipeline
     copy = tmp_path / "copy"
-    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("*.zip", "datasets", "*.png"))
+    code, stdout, _ = _run(capsys, ["export", "--out", str(out), "--to", str(copy)])
+    assert code == 0 and stdout.startswith("copied "), stdout
     tables = {p.name: p.read_text() for p in (out / "tables").glob("*.md")}
     shutil.rmtree(copy / "tables")
+    shutil.rmtree(copy / "plots")
     (copy / "report.md").unlink()
-    assert not list(copy.rglob("*.zip"))
+    assert not list(copy.rglob("*.zip")) and not (copy / "datasets").exists()
     code, stdout, _ = _run(capsys, ["plot", "--out", str(copy)])
     assert code == 0, stdout
     assert {p.name: p.read_text() for p in (copy / "tables").glob("*.md")} == tables
@@ -254,6 +256,35 @@ def test_bad_input_is_one_clear_line(argv, message, capsys, tmp_path):
     assert err.startswith("reproduce.py: error: ") and err.count("\n") == 1, err
     assert message in err
     assert not (tmp_path / "out").exists()
+
+
+def test_export_copies_results_not_models_and_strips_repo_paths(capsys, tmp_path):
+    out = tmp_path / "out"
+    run = out / "train" / "q2f" / "seed0"
+    (run / "q2f" / "checkpoints").mkdir(parents=True)
+    (out / "datasets" / "d").mkdir(parents=True)
+    (out / "settings.json").write_text("{}")
+    (run / "job.json").write_text(json.dumps({"data": str(reproduce.ROOT / "runs" / "x")}))
+    (run / "q2f" / "eval.csv").write_text("step,success\n10,0.5\n")
+    for name in ("q2f/model.zip", "q2f/checkpoints/rl_model_10_steps.zip", "q2f/replay.pkl"):
+        (run / name).write_bytes(b"model")
+    (out / "datasets" / "d" / "data.json").write_text("{}")
+    running = out / "train" / "q2f" / "seed1"
+    running.mkdir()
+    (running / "running.pid").write_text("1")
+    (running / "log.txt").write_text("half a run")
+    code, stdout, _ = _run(capsys, ["export", "--out", str(out), "--to", str(tmp_path / "c")])
+    assert (code, stdout.split()[:2]) == (0, ["copied", "3"])
+    copied = sorted(str(p.relative_to(tmp_path / "c")) for p in (tmp_path / "c").rglob("*.*"))
+    assert copied == ["settings.json", "train/q2f/seed0/job.json", "train/q2f/seed0/q2f/eval.csv"]
+    job = json.loads((tmp_path / "c" / "train/q2f/seed0/job.json").read_text())
+    assert job == {"data": "runs/x"}
+    # bad input: one line, nothing written
+    code, _, err = _run(capsys, ["export", "--out", str(out), "--to", str(out / "x")])
+    assert code == 2 and err.count("\n") == 1 and "must lie outside --out" in err
+    assert not (out / "x").exists()
+    code, _, err = _run(capsys, ["export", "--out", str(tmp_path / "none"), "--to", str(tmp_path)])
+    assert code == 2 and "no settings.json" in err
 
 
 def test_plot_of_an_empty_out_is_one_line(capsys, tmp_path):
