@@ -2164,9 +2164,8 @@ def export(out: Path, to: Path) -> int:
         dest.parent.mkdir(parents=True, exist_ok=True)
         if path.suffix == ".png":
             shutil.copyfile(path, dest)
-        else:
-            text = path.read_text(encoding="utf-8", errors="replace").replace(root, "")
-            dest.write_text(text, encoding="utf-8")
+        else:  # bytes: the csvs' line ends stay as they are
+            dest.write_bytes(path.read_bytes().replace(root.encode(), b""))
         copied += 1
     return copied
 

@@ -265,7 +265,7 @@ def test_export_copies_results_not_models_and_strips_repo_paths(capsys, tmp_path
     (out / "datasets" / "d").mkdir(parents=True)
     (out / "settings.json").write_text("{}")
     (run / "job.json").write_text(json.dumps({"data": str(reproduce.ROOT / "runs" / "x")}))
-    (run / "q2f" / "eval.csv").write_text("step,success\n10,0.5\n")
+    (run / "q2f" / "eval.csv").write_bytes(b"step,success\r\n10,0.5\r\n")
     for name in ("q2f/model.zip", "q2f/checkpoints/rl_model_10_steps.zip", "q2f/replay.pkl"):
         (run / name).write_bytes(b"model")
     (out / "datasets" / "d" / "data.json").write_text("{}")
@@ -279,6 +279,9 @@ def test_export_copies_results_not_models_and_strips_repo_paths(capsys, tmp_path
     assert copied == ["settings.json", "train/q2f/seed0/job.json", "train/q2f/seed0/q2f/eval.csv"]
     job = json.loads((tmp_path / "c" / "train/q2f/seed0/job.json").read_text())
     assert job == {"data": "runs/x"}
+    assert (
+        tmp_path / "c/train/q2f/seed0/q2f/eval.csv"
+    ).read_bytes() == b"step,success\r\n10,0.5\r\n"
     # bad input: one line, nothing written
     code, _, err = _run(capsys, ["export", "--out", str(out), "--to", str(out / "x")])
     assert code == 2 and err.count("\n") == 1 and "must lie outside --out" in err
