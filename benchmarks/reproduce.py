@@ -2138,7 +2138,7 @@ EXPORT_SUFFIXES = (".csv", ".json", ".md", ".png", ".txt")
 
 def export(out: Path, to: Path) -> int:
     """Copy ``out``'s results to ``to`` for sharing (a repository's docs): the files with
-    ``EXPORT_SUFFIXES`` outside ``datasets/`` and ``checkpoints/`` and outside job folders still
+    ``EXPORT_SUFFIXES`` outside any ``datasets/`` or ``checkpoints/`` and outside job folders still
     running, with the absolute paths into this repository made relative to it in the text
     files (an ``out`` inside the repository leaves no path of this machine in the copy).
     Returns how many files it copied; ``plot`` works on the copy."""
@@ -2155,7 +2155,7 @@ def export(out: Path, to: Path) -> int:
         if (
             not path.is_file()
             or path.suffix not in EXPORT_SUFFIXES
-            or rel.parts[0] == "datasets"
+            or "datasets" in rel.parts  # the warm start's, and batch_rl.py's (Minari files)
             or "checkpoints" in rel.parts
             or any(folder in path.parents for folder in running)
         ):

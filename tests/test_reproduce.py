@@ -269,6 +269,8 @@ def test_export_copies_results_not_models_and_strips_repo_paths(capsys, tmp_path
     for name in ("q2f/model.zip", "q2f/checkpoints/rl_model_10_steps.zip", "q2f/replay.pkl"):
         (run / name).write_bytes(b"model")
     (out / "datasets" / "d" / "data.json").write_text("{}")
+    (out / "batch_rl" / "seed0" / "datasets").mkdir(parents=True)
+    (out / "batch_rl" / "seed0" / "datasets" / "metadata.json").write_text("{}")
     running = out / "train" / "q2f" / "seed1"
     running.mkdir()
     (running / "running.pid").write_text("1")
