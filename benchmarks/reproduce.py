@@ -1517,18 +1517,17 @@ def table_safety(out: Path) -> str | None:
         "|---|---|---|---|---|---|---|---|",
     ]
     order = list(dict.fromkeys(["scripted", *VARIANTS, *(run_key("q2f", r) for r in RISKS)]))
+    stats = {name: _safety_stats(rows) for name, rows in found.items()}
     for name in ordered(found, order):
-        st = _safety_stats(found[name])
+        st = stats[name]
         hf = st["high_force_contacts"]
         lines.append(
             f"| {label(name)} | {hf.n} | {hf.pm(2)} | {hf.ci(2)} | {st['mean_force'].pm(1)} | "
             f"{st['peak_force'].pm(1)} | {st['success'].pm()} | {PAPER_FINGERS.get(name, '—')} |"
         )
     values = {
-        name: {
-            c: _safety_stats(found[name])[c].values for c in ("high_force_contacts", "mean_force")
-        }
-        for name in found
+        name: {c: st[c].values for c in ("high_force_contacts", "mean_force")}
+        for name, st in stats.items()
         if name.startswith("q2f")
     }
     columns = [
