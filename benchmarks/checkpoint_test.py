@@ -1,0 +1,163 @@
+"""Test success against env steps: every saved checkpoint of one training run scored on the run's
+own unseen-object test episodes (``learn_bingrasp.py``'s: reset seeds run seed + 2, ...).
+
+``learn_bingrasp.py --checkpoint-freq N`` keeps the model every N env steps
+(``<out>/<variant>/checkpoints/rl_model_<N>_steps.zip``), but its curve is the 20-episode
+evaluations on *train* objects, which swing by ±0.2 (docs/results.md 1a). This scores each
+checkpoint on the 100 test episodes that the run's final model is scored on, so that one long run
+says whether more env steps still help, with a standard error of ~0.05 per point:
+
+    python benchmarks/checkpoint_test.py runs/repro/train/q2f/seed0/q2f --seed 0
+    # beside a run still training: score each checkpoint as it appears, until model.zip is there
+    python benchmarks/checkpoint_test.py runs/repro/train/q2f/seed0/q2f --seed 0 --watch 60
+
+One row per checkpoint in ``<run>/checkpoint_test.csv`` (``--csv``), appended as each is scored;
+rows already there are skipped, so the command resumes. ``model.zip`` (the final model) is the
+row ``final``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+#: SB3's CheckpointCallback names: ``rl_model_<steps>_steps.zip``.
+_CHECKPOINT = re.compile(r"^rl_model_(\d+)_steps\.zip$")
+FIELDS = (
+    "checkpoint",
+    "env_steps",
+    "episodes",
+    "test_success",
+    "mean_length",
+    "empty_close",
+    "regrasp",
+    "high_force_contacts",
+    "wall_s",
+)
+
+
+def checkpoints(run: Path) -> list[tuple[str, int | None, Path]]:
+    """(label, env steps, path) of the run's saved models, in order of env steps; the final
+    ``model.zip`` last, as ``final`` (its env steps are the run's, not in its name)."""
+    found = []
+    for path in (run / "checkpoints").glob("rl_model_*_steps.zip"):
+        match = _CHECKPOINT.match(path.name)
+        if match:
+            found.append((int(match.group(1)), path))
+    out: list[tuple[str, int | None, Path]] = [(str(n), n, p) for n, p in sorted(found)]
+    if (run / "model.zip").is_file():
+        out.append(("final", None, run / "model.zip"))
+    return out
+
+
+def scored(csv_path: Path) -> set[str]:
+    """The checkpoint labels that already have a row."""
+    if not csv_path.is_file():
+        return set()
+    with csv_path.open(newline="") as f:
+        return {row["checkpoint"] for row in csv.DictReader(f)}
+
+
+def append_row(csv_path: Path, row: dict) -> None:
+    new = not csv_path.is_file()
+    with csv_path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=FIELDS)
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
+def score(path: Path, env, episodes: int, seed: int) -> dict:
+    """One saved model on ``episodes`` test episodes from reset seed ``seed``."""
+    from q2opt.evaluation import evaluate, regrasp_after_empty_close, success_rate
+    from sb3_q2opt import Q2Opt
+
+    start = time.time()
+    model = Q2Opt.load(path, device="cpu")
+    eps = evaluate(model, env, episodes, seed)
+    empty, regrasp = regrasp_after_empty_close(eps)
+    contacts = [int(ep.infos[-1].get("high_force_contacts", 0)) for ep in eps]
+    return {
+        "episodes": len(eps),
+        "test_success": success_rate(eps),
+        "mean_length": float(np.mean([len(ep) for ep in eps])),
+        "empty_close": empty,
+        "regrasp": regrasp,
+        "high_force_contacts": float(np.mean(contacts)),
+        "wall_s": round(time.time() - start, 1),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("run", type=Path, help="learn_bingrasp.py's <out>/<variant> folder")
+    parser.add_argument("--seed", type=int, required=True, help="the run's seed (tests: seed + 2)")
+    parser.add_argument("--env", default="BinGrasp-v1")
+    parser.add_argument("--obs-mode", default="rgb_wrist_proprio", help="the run's (the recipe's)")
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--csv", type=Path, help="default <run>/checkpoint_test.csv")
+    parser.add_argument(
+        "--watch",
+        type=float,
+        metavar="SECONDS",
+        help="keep looking for new checkpoints every SECONDS until model.zip is scored",
+    )
+    args = parser.parse_args(argv)
+    if not args.run.is_dir():
+        parser.error(f"no such run folder: {args.run}")
+    if args.episodes < 1:
+        parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    if not checkpoints(args.run) and args.watch is None:
+        parser.error(
+            f"{args.run} has no checkpoints/rl_model_<N>_steps.zip and no model.zip "
+            "(learn_bingrasp.py --checkpoint-freq N saves them; --watch waits for them)"
+        )
+    import gymnasium as gym
+    import torch
+
+    import grasp_gym  # noqa: F401 - registers BinGrasp
+
+    torch.set_num_threads(1)
+    csv_path = args.csv or args.run / "checkpoint_test.csv"
+    env = gym.make(
+        args.env, image_size=args.image_size, object_split="test", obs_mode=args.obs_mode
+    )
+    print(
+        f"{args.run}: {args.episodes} test episodes from reset seed {args.seed + 2} per "
+        f"checkpoint, into {csv_path}",
+        flush=True,
+    )
+    try:
+        while True:
+            done = scored(csv_path)
+            for label, steps, path in checkpoints(args.run):
+                if label in done:
+                    continue
+                row = {"checkpoint": label, "env_steps": "" if steps is None else steps}
+                row.update(score(path, env, args.episodes, args.seed + 2))
+                append_row(csv_path, row)
+                print(
+                    f"{label:>7}: test success {row['test_success']:.2f}, "
+                    f"{row['mean_length']:.1f} steps, {row['high_force_contacts']:.2f} "
+                    f"high-force contacts/episode ({row['wall_s']:.0f} s)",
+                    flush=True,
+                )
+            if args.watch is None or "final" in scored(csv_path):
+                return 0
+            time.sleep(args.watch)
+    except KeyboardInterrupt:
+        print("stopped; the rows so far are kept, and the same command resumes", file=sys.stderr)
+        return 130
+    finally:
+        env.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
