@@ -13,7 +13,10 @@ says whether more env steps still help, with a standard error of ~0.05 per point
 
 One row per checkpoint in ``<run>/checkpoint_test.csv`` (``--csv``), appended as each is scored;
 rows already there are skipped, so the command resumes. ``model.zip`` (the final model) is the
-row ``final``.
+row ``final``. ``--plot PNG`` draws the rows (with a binomial standard-error band) beside the
+run's 20-episode train-object evaluations (its ``eval.csv``), from the csvs alone:
+
+    python benchmarks/checkpoint_test.py runs/.../q2f --seed 0 --plot-only --plot curve.png
 """
 
 from __future__ import annotations
@@ -94,6 +97,46 @@ def score(path: Path, env, episodes: int, seed: int) -> dict:
     }
 
 
+def plot(csv_path: Path, png_path: Path, eval_csv: Path | None, title: str) -> None:
+    """Test success per checkpoint (± its binomial standard error) and, when ``eval_csv`` is
+    there, the run's train-object evaluations, against env steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with csv_path.open(newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["env_steps"]]
+    rows.sort(key=lambda r: int(r["env_steps"]))
+    xs = np.array([int(r["env_steps"]) for r in rows])
+    ps = np.array([float(r["test_success"]) for r in rows])
+    se = np.sqrt(ps * (1 - ps) / np.array([int(r["episodes"]) for r in rows]))
+    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=100)
+    n = rows[0]["episodes"] if rows else "?"
+    ax.plot(xs, ps, marker="o", label=f"checkpoint, {n} unseen-object test episodes")
+    ax.fill_between(xs, ps - se, ps + se, alpha=0.2, label="± binomial standard error")
+    if eval_csv is not None and eval_csv.is_file():
+        with eval_csv.open(newline="") as f:
+            ev = list(csv.DictReader(f))
+        ax.plot(
+            [int(r["timesteps"]) for r in ev],
+            [float(r["success_rate"]) for r in ev],
+            ls=":",
+            marker=".",
+            color="gray",
+            label="evaluations, 20 train-object episodes",
+        )
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("grasp success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(png_path)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("run", type=Path, help="learn_bingrasp.py's <out>/<variant> folder")
@@ -109,7 +152,21 @@ def main(argv: list[str] | None = None) -> int:
         metavar="SECONDS",
         help="keep looking for new checkpoints every SECONDS until model.zip is scored",
     )
+    parser.add_argument("--plot", type=Path, metavar="PNG", help="draw the csv's rows into PNG")
+    parser.add_argument("--title", help="the plot's title (default: the run folder and seed)")
+    parser.add_argument(
+        "--plot-only", action="store_true", help="with --plot: score nothing, only draw the csv"
+    )
     args = parser.parse_args(argv)
+    csv_path = args.csv or args.run / "checkpoint_test.csv"
+    title = args.title or f"{args.run}, seed {args.seed}"
+    if args.plot_only:
+        if args.plot is None:
+            parser.error("--plot-only needs --plot PNG")
+        if not csv_path.is_file():
+            parser.error(f"no such csv: {csv_path}")
+        plot(csv_path, args.plot, args.run / "eval.csv", title)
+        return 0
     if not args.run.is_dir():
         parser.error(f"no such run folder: {args.run}")
     if args.episodes < 1:
@@ -125,7 +182,6 @@ def main(argv: list[str] | None = None) -> int:
     import grasp_gym  # noqa: F401 - registers BinGrasp
 
     torch.set_num_threads(1)
-    csv_path = args.csv or args.run / "checkpoint_test.csv"
     env = gym.make(
         args.env, image_size=args.image_size, object_split="test", obs_mode=args.obs_mode
     )
@@ -150,13 +206,16 @@ def main(argv: list[str] | None = None) -> int:
                     flush=True,
                 )
             if args.watch is None or "final" in scored(csv_path):
-                return 0
+                break
             time.sleep(args.watch)
     except KeyboardInterrupt:
         print("stopped; the rows so far are kept, and the same command resumes", file=sys.stderr)
         return 130
     finally:
         env.close()
+    if args.plot is not None:
+        plot(csv_path, args.plot, args.run / "eval.csv", title)
+    return 0
 
 
 if __name__ == "__main__":

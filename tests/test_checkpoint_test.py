@@ -61,6 +61,12 @@ def test_each_checkpoint_is_scored_once_on_the_same_episodes(tmp_path, fast):
     with (run / "checkpoint_test.csv").open(newline="") as f:
         assert len(list(csv.DictReader(f))) == 2
 
+    (run / "eval.csv").write_text(
+        "timesteps,success_rate,mean_reward,episodes,wall_s\n7,0.5,0,20,1\n"
+    )
+    assert checkpoint_test.main([*argv, "--plot-only", "--plot", str(tmp_path / "c.png")]) == 0
+    assert (tmp_path / "c.png").stat().st_size > 0
+
 
 def test_bad_input_is_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit):
@@ -72,3 +78,6 @@ def test_bad_input_is_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit):
         checkpoint_test.main([str(tmp_path), "--seed", "0", "--episodes", "0"])
     assert "--episodes must be >= 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        checkpoint_test.main([str(tmp_path), "--seed", "0", "--plot-only", "--plot", "x.png"])
+    assert "no such csv" in capsys.readouterr().err
