@@ -8,9 +8,10 @@ miss it (the *judgement* of the close). This runs each saved model (and the scri
 every step that closes an open gripper, reads what the simulator knows: the horizontal distance
 from the tool centre point to the nearest object centre and the height above the bin floor.
 Prints per policy: success; failed episodes by kind (never closed / every close on nothing /
-held something, then opened again / held to the end and lost it in the lift); and the closes:
-how many, share on nothing, share in mid-air (above 5 cm), median distance of closes that held
-and of closes on nothing.
+held something, then opened again / held to the end and lost it in the lift), the share of
+episodes that failed on the step budget (the rest of the failures stopped by themselves); and
+the closes: how many, share on nothing, share in mid-air (above 5 cm), median distance of closes
+that held and of closes on nothing.
 
     python benchmarks/close_anatomy.py --obs-mode rgb_wrist_proprio runs/.../qtopt/model.zip ...
 
@@ -35,6 +36,9 @@ from grasp_gym.envs.bin_grasp import BIN_FLOOR_Z
 from q2opt.evaluation import EMPTY_CLOSURE, GRIPPER_DIM, evaluate, success_rate
 from sb3_q2opt import Q2Opt
 from sb3_q2opt.protocol import make_named_policy
+
+#: BinGrasp's terminate dimension: an episode whose last action is not a stop used its step budget.
+TERMINATE_DIM = 5
 
 #: The suffix of a ``--stop-on-hold`` row's policy name.
 STOP_ON_HOLD = ", stop on hold"
@@ -90,7 +94,7 @@ def anatomy(episodes: list) -> dict[str, float]:
         "held, re-opened": 0,
         "held to the end, lost": 0,
     }
-    held_d, empty_d, heights, n_empty = [], [], [], 0
+    held_d, empty_d, heights, n_empty, out_of_steps = [], [], [], 0, 0
     after = {True: ([], []), False: ([], [])}  # success: (steps, mean |xy| after the last hold)
     for ep in episodes:
         closes, last_held = [], None
@@ -113,6 +117,7 @@ def anatomy(episodes: list) -> dict[str, float]:
             )
         if ep.success:
             continue
+        out_of_steps += bool(actions[-1, TERMINATE_DIM] <= 0)  # ended without its own stop
         if not closes:
             kinds["never closed"] += 1
         elif all(closes):
@@ -126,6 +131,7 @@ def anatomy(episodes: list) -> dict[str, float]:
     return {
         "success": success_rate(episodes),
         **{k: v / n for k, v in kinds.items()},
+        "failed, out of steps": out_of_steps / n,
         "closes per episode": n_closes / n,
         "on nothing": n_empty / n_closes if n_closes else float("nan"),
         "mid-air": float(np.mean(np.array(heights) > MID_AIR)) if n_closes else float("nan"),

@@ -50,11 +50,15 @@ def test_failures_are_sorted_by_kind_and_closes_counted():
         episode([(CLOSE, (0.05, 0.0), 0.7), (CLOSE, None, 0.7)], False),
     ]
     eps[-1].actions[1, :2] = (0.6, 0.8)  # dragged what it held 1 step of max_translation
+    for ep in eps:  # each stops by its terminate action (dim 5) ...
+        ep.actions[-1, 5] = 1.0
+    eps[2].actions[-1, 5] = -1.0  # ... but this one, which used up its step budget
     row = close_anatomy.anatomy(eps)
     assert row["success"] == pytest.approx(0.2)
     for kind in ("never closed", "closed only on nothing", "held, re-opened"):
         assert row[kind] == pytest.approx(0.2), kind
     assert row["held to the end, lost"] == pytest.approx(0.2)
+    assert row["failed, out of steps"] == pytest.approx(0.2)
     assert row["closes per episode"] == pytest.approx(5 / 5)
     assert row["on nothing"] == pytest.approx(2 / 5)
     assert row["mid-air"] == pytest.approx(1 / 5)
