@@ -1,0 +1,269 @@
+"""Why does a policy stop without a grasp?  Its critic's scores at the last step of each episode.
+
+``close_anatomy.py`` sorts failed episodes by what the fingers did; this asks what the critic
+thought when the policy stopped. It runs a saved ``Q2Opt`` model (deterministic CEM, as tested)
+on ``learn_bingrasp.py``'s unseen-object test episodes (reset seeds model seed + 2, ...;
+``--split train``: the same seeds on the train objects) and, at
+the state before each episode's last action, scores with the acting critic
+(``policy.score_actions``: ψ, the value CEM maximises):
+
+- the action taken;
+- the same action without the stop (terminate off);
+- the best of ``--candidates`` random actions that do not stop (uniform moves, gripper open or
+  closed at random, terminate off): what a wider search over continuing could have found.
+
+Episodes are grouped by outcome and by what the gripper was doing when the policy stopped:
+
+- ``close and stop``: the last action closes the open gripper and stops in the same step;
+- ``stop closed on nothing``: the gripper had already closed and the measured closure says
+  empty (the state shows it: its closure is above ``EMPTY_CLOSURE``);
+- ``stop holding``: closed on something (measured closure below it), stopped;
+- ``stop open``: stopped with the gripper open, without closing.
+
+Per group it prints the count, the mean ψ of each of the three, and the share of last states
+where some continuing action scores above the stop (a stop that CEM chose over a continuation
+its own critic rates higher: the search) against the share where the critic rates every
+continuation found below stopping (the values), and the AUC of the stop's ψ for the group's
+successes against its failures. ``--replay PKL`` (the run's replay buffer, saved with its
+checkpoints) scores the newest terminal transitions of each group in it the same way: mean
+reward, mean ψ, AUC, on what the critic was trained on. A critic calibrated and separating there
+but not on fresh episodes has memorised its own grasps.
+
+    python benchmarks/stop_probe.py runs/.../q2f/model.zip [more models] --episodes 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import grasp_gym  # noqa: F401 - registers BinGrasp-v1
+from q2opt.evaluation import EMPTY_CLOSURE, GRIPPER_DIM
+from sb3_q2opt import Q2Opt
+from sb3_q2opt.rollout import Episode, run_episodes
+
+#: BinGrasp's terminate action dimension (``> 0`` ends the episode).
+TERMINATE_DIM = 5
+
+GROUPS = ("close and stop", "stop closed on nothing", "stop holding", "stop open", "no stop")
+
+
+def stop_group(state: np.ndarray, action: np.ndarray) -> str:
+    """What the gripper was doing when a policy took ``action`` in a state whose gripper state
+    is ``state`` (command, measured closure, ...): see the module docstring; ``no stop`` when
+    the action does not terminate."""
+    action = np.asarray(action)
+    if action[TERMINATE_DIM] <= 0:
+        return "no stop"
+    command, closure = np.asarray(state)[:2]
+    if command <= 0.5:  # open before the action
+        return "close and stop" if action[GRIPPER_DIM] > 0 else "stop open"
+    return "stop closed on nothing" if closure > EMPTY_CLOSURE else "stop holding"
+
+
+def last_state_group(episode: Episode) -> str:
+    """:func:`stop_group` of ``episode``'s last action (``no stop``: the step budget ended it)."""
+    return stop_group(episode.observations[-2]["state"], episode.actions[-1])
+
+
+def auc(positive: np.ndarray, negative: np.ndarray) -> float:
+    """ROC AUC of scores of positives against negatives (ties count half; nan if one is empty)."""
+    pos, neg = np.asarray(positive, float), np.asarray(negative, float)
+    if not len(pos) or not len(neg):
+        return float("nan")
+    return float(np.mean((pos[:, None] > neg[None]) + 0.5 * (pos[:, None] == neg[None])))
+
+
+def continuing_candidates(
+    action: np.ndarray, space: gym.spaces.Box, n: int, rng: np.random.Generator
+) -> np.ndarray:
+    """``n`` random actions in ``space`` that do not stop (gripper open or closed at random),
+    after the taken ``action`` with its stop turned off: (n + 1, A)."""
+    low, high = space.low.astype(np.float32), space.high.astype(np.float32)
+    random = rng.uniform(low, high, size=(n, len(low))).astype(np.float32)
+    random[:, GRIPPER_DIM] = np.where(rng.random(n) < 0.5, high[GRIPPER_DIM], low[GRIPPER_DIM])
+    same = np.array(action, dtype=np.float32, copy=True)[None]
+    out = np.concatenate([same, random])
+    out[:, TERMINATE_DIM] = low[TERMINATE_DIM]
+    return out
+
+
+def probe(model: Any, episodes: list[Episode], candidates: int, seed: int = 0) -> list[dict]:
+    """One row per episode: outcome, group, ψ of the stop, of the same move without it, and of
+    the best continuing candidate."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for ep in episodes:
+        group = last_state_group(ep)
+        obs, action = ep.observations[-2], np.asarray(ep.actions[-1], dtype=np.float32)
+        cont = continuing_candidates(action, model.action_space, candidates, rng)
+        scores = model.policy.score_actions(obs, np.concatenate([action[None], cont]))
+        rows.append(
+            {
+                "seed": ep.seed,
+                "success": bool(ep.infos[-1].get("is_success", False)),
+                "group": group,
+                "length": len(ep),
+                "psi_taken": float(scores[0]),
+                "psi_same_no_stop": float(scores[1]),
+                "psi_best_continue": float(scores[1:].max()),
+            }
+        )
+    return rows
+
+
+def summary(rows: list[dict]) -> list[dict]:
+    """Per group and outcome (success, failure, then both: "all", with the group's success
+    rate, against which the mean ψ of the stop taken is the critic's calibration): count, mean ψ
+    of the three, share where continuing scores higher."""
+    out = []
+    for group in GROUPS:
+        for outcome in ("success", "failure", "all"):
+            sel = [r for r in rows if r["group"] == group and _is(outcome, r)]
+            if not sel:
+                continue
+            better = [r["psi_best_continue"] > r["psi_taken"] for r in sel]
+            out.append(
+                {
+                    "outcome": outcome,
+                    "group": group,
+                    "episodes": len(sel),
+                    "success": float(np.mean([r["success"] for r in sel])),
+                    "psi_taken": float(np.mean([r["psi_taken"] for r in sel])),
+                    "psi_same_no_stop": float(np.mean([r["psi_same_no_stop"] for r in sel])),
+                    "psi_best_continue": float(np.mean([r["psi_best_continue"] for r in sel])),
+                    "continue_scores_higher": float(np.mean(better)),
+                    "auc": auc(
+                        [r["psi_taken"] for r in sel if r["success"]],
+                        [r["psi_taken"] for r in sel if not r["success"]],
+                    ),
+                }
+            )
+    return out
+
+
+def replay_calibration(model: Any, buffer: Any, rows: int = 600) -> list[dict]:
+    """The same question on what the critic was trained on: the last ``rows`` terminal
+    transitions of each :func:`stop_group` in an SB3 Dict replay ``buffer`` (its newest, the
+    policy's own), their mean reward, the acting critic's mean ψ of the action taken, and the
+    AUC of ψ for rewarded against unrewarded ones."""
+    n = buffer.buffer_size if buffer.full else buffer.pos
+    order = (np.arange(n) + (buffer.pos if buffer.full else 0)) % max(n, 1)  # oldest first
+    obs = {k: v[order, 0] for k, v in buffer.observations.items()}
+    actions, rewards = buffer.actions[order, 0], buffer.rewards[order, 0]
+    terminal = np.flatnonzero(buffer.dones[order, 0] > 0.5)
+    groups = np.array([stop_group(obs["state"][i], actions[i]) for i in terminal])
+    out = []
+    for group in GROUPS:
+        sel = terminal[groups == group][-rows:]
+        if not len(sel):
+            continue
+        psi = np.concatenate(
+            [
+                model.policy.score_actions(
+                    {k: v[sel[i : i + 64]] for k, v in obs.items()}, actions[sel[i : i + 64], None]
+                )[:, 0]
+                for i in range(0, len(sel), 64)
+            ]
+        )
+        won = rewards[sel] > 0.5
+        out.append(
+            {
+                "group": group,
+                "in_replay": int((groups == group).sum()),
+                "scored": len(sel),
+                "reward": float(rewards[sel].mean()),
+                "psi_taken": float(psi.mean()),
+                "auc": auc(psi[won], psi[~won]),
+            }
+        )
+    return out
+
+
+def _is(outcome: str, row: dict) -> bool:
+    return outcome == "all" or outcome == ("success" if row["success"] else "failure")
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("models", nargs="+", type=Path, help="saved Q2Opt models (.zip)")
+    parser.add_argument("--env", default="BinGrasp-v1")
+    parser.add_argument("--obs-mode", default="rgb_wrist_proprio")
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument(
+        "--split", default="test", choices=["train", "test"], help="objects (default: unseen)"
+    )
+    parser.add_argument("--candidates", type=int, default=512, help="random continuing actions")
+    parser.add_argument(
+        "--replay",
+        type=Path,
+        default=None,
+        help="a replay buffer .pkl of the (one) model's run (learn_bingrasp --checkpoint-freq "
+        "saves one): the same scores on the terminal transitions it was trained on",
+    )
+    parser.add_argument("--replay-rows", type=int, default=600, help="newest per group")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--csv", type=Path, default=None, help="one row per episode and model")
+    args = parser.parse_args(argv)
+    for path in args.models:
+        if not path.is_file():
+            parser.error(f"no such model: {path}")
+    if args.replay is not None and (len(args.models) != 1 or not args.replay.is_file()):
+        parser.error("--replay needs one model and an existing buffer .pkl")
+    if args.episodes < 1 or args.candidates < 1:
+        parser.error("--episodes and --candidates must be at least 1")
+    torch.set_num_threads(args.threads)
+    env = gym.make(
+        args.env, image_size=args.image_size, obs_mode=args.obs_mode, object_split=args.split
+    )
+    all_rows = []
+    for path in args.models:
+        model = Q2Opt.load(path, device="cpu")
+        seed = (model.seed or 0) + 2
+        seeds = range(seed, seed + args.episodes)
+        episodes = run_episodes(env, model, args.episodes, seeds=seeds, record_observations=True)
+        rows = probe(model, episodes, args.candidates)
+        success = np.mean([r["success"] for r in rows])
+        print(f"{path} ({model.num_timesteps} env steps): success {success:.2f}")
+        print(
+            "group | outcome | episodes | success | ψ taken | ψ same move, no stop "
+            "| ψ best continuing | continuing scores higher | AUC of ψ taken"
+        )
+        for s in summary(rows):
+            print(
+                f"{s['group']} | {s['outcome']} | {s['episodes']} | {s['success']:.2f} | "
+                f"{s['psi_taken']:.3f} | "
+                f"{s['psi_same_no_stop']:.3f} | {s['psi_best_continue']:.3f} | "
+                f"{s['continue_scores_higher']:.2f} | {s['auc']:.2f}",
+                flush=True,
+            )
+        all_rows += [{"model": str(path), **r} for r in rows]
+        if args.replay:
+            from stable_baselines3.common.save_util import load_from_pkl
+
+            print(f"{args.replay}: its newest terminal transitions, scored by the same critic")
+            print("group | in replay | scored | mean reward | ψ taken | AUC of ψ taken")
+            for r in replay_calibration(model, load_from_pkl(args.replay), args.replay_rows):
+                print(
+                    f"{r['group']} | {r['in_replay']} | {r['scored']} | {r['reward']:.3f} | "
+                    f"{r['psi_taken']:.3f} | {r['auc']:.2f}",
+                    flush=True,
+                )
+    env.close()
+    if args.csv:
+        args.csv.parent.mkdir(parents=True, exist_ok=True)
+        with open(args.csv, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(all_rows[0]))
+            w.writeheader()
+            w.writerows(all_rows)
+
+
+if __name__ == "__main__":
+    main()

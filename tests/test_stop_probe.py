@@ -1,0 +1,167 @@
+"""benchmarks/stop_probe.py: last actions sorted by what the gripper did, the critic's scores of
+the stop against continuing, calibration on fresh episodes and on a replay buffer."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+from gymnasium import spaces
+from stable_baselines3.common.buffers import DictReplayBuffer
+
+from sb3_q2opt.rollout import Episode
+
+_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "stop_probe.py"
+_spec = importlib.util.spec_from_file_location("stop_probe", _PATH)
+stop_probe = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(stop_probe)
+
+OPEN_STATE = np.array([0.0, 0.0, 0.02, 5.0], np.float32)  # command open
+EMPTY = np.array([1.0, 0.99, 0.02, 5.0], np.float32)  # closed on nothing
+HOLDING = np.array([1.0, 0.5, 0.02, 5.0], np.float32)  # closed on something
+
+
+def act(close: bool, stop: bool) -> np.ndarray:
+    a = np.zeros(6, np.float32)
+    a[4], a[5] = (1.0 if close else -1.0), (1.0 if stop else -1.0)
+    return a
+
+
+def test_stop_groups():
+    assert stop_probe.stop_group(OPEN_STATE, act(True, True)) == "close and stop"
+    assert stop_probe.stop_group(OPEN_STATE, act(False, True)) == "stop open"
+    assert stop_probe.stop_group(EMPTY, act(True, True)) == "stop closed on nothing"
+    assert stop_probe.stop_group(HOLDING, act(True, True)) == "stop holding"
+    assert stop_probe.stop_group(HOLDING, act(True, False)) == "no stop"
+    ep = Episode(
+        np.stack([act(False, False), act(True, True)]),
+        np.zeros(2),
+        np.array([False, True]),
+        np.zeros(2, bool),
+        [{}, {}, {"is_success": True}],
+        observations=[{"state": OPEN_STATE}] * 3,
+    )
+    assert stop_probe.last_state_group(ep) == "close and stop"
+
+
+def test_auc_is_exact():
+    assert stop_probe.auc([0.9, 0.8], [0.1, 0.2]) == 1.0
+    assert stop_probe.auc([0.1], [0.9]) == 0.0
+    assert stop_probe.auc([0.5, 0.9], [0.5]) == pytest.approx(0.75)  # a tie counts half
+    assert np.isnan(stop_probe.auc([], [0.5]))
+
+
+def test_continuing_candidates_never_stop_and_keep_the_move():
+    space = spaces.Box(-1.0, 1.0, (6,), np.float32)
+    taken = np.array([0.3, -0.2, 0.1, 0.0, 1.0, 1.0], np.float32)
+    cands = stop_probe.continuing_candidates(taken, space, 50, np.random.default_rng(0))
+    assert cands.shape == (51, 6)
+    assert np.all(cands[:, 5] == -1.0)  # terminate off
+    np.testing.assert_array_equal(cands[0, :5], taken[:5])  # the same move without the stop
+    assert set(np.unique(cands[1:, 4])) == {-1.0, 1.0}  # gripper open or closed
+    assert np.all(np.abs(cands) <= 1.0)
+
+
+class _Critic:
+    """score_actions: ψ = the action's x (dim 0), so that tests know every score."""
+
+    class policy:  # noqa: N801 - stands in for model.policy
+        @staticmethod
+        def score_actions(obs, actions):
+            a = np.asarray(actions, np.float32)
+            return a[..., 0]  # (S, A) for one observation: (S,); (B, S, A): (B, S)
+
+
+def test_summary_and_probe_compare_the_stop_with_continuing():
+    eps = []
+    for x, won in ((0.9, True), (0.7, False), (0.8, False)):
+        taken = act(True, True)
+        taken[0] = x
+        eps.append(
+            Episode(
+                taken[None],
+                np.zeros(1),
+                np.array([True]),
+                np.zeros(1, bool),
+                [{}, {"is_success": won}],
+                observations=[{"state": OPEN_STATE}] * 2,
+            )
+        )
+    model = _Critic()
+    model.action_space = spaces.Box(-1.0, 1.0, (6,), np.float32)
+    rows = stop_probe.probe(model, eps, candidates=200)
+    assert [r["group"] for r in rows] == ["close and stop"] * 3
+    assert [r["psi_taken"] for r in rows] == pytest.approx([0.9, 0.7, 0.8])
+    assert [r["psi_same_no_stop"] for r in rows] == pytest.approx([0.9, 0.7, 0.8])
+    assert all(r["psi_best_continue"] > 0.95 for r in rows)  # some random x near 1
+    (ok, bad, both) = stop_probe.summary(rows)
+    assert (ok["outcome"], ok["episodes"], bad["episodes"], both["episodes"]) == (
+        "success",
+        1,
+        2,
+        3,
+    )
+    assert both["success"] == pytest.approx(1 / 3)  # against a mean ψ of 0.8: over-confident
+    assert both["psi_taken"] == pytest.approx(0.8)
+    assert both["auc"] == 1.0 and both["continue_scores_higher"] == 1.0
+
+
+def test_replay_calibration_reads_the_terminal_transitions_by_group():
+    obs_space = spaces.Dict({"state": spaces.Box(0.0, 20.0, (4,), np.float32)})
+    act_space = spaces.Box(-1.0, 1.0, (6,), np.float32)
+    buf = DictReplayBuffer(8, obs_space, act_space, device="cpu")
+    transitions = [  # state, close, stop, x (= ψ), reward
+        (OPEN_STATE, False, False, 0.0, -0.01),  # not terminal: ignored
+        (OPEN_STATE, True, True, 0.9, 1.0),
+        (OPEN_STATE, True, True, 0.2, 0.0),
+        (HOLDING, True, True, 0.6, 1.0),
+        (EMPTY, True, True, 0.1, 0.0),
+    ]
+    for state, close, stop, x, r in transitions:
+        a = act(close, stop)
+        a[0] = x
+        o = {"state": state[None]}
+        buf.add(o, o, a[None], np.array([r]), np.array([stop]), [{}])
+    rows = {r["group"]: r for r in stop_probe.replay_calibration(_Critic(), buf)}
+    assert set(rows) == {"close and stop", "stop holding", "stop closed on nothing"}
+    cs = rows["close and stop"]
+    assert (cs["in_replay"], cs["scored"]) == (2, 2)
+    assert cs["reward"] == pytest.approx(0.5) and cs["psi_taken"] == pytest.approx(0.55)
+    assert cs["auc"] == 1.0
+    assert rows["stop holding"]["reward"] == 1.0 and np.isnan(rows["stop holding"]["auc"])
+    newest = stop_probe.replay_calibration(_Critic(), buf, rows=1)
+    assert {r["group"]: r["psi_taken"] for r in newest}["close and stop"] == pytest.approx(0.2)
+
+
+def test_bad_input_is_one_clear_line(capsys, tmp_path):
+    with pytest.raises(SystemExit):
+        stop_probe.main([str(tmp_path / "missing.zip")])
+    assert "no such model" in capsys.readouterr().err
+    model = tmp_path / "m.zip"
+    model.write_bytes(b"")
+    with pytest.raises(SystemExit):
+        stop_probe.main([str(model), "--replay", str(tmp_path / "none.pkl")])
+    assert "--replay needs one model and an existing buffer .pkl" in capsys.readouterr().err
+
+
+def test_a_real_model_on_real_episodes_writes_one_row_per_episode(tmp_path, fast, capsys):
+    import csv
+
+    import gymnasium as gym
+
+    import grasp_gym  # noqa: F401 - registers BinGrasp-v1
+    from sb3_q2opt import Q2Opt
+
+    env = gym.make("BinGrasp-v1", image_size=40, object_split="test", obs_mode="rgb_wrist_proprio")
+    Q2Opt("MultiInputPolicy", env, variant="q2f", **fast).save(tmp_path / "m.zip")
+    env.close()
+    out = tmp_path / "rows.csv"
+    argv = [str(tmp_path / "m.zip"), "--episodes", "2", "--image-size", "40", "--candidates", "8"]
+    stop_probe.main([*argv, "--csv", str(out)])
+    with out.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["seed"] for r in rows] == ["2", "3"]  # learn_bingrasp's test episodes of seed 0
+    assert all(r["group"] in stop_probe.GROUPS for r in rows)
+    assert "group | outcome | episodes | success" in capsys.readouterr().out
