@@ -485,8 +485,8 @@ def checkpoint_freq(cfg: Config) -> int:
 
 def follow_ups(cfg: Config, key: str, seed: int, folder: Path) -> list[dict[str, Any]]:
     """What a training job evaluates as soon as its model exists: its policy under the safety
-    protocol, and for the neutral Q2F-Opt the acting-time table under every distortion the risk
-    experiment uses (``cfg.risks``, else the budget's). Each writes the csvs that the safety /
+    protocol, and for the neutral Q2F-Opt the acting-time table under every distortion
+    (:func:`acting_risks`). Each writes the csvs that the safety /
     acting job of the seed would, so that those jobs find them done and need no model: an
     ``--out`` copied without its models (26 MB each) to another machine resumes there."""
     safety = safety_job(cfg, seed)  # the seed's job, for this one policy
@@ -499,11 +499,18 @@ def follow_ups(cfg: Config, key: str, seed: int, folder: Path) -> list[dict[str,
         }
     ]
     if key == "q2f":
-        budget = BUDGET["quick" if cfg.quick else "real"]
-        risks = cfg.risks or [canonical_risk(r) for r in (budget["risks"] or RISKS)]
-        acting = acting_job(replace(cfg, risks=risks), seed)
+        acting = acting_job(cfg, seed)
         then.append({**acting.spec, "folder": os.path.relpath(acting.folder, folder)})
     return then
+
+
+def acting_risks(cfg: Config) -> list[str]:
+    """The distortions of the acting-time table: neutral (the reference row), every one of the
+    budget's, and any other named. Acting is cheap (one model, no training), so a seed's table
+    is whole even when ``--risks`` trained only some of them (``--risks neutral`` included)."""
+    budget = BUDGET["quick" if cfg.quick else "real"]
+    named = [canonical_risk(r) for r in (budget["risks"] or RISKS)]
+    return list(dict.fromkeys(["neutral", *named, *cfg.risks]))
 
 
 def model_path(cfg: Config, key: str, seed: int) -> Path:
@@ -519,7 +526,7 @@ def acting_job(cfg: Config, seed: int) -> Job:
     """The neutral Q2F-Opt of ``seed`` evaluated under each distortion at acting time."""
     folder = cfg.out / "acting" / f"seed{seed}"
     model = model_path(cfg, "q2f", seed)
-    risks = list(dict.fromkeys(["neutral", *cfg.risks]))  # neutral: the reference row
+    risks = acting_risks(cfg)
     spec = {
         "kind": "acting",
         "model": os.path.relpath(model, folder),

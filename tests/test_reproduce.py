@@ -342,7 +342,15 @@ def test_recipe_and_obs_mode_reach_learn_bingrasp(tmp_path):
     assert a[a.index("--checkpoint-freq") + 1] == "5000" and "--resume" in a  # resumable
     assert "--risk" not in trains[0].spec["argv"]  # neutral: the variants run itself
     assert acting[0].spec["env_kwargs"]["obs_mode"] == "rgb_proprio"
-    assert acting[0].spec["risks"] == ["neutral", "pow(-2)"]  # neutral: the reference row
+    # the acting-time table is whole whatever --risks trained: neutral first, then every one
+    assert acting[0].spec["risks"] == list(reproduce.RISKS)
+    neutral = reproduce.parse_args(
+        ["risk", "--seeds", "3", "--risks", "neutral", "--out", str(tmp_path)]
+    )
+    (_, (train,), (table,)) = reproduce.plan(neutral)
+    assert table.spec["risks"] == list(reproduce.RISKS)
+    (follow,) = [t for t in train.spec["then"] if t["kind"] == "acting"]
+    assert follow["risks"] == list(reproduce.RISKS) and follow["seed"] == 3 + 2
     safety = reproduce.parse_args(["safety", "--seeds", "0", "--out", str(tmp_path)])
     assert safety.safety_settings() == {"objects": 6, "attempts": 6, "rounds": 5, "seed": 30_000}
     assert reproduce.safety_policies(safety) == [
