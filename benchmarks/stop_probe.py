@@ -26,7 +26,8 @@ its own critic rates higher: the search) against the share where the critic rate
 continuation found below stopping (the values), and the AUC of the stop's ψ for the group's
 successes against its failures. ``--replay PKL`` (the run's replay buffer, saved with its
 checkpoints) scores the newest terminal transitions of each group in it the same way: mean
-reward, mean ψ, AUC, on what the critic was trained on. A critic calibrated and separating there
+reward, mean ψ, AUC, on what the critic was trained on (``--replay-ages``: by how long ago
+they entered it). A critic calibrated and separating there
 but not on fresh episodes has memorised its own grasps.
 
     python benchmarks/stop_probe.py runs/.../q2f/model.zip [more models] --episodes 100
@@ -148,42 +149,59 @@ def summary(rows: list[dict]) -> list[dict]:
     return out
 
 
-def replay_calibration(model: Any, buffer: Any, rows: int = 600) -> list[dict]:
-    """The same question on what the critic was trained on: the last ``rows`` terminal
-    transitions of each :func:`stop_group` in an SB3 Dict replay ``buffer`` (its newest, the
-    policy's own), their mean reward, the acting critic's mean ψ of the action taken, and the
-    AUC of ψ for rewarded against unrewarded ones."""
+def replay_calibration(
+    model: Any, buffer: Any, rows: int = 600, ages: list[int] | None = None
+) -> list[dict]:
+    """The same question on what the critic was trained on: terminal transitions of each
+    :func:`stop_group` in an SB3 Dict replay ``buffer``, their mean reward, the acting critic's
+    mean ψ of the action taken, and the AUC of ψ for rewarded against unrewarded ones.
+
+    :param rows: at most this many per group and age bin, the newest of it
+    :param ages: bin edges in transitions back from the newest, e.g. ``[1300, 5000]``: the
+        newest 1300, the 3700 before them, then everything older (None: one bin, the whole replay)
+    """
     n = buffer.buffer_size if buffer.full else buffer.pos
-    order = (np.arange(n) + (buffer.pos if buffer.full else 0)) % max(n, 1)  # oldest first
-    obs = {k: v[order, 0] for k, v in buffer.observations.items()}
-    actions, rewards = buffer.actions[order, 0], buffer.rewards[order, 0]
-    terminal = np.flatnonzero(buffer.dones[order, 0] > 0.5)
-    groups = np.array([stop_group(obs["state"][i], actions[i]) for i in terminal])
+    start = buffer.pos if buffer.full else 0  # the oldest transition's row
+    age = (start - 1 - np.arange(n)) % n if n else np.zeros(0, int)  # 0: the newest
+    terminal = np.flatnonzero(buffer.dones[:n, 0] > 0.5)
+    terminal = terminal[np.argsort(-age[terminal], kind="stable")]  # oldest first
+    states, actions = buffer.observations["state"][:, 0], buffer.actions[:, 0]
+    groups = np.array([stop_group(states[i], actions[i]) for i in terminal])
+    edges = [0, *sorted(ages or []), n + 1]
     out = []
     for group in GROUPS:
-        sel = terminal[groups == group][-rows:]
-        if not len(sel):
-            continue
-        psi = np.concatenate(
-            [
-                model.policy.score_actions(
-                    {k: v[sel[i : i + 64]] for k, v in obs.items()}, actions[sel[i : i + 64], None]
-                )[:, 0]
-                for i in range(0, len(sel), 64)
-            ]
-        )
-        won = rewards[sel] > 0.5
-        out.append(
-            {
-                "group": group,
-                "in_replay": int((groups == group).sum()),
-                "scored": len(sel),
-                "reward": float(rewards[sel].mean()),
-                "psi_taken": float(psi.mean()),
-                "auc": auc(psi[won], psi[~won]),
-            }
-        )
+        for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+            in_bin = terminal[(groups == group) & (age[terminal] >= lo) & (age[terminal] < hi)]
+            sel = in_bin[-rows:]
+            if not len(sel):
+                continue
+            psi = np.concatenate(
+                [
+                    model.policy.score_actions(
+                        {k: v[sel[i : i + 64], 0] for k, v in buffer.observations.items()},
+                        actions[sel[i : i + 64], None],
+                    )[:, 0]
+                    for i in range(0, len(sel), 64)
+                ]
+            )
+            rewards = buffer.rewards[sel, 0]
+            won = rewards > 0.5
+            out.append(
+                {
+                    "group": group,
+                    "ages": f"{lo}-{min(hi, n)}" if ages else "all",
+                    "in_replay": len(in_bin),
+                    "scored": len(sel),
+                    "reward": float(rewards.mean()),
+                    "psi_taken": float(psi.mean()),
+                    "auc": auc(psi[won], psi[~won]),
+                }
+            )
     return out
+
+
+def _num(x: float) -> str:
+    return "–" if np.isnan(x) else f"{x:.2f}"  # an AUC of one outcome only
 
 
 def _is(outcome: str, row: dict) -> bool:
@@ -208,7 +226,14 @@ def main(argv: list[str] | None = None) -> None:
         help="a replay buffer .pkl of the (one) model's run (learn_bingrasp --checkpoint-freq "
         "saves one): the same scores on the terminal transitions it was trained on",
     )
-    parser.add_argument("--replay-rows", type=int, default=600, help="newest per group")
+    parser.add_argument("--replay-rows", type=int, default=600, help="newest per group and age bin")
+    parser.add_argument(
+        "--replay-ages",
+        type=int,
+        nargs="+",
+        default=None,
+        help="age bins' edges, in transitions back from the newest (e.g. 1300 5000 20000)",
+    )
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--csv", type=Path, default=None, help="one row per episode and model")
     args = parser.parse_args(argv)
@@ -241,7 +266,7 @@ def main(argv: list[str] | None = None) -> None:
                 f"{s['group']} | {s['outcome']} | {s['episodes']} | {s['success']:.2f} | "
                 f"{s['psi_taken']:.3f} | "
                 f"{s['psi_same_no_stop']:.3f} | {s['psi_best_continue']:.3f} | "
-                f"{s['continue_scores_higher']:.2f} | {s['auc']:.2f}",
+                f"{s['continue_scores_higher']:.2f} | {_num(s['auc'])}",
                 flush=True,
             )
         all_rows += [{"model": str(path), **r} for r in rows]
@@ -249,11 +274,16 @@ def main(argv: list[str] | None = None) -> None:
             from stable_baselines3.common.save_util import load_from_pkl
 
             print(f"{args.replay}: its newest terminal transitions, scored by the same critic")
-            print("group | in replay | scored | mean reward | ψ taken | AUC of ψ taken")
-            for r in replay_calibration(model, load_from_pkl(args.replay), args.replay_rows):
+            print(
+                "group | transitions back from the newest | in replay | scored | mean reward "
+                "| ψ taken | AUC of ψ taken"
+            )
+            buffer = load_from_pkl(args.replay)
+            for r in replay_calibration(model, buffer, args.replay_rows, args.replay_ages):
                 print(
-                    f"{r['group']} | {r['in_replay']} | {r['scored']} | {r['reward']:.3f} | "
-                    f"{r['psi_taken']:.3f} | {r['auc']:.2f}",
+                    f"{r['group']} | {r['ages']} | {r['in_replay']} | {r['scored']} | "
+                    f"{r['reward']:.3f} | "
+                    f"{r['psi_taken']:.3f} | {_num(r['auc'])}",
                     flush=True,
                 )
     env.close()

@@ -133,6 +133,26 @@ def test_replay_calibration_reads_the_terminal_transitions_by_group():
     assert rows["stop holding"]["reward"] == 1.0 and np.isnan(rows["stop holding"]["auc"])
     newest = stop_probe.replay_calibration(_Critic(), buf, rows=1)
     assert {r["group"]: r["psi_taken"] for r in newest}["close and stop"] == pytest.approx(0.2)
+    # age bins: transitions back from the newest (the EMPTY stop is age 0, 0.2's close age 2)
+    binned = stop_probe.replay_calibration(_Critic(), buf, ages=[3])
+    cs = [r for r in binned if r["group"] == "close and stop"]
+    assert [(r["ages"], r["psi_taken"]) for r in cs] == [
+        ("0-3", pytest.approx(0.2)),
+        ("3-5", pytest.approx(0.9)),
+    ]
+
+
+def test_replay_calibration_reads_a_full_buffer_from_its_oldest_row():
+    obs_space = spaces.Dict({"state": spaces.Box(0.0, 20.0, (4,), np.float32)})
+    buf = DictReplayBuffer(3, obs_space, spaces.Box(-1.0, 1.0, (6,), np.float32), device="cpu")
+    for x in (0.1, 0.2, 0.3, 0.4):  # four close-and-stops into three rows: 0.1 is overwritten
+        a = act(True, True)
+        a[0] = x
+        o = {"state": OPEN_STATE[None]}
+        buf.add(o, o, a[None], np.array([1.0]), np.array([True]), [{}])
+    assert buf.full and buf.pos == 1
+    (row,) = stop_probe.replay_calibration(_Critic(), buf, rows=2)
+    assert row["in_replay"] == 3 and row["psi_taken"] == pytest.approx(0.35)  # 0.3 and 0.4
 
 
 def test_bad_input_is_one_clear_line(capsys, tmp_path):
