@@ -242,6 +242,8 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
         )
     train_s = train_s_before + time.time() - t0
     model.save(run_dir / "model.zip")
+    if args.keep_replay:  # the replay the run ended with, for stop_probe.py --replay
+        model.save_replay_buffer(run_dir / "replay_buffer.pkl")
     for replay in run_dir.glob("checkpoints/rl_model_replay_buffer_*_steps.pkl"):
         replay.unlink()  # the run is complete: its replay is not needed to resume any more
     (run_dir / "checkpoints" / "resume.json").unlink(missing_ok=True)
@@ -484,6 +486,12 @@ def main() -> None:
         action="store_true",
         help="with --checkpoint-freq: each checkpoint also saves the replay buffer, and a run "
         "whose --out holds one continues from its last checkpoint instead of starting again",
+    )
+    p.add_argument(
+        "--keep-replay",
+        action="store_true",
+        help="save the final replay buffer as <variant>/replay_buffer.pkl (what the critic was "
+        "trained on: benchmarks/stop_probe.py --replay); large (~2.5 GB at 50k steps, 64 px)",
     )
     p.add_argument("--test-episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)

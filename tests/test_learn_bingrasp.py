@@ -25,7 +25,8 @@ def _run(*argv: str) -> subprocess.CompletedProcess:
 
 def test_a_run_shorter_than_one_evaluation_still_writes_its_table_plot_and_checkpoints(tmp_path):
     out = tmp_path / "run"
-    proc = _run("--eval-freq", "1000", "--checkpoint-freq", "20", "--out", str(out), *TINY)
+    argv = ["--eval-freq", "1000", "--checkpoint-freq", "20", "--keep-replay", "--out", str(out)]
+    proc = _run(*argv, *TINY)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert (out / "results.md").is_file() and (out / "learning_curves.png").is_file()
     assert not (out / "qtopt" / "eval.csv").exists()  # no evaluation ran
@@ -33,6 +34,9 @@ def test_a_run_shorter_than_one_evaluation_still_writes_its_table_plot_and_check
     assert saved == ["rl_model_20_steps.zip", "rl_model_40_steps.zip"]
     model = Q2Opt.load(out / "qtopt" / "checkpoints" / "rl_model_40_steps.zip")
     assert model.num_timesteps == 40
+    # --keep-replay: what the critic was trained on, every transition of the run
+    model.load_replay_buffer(out / "qtopt" / "replay_buffer.pkl")
+    assert model.replay_buffer.size() == 40
 
 
 def test_a_negative_checkpoint_frequency_is_one_line_and_writes_nothing(tmp_path):
