@@ -20,15 +20,19 @@ Episodes are grouped by outcome and by what the gripper was doing when the polic
 - ``stop holding``: closed on something (measured closure below it), stopped;
 - ``stop open``: stopped with the gripper open, without closing.
 
-Per group it prints the count, the mean ψ of each of the three, and the share of last states
-where some continuing action scores above the stop (a stop that CEM chose over a continuation
-its own critic rates higher: the search) against the share where the critic rates every
-continuation found below stopping (the values), and the AUC of the stop's ψ for the group's
-successes against its failures. ``--replay PKL`` (the run's replay buffer, saved with its
-checkpoints) scores the newest terminal transitions of each group in it the same way: mean
-reward, mean ψ, AUC, on what the critic was trained on (``--replay-ages``: by how long ago
-they entered it). A critic calibrated and separating there
-but not on fresh episodes has memorised its own grasps.
+Per group it prints the count, the mean ψ of each of the three, the share of last states where
+some continuing action scores above the stop (a stop that CEM chose over a continuation its own
+critic rates higher: the search) against the share where the critic rates every continuation
+found below stopping (the values), and the AUC of the stop's ψ for the group's successes
+against its failures.
+
+``--look-first`` also runs each model on the same episodes with :class:`LookBeforeStop`: a close
+and a stop in one action becomes the close alone, so that the policy decides after seeing its
+finger encoders. ``--replay PKL`` (the run's replay buffer: ``learn_bingrasp.py --keep-replay``,
+or a resumable checkpoint's) scores the terminal transitions of each group in it the same way
+(mean reward, mean ψ, AUC) on what the critic was trained on; ``--replay-ages`` bins them by how
+long ago they entered it. A critic calibrated and separating there but not on fresh episodes
+has memorised its own grasps.
 
     python benchmarks/stop_probe.py runs/.../q2f/model.zip [more models] --episodes 100
 """
@@ -79,6 +83,24 @@ def auc(positive: np.ndarray, negative: np.ndarray) -> float:
     if not len(pos) or not len(neg):
         return float("nan")
     return float(np.mean((pos[:, None] > neg[None]) + 0.5 * (pos[:, None] == neg[None])))
+
+
+class LookBeforeStop:
+    """A policy's own actions, except that a close and a stop in the same action from an open
+    gripper becomes the close alone: the policy then sees its finger encoders on the next step
+    and decides (stop, or re-open and try again). A probe of what the one-step grasp costs."""
+
+    def __init__(self, policy: Any) -> None:
+        self.policy = policy
+
+    def predict(self, obs: Any, state: Any = None, episode_start: Any = None, deterministic=True):
+        action, state = self.policy.predict(
+            obs, state=state, episode_start=episode_start, deterministic=deterministic
+        )
+        if stop_group(np.asarray(obs["state"]), np.asarray(action)) == "close and stop":
+            action = np.array(action, dtype=np.float32, copy=True)
+            action[TERMINATE_DIM] = -1.0
+        return action, state
 
 
 def continuing_candidates(
@@ -220,6 +242,12 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--candidates", type=int, default=512, help="random continuing actions")
     parser.add_argument(
+        "--look-first",
+        action="store_true",
+        help="also run each model on the same episodes never closing and stopping in one "
+        "action (LookBeforeStop)",
+    )
+    parser.add_argument(
         "--replay",
         type=Path,
         default=None,
@@ -270,6 +298,18 @@ def main(argv: list[str] | None = None) -> None:
                 flush=True,
             )
         all_rows += [{"model": str(path), **r} for r in rows]
+        if args.look_first:
+            looked = run_episodes(env, LookBeforeStop(model), args.episodes, seeds=seeds)
+            won = [bool(e.infos[-1].get("is_success", False)) for e in looked]
+            own = [r["success"] for r in rows]
+            gained = sum(w and not o for w, o in zip(won, own, strict=True))
+            lost = sum(o and not w for w, o in zip(won, own, strict=True))
+            print(
+                f"look before stopping (LookBeforeStop): success {np.mean(won):.2f} on the same "
+                f"episodes (+{gained} / -{lost}), {np.mean([len(e) for e in looked]):.1f} steps "
+                f"(own: {np.mean([r['length'] for r in rows]):.1f})",
+                flush=True,
+            )
         if args.replay:
             from stable_baselines3.common.save_util import load_from_pkl
 

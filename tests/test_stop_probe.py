@@ -185,3 +185,21 @@ def test_a_real_model_on_real_episodes_writes_one_row_per_episode(tmp_path, fast
     assert [r["seed"] for r in rows] == ["2", "3"]  # learn_bingrasp's test episodes of seed 0
     assert all(r["group"] in stop_probe.GROUPS for r in rows)
     assert "group | outcome | episodes | success" in capsys.readouterr().out
+
+
+def test_look_before_stop_splits_only_a_close_and_stop_from_an_open_gripper():
+    class _Fixed:
+        def __init__(self, action):
+            self.action = action
+
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            return self.action.copy(), state
+
+    grasp = act(True, True)
+    grasp[:4] = (0.3, -0.1, -0.5, 0.2)
+    looked, _ = stop_probe.LookBeforeStop(_Fixed(grasp)).predict({"state": OPEN_STATE})
+    np.testing.assert_array_equal(looked[:5], grasp[:5])  # the same move and close ...
+    assert looked[5] == -1.0  # ... without the stop
+    for state, action in ((HOLDING, act(True, True)), (OPEN_STATE, act(False, True))):
+        same, _ = stop_probe.LookBeforeStop(_Fixed(action)).predict({"state": state})
+        np.testing.assert_array_equal(same, action)  # a stop after a close, or open: unchanged
