@@ -299,7 +299,9 @@ def main(argv: list[str] | None = None) -> None:
             )
         all_rows += [{"model": str(path), **r} for r in rows]
         if args.look_first:
-            looked = run_episodes(env, LookBeforeStop(model), args.episodes, seeds=seeds)
+            looked = run_episodes(
+                env, LookBeforeStop(model), args.episodes, seeds=seeds, record_observations=True
+            )
             won = [bool(e.infos[-1].get("is_success", False)) for e in looked]
             own = [r["success"] for r in rows]
             gained = sum(w and not o for w, o in zip(won, own, strict=True))
@@ -310,6 +312,13 @@ def main(argv: list[str] | None = None) -> None:
                 f"(own: {np.mean([r['length'] for r in rows]):.1f})",
                 flush=True,
             )
+            for r in summary(probe(model, looked, args.candidates)):
+                if r["outcome"] == "all":
+                    print(
+                        f"  looked: {r['group']} | {r['episodes']} | success {r['success']:.2f} "
+                        f"| ψ taken {r['psi_taken']:.3f} | AUC {_num(r['auc'])}",
+                        flush=True,
+                    )
         if args.replay:
             from stable_baselines3.common.save_util import load_from_pkl
 
