@@ -33,12 +33,9 @@ import torch
 
 import grasp_gym  # noqa: F401 - registers BinGrasp-v1
 from grasp_gym.envs.bin_grasp import BIN_FLOOR_Z
-from q2opt.evaluation import EMPTY_CLOSURE, GRIPPER_DIM, evaluate, success_rate
+from q2opt.evaluation import EMPTY_CLOSURE, GRIPPER_DIM, TERMINATE_DIM, evaluate, success_rate
 from sb3_q2opt import Q2Opt
 from sb3_q2opt.protocol import make_named_policy
-
-#: BinGrasp's terminate dimension: an episode whose last action is not a stop used its step budget.
-TERMINATE_DIM = 5
 
 #: The suffix of a ``--stop-on-hold`` row's policy name.
 STOP_ON_HOLD = ", stop on hold"
@@ -82,7 +79,7 @@ class StopOnHold:
         command, closure = np.asarray(obs["state"])[:2]
         if command > 0.5 and closure < EMPTY_CLOSURE:
             action = np.array(action, dtype=np.float32, copy=True)
-            action[:4], action[GRIPPER_DIM], action[5] = 0.0, 1.0, 1.0
+            action[:4], action[GRIPPER_DIM], action[TERMINATE_DIM] = 0.0, 1.0, 1.0
         return action, state
 
 

@@ -49,12 +49,9 @@ import numpy as np
 import torch
 
 import grasp_gym  # noqa: F401 - registers BinGrasp-v1
-from q2opt.evaluation import EMPTY_CLOSURE, GRIPPER_DIM
+from q2opt.evaluation import EMPTY_CLOSURE, GRIPPER_DIM, TERMINATE_DIM
 from sb3_q2opt import Q2Opt
 from sb3_q2opt.rollout import Episode, run_episodes
-
-#: BinGrasp's terminate action dimension (``> 0`` ends the episode).
-TERMINATE_DIM = 5
 
 GROUPS = ("close and stop", "stop closed on nothing", "stop holding", "stop open", "no stop")
 

@@ -74,6 +74,9 @@ def result_line(episodes: Sequence[Episode]) -> str:
 #: BinGrasp's gripper action dimension (``> 0`` closes) and the closure that means "closed on
 #: nothing" (``info["finger_closure"]``; holding an object leaves it well below, see docs/env.md).
 GRIPPER_DIM, EMPTY_CLOSURE = 4, 0.95
+#: BinGrasp's terminate action dimension (``> 0`` ends the episode; an episode whose last action
+#: is not a stop used up its step budget).
+TERMINATE_DIM = 5
 
 
 def regrasp_after_empty_close(episodes: Sequence[Episode]) -> tuple[float, float]:
