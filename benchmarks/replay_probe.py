@@ -18,7 +18,9 @@ for rewarded against unrewarded terminal transitions:
 A setting that raises the held-out AUC without waiting for the fit to reach 1 is one that
 generalises. ``--targets final`` trains on the terminal transitions alone (a supervised
 classifier through the critic's network and loss; no bootstrapping), which asks the same of
-the network at ~5x the speed.
+the network alone. ``--keep F`` trains on a share F of the online episodes that are not held
+out (the same held-out ones): how the held-out AUC grows with distinct grasps. ``--blank KEY``
+zeroes an observation (e.g. ``image``, the shoulder view) in training and scoring.
 
     python benchmarks/replay_probe.py runs/s24/tf2_s0/q2f/replay_buffer.pkl --steps 4000 \
         --set learning_rate=3e-4 --csv runs/s25/probe_lr3e-4.csv
@@ -61,10 +63,11 @@ def episodes_of(buffer: Any) -> list[np.ndarray]:
 
 
 def split(
-    episodes: list[np.ndarray], online: int, held_out: float, seed: int
+    episodes: list[np.ndarray], online: int, held_out: float, seed: int, keep: float = 1.0
 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """(train, held out): a random ``held_out`` share of the episodes among the newest
-    ``online`` transitions is held out; every other episode trains."""
+    ``online`` transitions is held out; every other episode trains, except that only a random
+    ``keep`` share of the online ones that are not held out does (fewer distinct grasps)."""
     lengths = np.array([len(ep) for ep in episodes])
     newest = np.cumsum(lengths[::-1])[::-1] <= online  # episode lies within the newest rows
     candidates = np.flatnonzero(newest)
@@ -75,7 +78,9 @@ def split(
             f"replay_probe: no episode to hold out among the newest {online} transitions "
             f"of {int(lengths.sum())} (--online / --held-out)"
         )
-    train = [ep for i, ep in enumerate(episodes) if i not in out]
+    rest = np.array([i for i in candidates if i not in out], dtype=int)
+    dropped = set(rng.choice(rest, int(round((1.0 - keep) * len(rest))), replace=False))
+    train = [ep for i, ep in enumerate(episodes) if i not in out and i not in dropped]
     return train, [episodes[i] for i in sorted(out)]
 
 
@@ -147,6 +152,8 @@ def score(model: Q2Opt, buffer: Any, rows: np.ndarray) -> dict[str, float]:
         "psi_won": float(psi[won].mean()) if won.any() else float("nan"),
         "psi_lost": float(psi[~won].mean()) if (~won).any() else float("nan"),
         "close_stop_n": int(one_step.sum()),
+        "close_stop_success": float(won[one_step].mean()) if one_step.any() else float("nan"),
+        "close_stop_psi": float(psi[one_step].mean()) if one_step.any() else float("nan"),
         "close_stop_auc": auc(psi[won & one_step], psi[~won & one_step]),
     }
 
@@ -160,6 +167,20 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--variant", default="q2f")
     p.add_argument("--online", type=int, default=10_000, help="newest transitions: online phase")
     p.add_argument("--held-out", type=float, default=0.3, help="share of its episodes held out")
+    p.add_argument(
+        "--keep",
+        type=float,
+        default=1.0,
+        help="share of the other online episodes that train (fewer distinct grasps)",
+    )
+    p.add_argument(
+        "--blank",
+        nargs="*",
+        default=[],
+        metavar="KEY",
+        help="observation keys set to zero in training and scoring, e.g. image (the "
+        "shoulder view): does the critic judge the grasp without it?",
+    )
     p.add_argument("--steps", type=int, default=4000)
     p.add_argument("--eval-every", type=int, default=1000)
     p.add_argument("--targets", choices=("td", "final"), default="td")
@@ -169,14 +190,21 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--csv", type=Path, default=None)
     args = p.parse_args(argv)
     th.set_num_threads(args.threads)
+    if not 0.0 < args.keep <= 1.0 or not 0.0 < args.held_out < 1.0:
+        p.error("--keep must be in (0, 1] and --held-out in (0, 1)")
     if not args.replay.is_file():
         p.error(f"no replay buffer at {args.replay}")
     buffer = load_from_pkl(args.replay)
     if not isinstance(buffer.observations, dict):
         p.error(f"{args.replay} is not a Dict replay buffer (obs_mode with a gripper state)")
+    for key in args.blank:
+        if key not in buffer.observations:
+            p.error(f"--blank {key}: the replay's observations are {sorted(buffer.observations)}")
+        buffer.observations[key][...] = 0
+        buffer.next_observations[key][...] = 0
     try:
         settings = parse_settings(args.set)
-        train, held = split(episodes_of(buffer), args.online, args.held_out, args.seed)
+        train, held = split(episodes_of(buffer), args.online, args.held_out, args.seed, args.keep)
         env = gym.make(args.env, image_size=args.image_size, obs_mode=args.obs_mode)
         final_only = args.targets == "final"
         model = fresh_critic(env, buffer, train, args.variant, settings, args.seed, final_only)
@@ -187,7 +215,7 @@ def main(argv: list[str] | None = None) -> None:
     print(
         f"{args.replay}: {len(train)} train / {len(held)} held-out episodes "
         f"({model.replay_buffer.size()} transitions in the replay); {args.variant}, targets "
-        f"{args.targets}, settings {settings}",
+        f"{args.targets}, settings {settings}" + (f", blank {args.blank}" if args.blank else ""),
         flush=True,
     )
     out, done, start = [], 0, time.perf_counter()
@@ -209,7 +237,8 @@ def main(argv: list[str] | None = None) -> None:
         print(
             f"{done:6d} steps | held out: {h['n']} stops (success {h['success']:.2f}) AUC "
             f"{h['auc']:.3f}, ψ {h['psi_won']:.3f} vs {h['psi_lost']:.3f}; close and stop "
-            f"{h['close_stop_n']}: AUC {h['close_stop_auc']:.3f} | fit: AUC {f['auc']:.3f} "
+            f"{h['close_stop_n']} (success {h['close_stop_success']:.2f}, ψ "
+            f"{h['close_stop_psi']:.2f}): AUC {h['close_stop_auc']:.3f} | fit: AUC {f['auc']:.3f} "
             f"(close and stop {f['close_stop_auc']:.3f}) | {out[-1]['seconds']:.0f} s",
             flush=True,
         )

@@ -66,6 +66,10 @@ def test_held_out_episodes_come_from_the_newest_transitions_only():
     assert [ep.tolist() for ep in again] == [ep.tolist() for ep in held]  # seeded
     with pytest.raises(ValueError, match="no episode to hold out"):
         replay_probe.split(eps, online=1, held_out=0.5, seed=0)
+    # keep: the same held-out episodes, half the other online ones, every older one
+    fewer, same = replay_probe.split(eps, online=8, held_out=0.5, seed=0, keep=0.5)
+    assert [ep.tolist() for ep in same] == [ep.tolist() for ep in held]
+    assert len(fewer) == 7 and sum(ep[0] >= 12 for ep in fewer) == 1
 
 
 def test_final_rows_leave_out_episodes_the_step_budget_ended():
