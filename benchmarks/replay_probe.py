@@ -19,7 +19,8 @@ A setting that raises the held-out AUC without waiting for the fit to reach 1 is
 generalises. ``--targets final`` trains on the terminal transitions alone (a supervised
 classifier through the critic's network and loss; no bootstrapping), which asks the same of
 the network alone. ``--keep F`` trains on a share F of the online episodes that are not held
-out (the same held-out ones): how the held-out AUC grows with distinct grasps. ``--blank KEY``
+out (the same held-out ones; 0: the warm start alone): how the held-out AUC grows with the
+policy's own grasps. ``--blank KEY``
 zeroes an observation (e.g. ``image``, the shoulder view) in training and scoring.
 
     python benchmarks/replay_probe.py runs/s24/tf2_s0/q2f/replay_buffer.pkl --steps 4000 \
@@ -190,8 +191,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--csv", type=Path, default=None)
     args = p.parse_args(argv)
     th.set_num_threads(args.threads)
-    if not 0.0 < args.keep <= 1.0 or not 0.0 < args.held_out < 1.0:
-        p.error("--keep must be in (0, 1] and --held-out in (0, 1)")
+    if not 0.0 <= args.keep <= 1.0 or not 0.0 < args.held_out < 1.0:
+        p.error("--keep must be in [0, 1] and --held-out in (0, 1)")
     if not args.replay.is_file():
         p.error(f"no replay buffer at {args.replay}")
     buffer = load_from_pkl(args.replay)

@@ -131,3 +131,11 @@ def test_bad_input_is_one_clear_line(tmp_path, capsys):
         replay_probe.main([str(replay), "--online", "40", "--steps", "1"])
     err = capsys.readouterr().err
     assert "does not match" in err and "Traceback" not in err
+    with pytest.raises(SystemExit):
+        replay_probe.main([str(replay), "--blank", "shoulder"])
+    assert "--blank shoulder: the replay's observations are ['image', 'state', 'wrist']" in (
+        capsys.readouterr().err
+    )
+    with pytest.raises(SystemExit):
+        replay_probe.main([str(replay), "--keep", "1.5"])
+    assert "--keep must be in [0, 1]" in capsys.readouterr().err
