@@ -20,8 +20,8 @@ generalises. ``--targets final`` trains on the terminal transitions alone (a sup
 classifier through the critic's network and loss; no bootstrapping), which asks the same of
 the network alone. ``--keep F`` trains on a share F of the online episodes that are not held
 out (the same held-out ones; 0: the warm start alone): how the held-out AUC grows with the
-policy's own grasps. ``--blank KEY``
-zeroes an observation (e.g. ``image``, the shoulder view) in training and scoring.
+policy's own grasps. ``--blank KEY`` zeroes an observation (e.g. ``image``, the shoulder view)
+in training and scoring.
 
     python benchmarks/replay_probe.py runs/s24/tf2_s0/q2f/replay_buffer.pkl --steps 4000 \
         --set learning_rate=3e-4 --csv runs/s25/probe_lr3e-4.csv
@@ -117,7 +117,6 @@ def fresh_critic(
                 f"replay_probe: the replay's observation {key!r} {arr.shape[2:]} does not match "
                 f"the env's ({env.spec.id if env.spec else env}, --image-size / --obs-mode)"
             )
-    timeouts = getattr(buffer, "timeouts", np.zeros_like(buffer.dones))
     for i in rows:
         model.replay_buffer.add(
             _rows(buffer, i[None]),
@@ -125,16 +124,15 @@ def fresh_critic(
             buffer.actions[i],
             buffer.rewards[i],
             buffer.dones[i] > 0.5,
-            [{"TimeLimit.truncated": bool(timeouts[i, 0] > 0.5)}],
+            [{"TimeLimit.truncated": bool(buffer.timeouts[i, 0] > 0.5)}],
         )
     return model
 
 
 def final_rows(buffer: Any, episodes: list[np.ndarray]) -> np.ndarray:
     """Each episode's last row where the policy stopped (not the step budget)."""
-    timeouts = getattr(buffer, "timeouts", np.zeros_like(buffer.dones))
     last = np.array([ep[-1] for ep in episodes], dtype=int)
-    return last[timeouts[last, 0] < 0.5]
+    return last[buffer.timeouts[last, 0] < 0.5]
 
 
 def score(model: Q2Opt, buffer: Any, rows: np.ndarray) -> dict[str, float]:
