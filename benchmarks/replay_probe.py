@@ -20,8 +20,9 @@ generalises. ``--targets final`` trains on the terminal transitions alone (a sup
 classifier through the critic's network and loss; no bootstrapping), which asks the same of
 the network alone. ``--keep F`` trains on a share F of the online episodes that are not held
 out (the same held-out ones; 0: the warm start alone): how the held-out AUC grows with the
-policy's own grasps. ``--blank KEY`` zeroes an observation (e.g. ``image``, the shoulder view)
-in training and scoring.
+policy's own grasps; ``--keep-warm F`` alike for the warm start's scripted episodes (how it
+grows with distinct scripted grasps). ``--blank KEY`` zeroes an observation (e.g. ``image``, the
+shoulder view) in training and scoring.
 
     python benchmarks/replay_probe.py runs/s24/tf2_s0/q2f/replay_buffer.pkl --steps 4000 \
         --set learning_rate=3e-4 --csv runs/s25/probe_lr3e-4.csv
@@ -64,11 +65,17 @@ def episodes_of(buffer: Any) -> list[np.ndarray]:
 
 
 def split(
-    episodes: list[np.ndarray], online: int, held_out: float, seed: int, keep: float = 1.0
+    episodes: list[np.ndarray],
+    online: int,
+    held_out: float,
+    seed: int,
+    keep: float = 1.0,
+    keep_warm: float = 1.0,
 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """(train, held out): a random ``held_out`` share of the episodes among the newest
     ``online`` transitions is held out; every other episode trains, except that only a random
-    ``keep`` share of the online ones that are not held out does (fewer distinct grasps)."""
+    ``keep`` share of the online ones that are not held out does (fewer distinct grasps), and
+    only a random ``keep_warm`` share of the older ones (the warm start)."""
     lengths = np.array([len(ep) for ep in episodes])
     newest = np.cumsum(lengths[::-1])[::-1] <= online  # episode lies within the newest rows
     candidates = np.flatnonzero(newest)
@@ -81,6 +88,10 @@ def split(
         )
     rest = np.array([i for i in candidates if i not in out], dtype=int)
     dropped = set(rng.choice(rest, int(round((1.0 - keep) * len(rest))), replace=False))
+    warm = np.flatnonzero(~newest)
+    # a second generator: the held-out and online draws stay those of keep_warm=1
+    warm_rng = np.random.default_rng([seed, 1])
+    dropped |= set(warm_rng.choice(warm, int(round((1.0 - keep_warm) * len(warm))), replace=False))
     train = [ep for i, ep in enumerate(episodes) if i not in out and i not in dropped]
     return train, [episodes[i] for i in sorted(out)]
 
@@ -173,6 +184,13 @@ def main(argv: list[str] | None = None) -> None:
         help="share of the other online episodes that train (fewer distinct grasps)",
     )
     p.add_argument(
+        "--keep-warm",
+        type=float,
+        default=1.0,
+        help="share of the warm-start episodes (older than --online) that train: how the "
+        "held-out AUC grows with the number of distinct scripted grasps",
+    )
+    p.add_argument(
         "--blank",
         nargs="*",
         default=[],
@@ -189,8 +207,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--csv", type=Path, default=None)
     args = p.parse_args(argv)
     th.set_num_threads(args.threads)
-    if not 0.0 <= args.keep <= 1.0 or not 0.0 < args.held_out < 1.0:
-        p.error("--keep must be in [0, 1] and --held-out in (0, 1)")
+    if not (0.0 <= args.keep <= 1.0 and 0.0 <= args.keep_warm <= 1.0):
+        p.error("--keep and --keep-warm must be in [0, 1]")
+    if not 0.0 < args.held_out < 1.0:
+        p.error("--held-out must be in (0, 1)")
     if not args.replay.is_file():
         p.error(f"no replay buffer at {args.replay}")
     buffer = load_from_pkl(args.replay)
@@ -203,7 +223,9 @@ def main(argv: list[str] | None = None) -> None:
         buffer.next_observations[key][...] = 0
     try:
         settings = parse_settings(args.set)
-        train, held = split(episodes_of(buffer), args.online, args.held_out, args.seed, args.keep)
+        train, held = split(
+            episodes_of(buffer), args.online, args.held_out, args.seed, args.keep, args.keep_warm
+        )
         env = gym.make(args.env, image_size=args.image_size, obs_mode=args.obs_mode)
         final_only = args.targets == "final"
         model = fresh_critic(env, buffer, train, args.variant, settings, args.seed, final_only)

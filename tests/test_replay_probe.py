@@ -70,6 +70,15 @@ def test_held_out_episodes_come_from_the_newest_transitions_only():
     fewer, same = replay_probe.split(eps, online=8, held_out=0.5, seed=0, keep=0.5)
     assert [ep.tolist() for ep in same] == [ep.tolist() for ep in held]
     assert len(fewer) == 7 and sum(ep[0] >= 12 for ep in fewer) == 1
+    # keep_warm: the same held-out and online episodes, half the six older ones
+    warm, same = replay_probe.split(eps, online=8, held_out=0.5, seed=0, keep_warm=0.5)
+    assert [ep.tolist() for ep in same] == [ep.tolist() for ep in held]
+    assert [ep.tolist() for ep in warm if ep[0] >= 12] == [
+        ep.tolist() for ep in train if ep[0] >= 12
+    ]
+    assert len(warm) == 5 and sum(ep[0] < 12 for ep in warm) == 3
+    none = replay_probe.split(eps, online=8, held_out=0.5, seed=0, keep_warm=0.0)[0]
+    assert all(ep[0] >= 12 for ep in none) and len(none) == 2
 
 
 def test_final_rows_leave_out_episodes_the_step_budget_ended():
@@ -138,4 +147,7 @@ def test_bad_input_is_one_clear_line(tmp_path, capsys):
     )
     with pytest.raises(SystemExit):
         replay_probe.main([str(replay), "--keep", "1.5"])
-    assert "--keep must be in [0, 1]" in capsys.readouterr().err
+    assert "--keep and --keep-warm must be in [0, 1]" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        replay_probe.main([str(replay), "--keep-warm", "-0.1"])
+    assert "--keep and --keep-warm must be in [0, 1]" in capsys.readouterr().err
