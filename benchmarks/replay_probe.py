@@ -21,8 +21,9 @@ classifier through the critic's network and loss; no bootstrapping), which asks 
 the network alone. ``--keep F`` trains on a share F of the online episodes that are not held
 out (the same held-out ones; 0: the warm start alone): how the held-out AUC grows with the
 policy's own grasps; ``--keep-warm F`` alike for the warm start's scripted episodes (how it
-grows with distinct scripted grasps). ``--blank KEY`` zeroes an observation (e.g. ``image``, the
-shoulder view) in training and scoring.
+grows with distinct scripted grasps), and ``--extra ID`` adds every episode of a Minari
+dataset (e.g. more scripted ones) to the training set. ``--blank KEY`` zeroes an observation
+(e.g. ``image``, the shoulder view) in training and scoring.
 
     python benchmarks/replay_probe.py runs/s24/tf2_s0/q2f/replay_buffer.pkl --steps 4000 \
         --set learning_rate=3e-4 --csv runs/s25/probe_lr3e-4.csv
@@ -45,7 +46,8 @@ from stable_baselines3.common.save_util import load_from_pkl
 
 import grasp_gym  # noqa: F401 - registers BinGrasp-v1
 from q2opt.recipe import parse_settings
-from sb3_q2opt import Q2Opt
+from sb3_q2opt import Q2Opt, datasets
+from sb3_q2opt.offline import warm_start
 
 sys.path.insert(0, str(Path(__file__).parent))
 from stop_probe import auc, stop_group  # noqa: E402
@@ -109,16 +111,19 @@ def fresh_critic(
     settings: dict,
     seed: int,
     final_only: bool = False,
+    extra: Any = None,
 ) -> Q2Opt:
     """A new ``Q2Opt`` whose replay holds the ``train`` episodes' transitions of ``buffer`` (with
-    ``final_only`` their last transitions alone)."""
+    ``final_only`` their last transitions alone), and then every transition of the Minari
+    dataset ``extra`` if one is given."""
     rows = np.concatenate([ep[-1:] if final_only else ep for ep in train])
+    room = len(rows) + 2 + (extra.total_steps if extra is not None else 0)
     model = Q2Opt(
         "MultiInputPolicy",
         env,
         variant=variant,
         seed=seed,
-        **{"buffer_size": len(rows) + 2, "learning_starts": 0, **settings},
+        **{"buffer_size": room, "learning_starts": 0, **settings},
     )
     model.set_logger(configure(None, []))
     spaces = model.replay_buffer.observations
@@ -137,6 +142,10 @@ def fresh_critic(
             buffer.dones[i] > 0.5,
             [{"TimeLimit.truncated": bool(buffer.timeouts[i, 0] > 0.5)}],
         )
+    if extra is not None:
+        if final_only:
+            raise ValueError("replay_probe: --extra trains on whole episodes (not --targets final)")
+        warm_start(model, extra, gradient_steps=0, teacher=False)
     return model
 
 
@@ -191,6 +200,15 @@ def main(argv: list[str] | None = None) -> None:
         "held-out AUC grows with the number of distinct scripted grasps",
     )
     p.add_argument(
+        "--extra",
+        default=None,
+        metavar="DATASET",
+        help="a Minari dataset id (or folder) whose episodes also train, e.g. more scripted ones",
+    )
+    p.add_argument(
+        "--data-path", default=None, help="where --extra's dataset is (default: Minari's root)"
+    )
+    p.add_argument(
         "--blank",
         nargs="*",
         default=[],
@@ -228,14 +246,18 @@ def main(argv: list[str] | None = None) -> None:
         )
         env = gym.make(args.env, image_size=args.image_size, obs_mode=args.obs_mode)
         final_only = args.targets == "final"
-        model = fresh_critic(env, buffer, train, args.variant, settings, args.seed, final_only)
-    except ValueError as err:
+        extra = datasets.load(args.extra, data_path=args.data_path) if args.extra else None
+        model = fresh_critic(
+            env, buffer, train, args.variant, settings, args.seed, final_only, extra
+        )
+    except (ValueError, datasets.DatasetError) as err:
         p.error(str(err))
     held_rows = final_rows(buffer, held)
     fit_rows = final_rows(buffer, train[-len(held) :])  # the newest training episodes
     print(
-        f"{args.replay}: {len(train)} train / {len(held)} held-out episodes "
-        f"({model.replay_buffer.size()} transitions in the replay); {args.variant}, targets "
+        f"{args.replay}: {len(train)} train / {len(held)} held-out episodes"
+        + (f" + {extra.total_episodes} of {args.extra}" if extra is not None else "")
+        + f" ({model.replay_buffer.size()} transitions in the replay); {args.variant}, targets "
         f"{args.targets}, settings {settings}" + (f", blank {args.blank}" if args.blank else ""),
         flush=True,
     )

@@ -151,3 +151,36 @@ def test_bad_input_is_one_clear_line(tmp_path, capsys):
     with pytest.raises(SystemExit):
         replay_probe.main([str(replay), "--keep-warm", "-0.1"])
     assert "--keep and --keep-warm must be in [0, 1]" in capsys.readouterr().err
+
+
+def test_extra_dataset_episodes_join_the_training_set(tmp_path, capsys):
+    from sb3_q2opt import datasets
+
+    replay = tmp_path / "replay.pkl"
+    _grasp_replay(replay)
+    extra = datasets.collect(
+        "BinGrasp-v1",
+        env_kwargs={"obs_mode": "rgb_wrist_proprio", "image_size": 40},
+        policy="scripted",
+        episodes=3,
+        dataset_id="probe/extra-v0",
+        data_path=tmp_path / "data",
+        progress_bar=False,
+    )
+    flags = "--image-size 40 --online 200 --held-out 0.5 --steps 2 --eval-every 2"
+    base = ["--csv", str(tmp_path / "a.csv")]
+    replay_probe.main([str(replay), *flags.split(), *base])
+    plain = capsys.readouterr().out.splitlines()[0]
+    more = ["--extra", "probe/extra-v0", "--data-path", str(tmp_path / "data")]
+    replay_probe.main([str(replay), *flags.split(), *more, "--csv", str(tmp_path / "b.csv")])
+    first = capsys.readouterr().out.splitlines()[0]
+    n_plain = int(plain.split(" (")[1].split()[0])
+    assert "+ 3 of probe/extra-v0" in first
+    assert int(first.split(" (")[1].split()[0]) == n_plain + extra.total_steps
+    # the same held-out stops are scored
+    held = [r["held_n"] for p in ("a", "b") for r in csv.DictReader((tmp_path / f"{p}.csv").open())]
+    assert held[0] == held[1]
+    with pytest.raises(SystemExit):
+        replay_probe.main([str(replay), *flags.split(), "--extra", "probe/nothing-v0"])
+    err = capsys.readouterr().err
+    assert "probe/nothing-v0" in err and "Traceback" not in err
