@@ -116,7 +116,9 @@ def fresh_critic(
     """A new ``Q2Opt`` whose replay holds the ``train`` episodes' transitions of ``buffer`` (with
     ``final_only`` their last transitions alone), and then every transition of the Minari
     dataset ``extra`` if one is given."""
-    rows = np.concatenate([ep[-1:] if final_only else ep for ep in train])
+    rows = np.concatenate([ep[-1:] if final_only else ep for ep in train] or [[]]).astype(int)
+    if not len(rows) and extra is None:
+        raise ValueError("replay_probe: nothing to train on (--keep 0 --keep-warm 0, no --extra)")
     room = len(rows) + 2 + (extra.total_steps if extra is not None else 0)
     model = Q2Opt(
         "MultiInputPolicy",
@@ -158,6 +160,10 @@ def final_rows(buffer: Any, episodes: list[np.ndarray]) -> np.ndarray:
 def score(model: Q2Opt, buffer: Any, rows: np.ndarray) -> dict[str, float]:
     """AUC and mean ψ of rewarded vs unrewarded ``rows``, all of them and the close-and-stops."""
     chunks = [rows[i : i + 64] for i in range(0, len(rows), 64)]
+    if not chunks:  # e.g. no fit rows when only --extra's episodes train
+        nan = float("nan")
+        keys = ("success", "auc", "psi_won", "psi_lost", "close_stop_success", "close_stop_psi")
+        return {"n": 0, "close_stop_n": 0, "close_stop_auc": nan, **dict.fromkeys(keys, nan)}
     psi = np.concatenate(
         [model.policy.score_actions(_rows(buffer, c), buffer.actions[c])[:, 0] for c in chunks]
     )

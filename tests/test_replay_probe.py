@@ -180,6 +180,18 @@ def test_extra_dataset_episodes_join_the_training_set(tmp_path, capsys):
     # the same held-out stops are scored
     held = [r["held_n"] for p in ("a", "b") for r in csv.DictReader((tmp_path / f"{p}.csv").open())]
     assert held[0] == held[1]
+    # the dataset alone: no replay episode trains, so there is no fit to score
+    only = ["--keep", "0", "--keep-warm", "0", "--csv", str(tmp_path / "c.csv")]
+    replay_probe.main([str(replay), *flags.split(), *more, *only])
+    first = capsys.readouterr().out.splitlines()[0]
+    assert (
+        first.split(": ")[1].startswith("0 train") and f"({extra.total_steps} transitions" in first
+    )
+    row = next(csv.DictReader((tmp_path / "c.csv").open()))
+    assert row["held_n"] == held[0] and row["fit_n"] == "0"
+    with pytest.raises(SystemExit):
+        replay_probe.main([str(replay), *flags.split(), "--keep", "0", "--keep-warm", "0"])
+    assert "nothing to train on" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         replay_probe.main([str(replay), *flags.split(), "--extra", "probe/nothing-v0"])
     err = capsys.readouterr().err
