@@ -116,6 +116,8 @@ def fresh_critic(
     """A new ``Q2Opt`` whose replay holds the ``train`` episodes' transitions of ``buffer`` (with
     ``final_only`` their last transitions alone), and then every transition of the Minari
     dataset ``extra`` if one is given."""
+    if extra is not None and final_only:
+        raise ValueError("replay_probe: --extra trains on whole episodes (not --targets final)")
     rows = np.concatenate([ep[-1:] if final_only else ep for ep in train] or [[]]).astype(int)
     if not len(rows) and extra is None:
         raise ValueError("replay_probe: nothing to train on (--keep 0 --keep-warm 0, no --extra)")
@@ -145,8 +147,6 @@ def fresh_critic(
             [{"TimeLimit.truncated": bool(buffer.timeouts[i, 0] > 0.5)}],
         )
     if extra is not None:
-        if final_only:
-            raise ValueError("replay_probe: --extra trains on whole episodes (not --targets final)")
         warm_start(model, extra, gradient_steps=0, teacher=False)
     return model
 
@@ -256,6 +256,9 @@ def main(argv: list[str] | None = None) -> None:
         model = fresh_critic(
             env, buffer, train, args.variant, settings, args.seed, final_only, extra
         )
+        for key in args.blank:  # --extra's episodes too
+            model.replay_buffer.observations[key][...] = 0
+            model.replay_buffer.next_observations[key][...] = 0
     except (ValueError, datasets.DatasetError) as err:
         p.error(str(err))
     held_rows = final_rows(buffer, held)

@@ -193,6 +193,9 @@ def test_extra_dataset_episodes_join_the_training_set(tmp_path, capsys):
         replay_probe.main([str(replay), *flags.split(), "--keep", "0", "--keep-warm", "0"])
     assert "nothing to train on" in capsys.readouterr().err
     with pytest.raises(SystemExit):
+        replay_probe.main([str(replay), *flags.split(), *more, "--targets", "final"])
+    assert "--extra trains on whole episodes" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
         replay_probe.main([str(replay), *flags.split(), "--extra", "probe/nothing-v0"])
     err = capsys.readouterr().err
     assert "probe/nothing-v0" in err and "Traceback" not in err
