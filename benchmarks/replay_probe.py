@@ -256,7 +256,7 @@ def main(argv: list[str] | None = None) -> None:
         model = fresh_critic(
             env, buffer, train, args.variant, settings, args.seed, final_only, extra
         )
-        for key in args.blank:  # --extra's episodes too
+        for key in args.blank if extra is not None else ():  # the replay's rows came blanked
             model.replay_buffer.observations[key][...] = 0
             model.replay_buffer.next_observations[key][...] = 0
     except (ValueError, datasets.DatasetError) as err:
