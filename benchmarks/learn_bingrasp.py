@@ -295,8 +295,19 @@ def pretrain(model: Q2Opt, args: argparse.Namespace) -> dict[str, Any]:
     from sb3_q2opt import datasets
 
     ds = datasets.load(args.pretrain, data_path=args.data_path)
-    added = model.warm_start(ds, args.pretrain_steps)
-    return {"pretrain_episodes": int(ds.total_episodes), "pretrain_transitions": added}
+    if not args.replay_from:
+        added = model.warm_start(ds, args.pretrain_steps)
+        return {"pretrain_episodes": int(ds.total_episodes), "pretrain_transitions": added}
+    # --replay-from: another dataset starts the replay; the critic still pretrains on --pretrain's
+    fill = datasets.load(args.replay_from, data_path=args.data_path)
+    added = model.warm_start(fill)
+    if args.pretrain_steps:
+        model.learn_offline(ds, args.pretrain_steps)
+    return {
+        "pretrain_episodes": int(ds.total_episodes),
+        "replay_episodes": int(fill.total_episodes),
+        "pretrain_transitions": added,
+    }
 
 
 def model_settings(args: argparse.Namespace) -> dict[str, Any]:
@@ -466,7 +477,15 @@ def main() -> None:
         "table's env steps do not include the dataset's",
     )
     p.add_argument("--pretrain-steps", type=int, default=0, help="offline gradient steps")
-    p.add_argument("--data-path", default=None, help="datasets root of --pretrain")
+    p.add_argument(
+        "--replay-from",
+        metavar="DATASET",
+        default=None,
+        help="with --pretrain: this dataset's transitions start the replay instead of "
+        "--pretrain's (the critic still pretrains on --pretrain), e.g. a smaller one, so that "
+        "the online steps are a larger share of each batch",
+    )
+    p.add_argument("--data-path", default=None, help="datasets root of --pretrain, --replay-from")
     p.add_argument(
         "--no-collapse-after",
         type=int,
@@ -512,13 +531,17 @@ def main() -> None:
         p.error("--pretrain-steps needs --pretrain DATASET and is an int >= 0")
     if args.checkpoint_freq < 0:
         p.error(f"--checkpoint-freq must be >= 0 env steps, got {args.checkpoint_freq}")
-    if args.pretrain:  # before the scripted policy's test episodes: a wrong name fails at once
-        from sb3_q2opt import datasets
+    if args.replay_from and not args.pretrain:
+        p.error("--replay-from needs --pretrain DATASET (the data the critic pretrains on)")
+    # before the scripted policy's test episodes: a wrong name fails at once
+    for flag, name in (("--pretrain", args.pretrain), ("--replay-from", args.replay_from)):
+        if name:
+            from sb3_q2opt import datasets
 
-        try:
-            datasets.load(args.pretrain, data_path=args.data_path)
-        except datasets.DatasetError as exc:
-            p.error(f"--pretrain: {exc}")
+            try:
+                datasets.load(name, data_path=args.data_path)
+            except datasets.DatasetError as exc:
+                p.error(f"{flag}: {exc}")
     if args.resume and not args.checkpoint_freq:
         p.error("--resume needs --checkpoint-freq N (the steps between resumable checkpoints)")
     if args.threads:
@@ -538,10 +561,17 @@ def main() -> None:
     )
     if args.pretrain:
         n = results[0].get("pretrain_episodes")
-        header += (
-            f"; replay started with {n} episodes of {args.pretrain}, "
-            f"{args.pretrain_steps} offline gradient steps first"
-        )
+        if args.replay_from:
+            header += (
+                f"; replay started with {results[0].get('replay_episodes')} episodes of "
+                f"{args.replay_from}, {args.pretrain_steps} offline gradient steps first on "
+                f"the {n} of {args.pretrain}"
+            )
+        else:
+            header += (
+                f"; replay started with {n} episodes of {args.pretrain}, "
+                f"{args.pretrain_steps} offline gradient steps first"
+            )
     table = write_table(header, scripted, results, out)
     plot(results, scripted, out / "learning_curves.png")
     print(table)

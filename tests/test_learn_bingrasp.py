@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import grasp_gym  # noqa: F401  (BinGrasp-v1 for the tests that record a dataset)
 from sb3_q2opt import Q2Opt
 
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "learn_bingrasp.py"
@@ -107,3 +108,64 @@ def test_an_unknown_pretrain_dataset_is_one_line_before_any_work(tmp_path):
     assert proc.returncode == 2 and proc.stdout == ""
     last = proc.stderr.splitlines()[-1]
     assert "--pretrain: unknown dataset 'probe/nope-v0'" in last
+
+
+def test_replay_from_without_pretrain_is_one_line(tmp_path):
+    proc = _run("--replay-from", "probe/some-v0", "--out", str(tmp_path / "run"), *TINY)
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr.splitlines()[-1].endswith(
+        "--replay-from needs --pretrain DATASET (the data the critic pretrains on)"
+    )
+    assert not (tmp_path / "run").exists()
+
+
+def test_an_unknown_replay_from_dataset_is_one_line_before_any_work(tmp_path):
+    from sb3_q2opt import datasets
+
+    datasets.collect(  # a real --pretrain dataset, so that only --replay-from is wrong
+        "BinGrasp-v1",
+        env_kwargs={"image_size": 40},
+        episodes=1,
+        dataset_id="probe/tiny-v0",
+        data_path=tmp_path,
+        progress_bar=False,
+    )
+    argv = ["--pretrain", "probe/tiny-v0", "--replay-from", "probe/nope-v0"]
+    proc = _run(*argv, "--data-path", str(tmp_path), "--out", str(tmp_path / "run"), *TINY)
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert "--replay-from: unknown dataset 'probe/nope-v0'" in proc.stderr.splitlines()[-1]
+    assert not (tmp_path / "run").exists()
+
+
+def test_replay_from_starts_the_replay_while_the_critic_pretrains_on_pretrain(tmp_path):
+    import json
+
+    from sb3_q2opt import datasets
+
+    sizes = {}
+    for name, episodes, seed in (("probe/big-v0", 3, 0), ("probe/small-v0", 1, 1)):
+        ds = datasets.collect(
+            "BinGrasp-v1",
+            env_kwargs={"image_size": 40, "obs_mode": "rgb_proprio"},
+            episodes=episodes,
+            dataset_id=name,
+            seed=seed,
+            data_path=tmp_path,
+            progress_bar=False,
+        )
+        sizes[name] = ds.total_steps
+    out = tmp_path / "run"
+    argv = ["--pretrain", "probe/big-v0", "--pretrain-steps", "7"]
+    argv += ["--replay-from", "probe/small-v0", "--data-path", str(tmp_path)]
+    proc = _run(*argv, "--keep-replay", "--out", str(out), *TINY)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert json.loads((out / "qtopt" / "pretrain.json").read_text()) == {
+        "pretrain_episodes": 3,
+        "replay_episodes": 1,
+        "pretrain_transitions": sizes["probe/small-v0"],
+    }
+    model = Q2Opt.load(out / "qtopt" / "model.zip")
+    model.load_replay_buffer(out / "qtopt" / "replay_buffer.pkl")
+    # the small dataset's steps and the run's 40, not the big one's
+    assert model.replay_buffer.size() == sizes["probe/small-v0"] + 40
+    assert "replay started with 1 episodes of probe/small-v0" in (out / "results.md").read_text()
