@@ -1118,3 +1118,68 @@ def test_warm_start_fills_the_replay_then_trains_offline(datasets_path):
         small.warm_start(other, gradient_steps=1)
     assert small.replay_buffer.size() == 0 and small._n_updates == 0
     assert buf.size() == added and model._n_updates == 3
+
+
+# ------------------------------------------------------------------------------------------- #
+# combine
+# ------------------------------------------------------------------------------------------- #
+
+
+def _tiny(dataset_id: str, episodes: int, seed: int, env_id: str = IMAGE_ID, **env_kwargs):
+    return datasets.collect(
+        env_id,
+        env_kwargs=env_kwargs,
+        policy="random",
+        episodes=episodes,
+        dataset_id=dataset_id,
+        seed=seed,
+        progress_bar=False,
+    )
+
+
+def test_combine_keeps_every_episode_in_order_with_raw_frames():
+    a, b = _tiny("tiny/ca-v0", 3, seed=1), _tiny("tiny/cb-v0", 2, seed=2)
+    both = datasets.combine(["tiny/ca-v0", b], "tiny/cab-v0", description="a then b")
+    datasets.validate(both)
+    assert (both.total_episodes, both.total_steps) == (5, a.total_steps + b.total_steps)
+    for got, want in zip(_episodes(both), _episodes(a) + _episodes(b), strict=True):
+        _assert_same_episode(got, want)
+    meta = both.storage.metadata
+    assert meta["description"] == "a then b"
+    assert meta["q2opt"]["collector"] == "combine" and meta["q2opt"]["status"] == "complete"
+    assert [s["dataset_id"] for s in meta["q2opt"]["sources"]] == ["tiny/ca-v0", "tiny/cb-v0"]
+    assert [s["episodes"] for s in meta["q2opt"]["sources"]] == [3, 2]
+    assert meta["q2opt"]["env_id"] == IMAGE_ID  # the first source's recording details
+    # an episode is still one file reached through a link, its frames raw (not JPEG objects)
+    with h5py.File(Path(both.storage.data_path) / "main_data.hdf5") as f:
+        assert f.get("episode_4", getlink=True).__class__ is h5py.ExternalLink
+        assert f["episode_4/observations"].dtype == np.uint8
+
+
+def test_minari_combine_datasets_re_encodes_the_frames_and_validate_refuses_it(datasets_path):
+    """Why combine() exists: Minari's own combine stores frames of 32x32 and more JPEG-encoded."""
+    _tiny("tiny/ma-v0", 1, seed=1, image_size=32), _tiny("tiny/mb-v0", 1, seed=2, image_size=32)
+    both = minari.combine_datasets(
+        [minari.load_dataset("tiny/ma-v0"), minari.load_dataset("tiny/mb-v0")], "tiny/mab-v0"
+    )
+    with pytest.raises(DatasetError, match="JPEG-encoded"):
+        datasets.validate(both)
+
+
+@pytest.mark.parametrize(
+    "sources, match",
+    [
+        (["tiny/c1-v0"], "two or more datasets"),
+        ("tiny/c1-v0", "two or more datasets"),
+        (["tiny/c1-v0", "tiny/none-v0"], "unknown dataset 'tiny/none-v0'"),
+        (["tiny/c1-v0", "tiny/cbox-v0"], "'tiny/cbox-v0' does not fit 'tiny/c1-v0'"),
+        (["tiny/c1-v0", "tiny/c1-v0"], "already exists"),  # the new id is taken
+    ],
+)
+def test_combine_bad_input_is_one_error_and_writes_nothing(sources, match, datasets_path):
+    _tiny("tiny/c1-v0", 1, seed=1)
+    _tiny("tiny/cbox-v0", 1, seed=1, env_id=BOX_ID)
+    new_id = "tiny/c1-v0" if match == "already exists" else "tiny/cnew-v0"
+    with pytest.raises(DatasetError, match=match):
+        datasets.combine(sources, new_id)
+    assert not (datasets_path / "tiny" / "cnew-v0").exists()

@@ -9,6 +9,8 @@ as `Minari <https://minari.farama.org>`_ datasets and feeds them back to :class:
   ``workers`` parallel processes;
 * :func:`export_replay_buffer` (:mod:`~sb3_q2opt.datasets.export`) turns an online run's SB3 replay
   buffer into a dataset (the paper's "all transitions collected during training");
+* :func:`combine` (:mod:`~sb3_q2opt.datasets.combine`) writes several datasets' episodes as one,
+  frames raw (``minari.combine_datasets`` re-encodes them as JPEG);
 * :func:`load` / :func:`validate` / :func:`check_spaces` (:mod:`~sb3_q2opt.datasets.validate`) open
   a dataset and check it, raising :class:`DatasetError`;
 * :class:`DatasetReplay` (:mod:`~sb3_q2opt.datasets.replay`) is a disk-streaming, buffer-like
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from sb3_q2opt.datasets.combine import combine
 from sb3_q2opt.datasets.export import export_replay_buffer
 from sb3_q2opt.datasets.format import INFO_KEYS, CollectionInterrupted, DatasetError
 from sb3_q2opt.datasets.replay import DatasetReplay
@@ -32,6 +35,7 @@ __all__ = [
     "CollectionInterrupted",
     "INFO_KEYS",
     "collect",
+    "combine",
     "export_replay_buffer",
     "load",
     "validate",
