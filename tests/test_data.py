@@ -1173,12 +1173,14 @@ def test_minari_combine_datasets_re_encodes_the_frames_and_validate_refuses_it(d
         ("tiny/c1-v0", "two or more datasets"),
         (["tiny/c1-v0", "tiny/none-v0"], "unknown dataset 'tiny/none-v0'"),
         (["tiny/c1-v0", "tiny/cbox-v0"], "'tiny/cbox-v0' does not fit 'tiny/c1-v0'"),
+        (["tiny/c1-v0", "tiny/c32-v0"], r"'tiny/c32-v0' does not fit .*observation space"),
         (["tiny/c1-v0", "tiny/c1-v0"], "already exists"),  # the new id is taken
     ],
 )
 def test_combine_bad_input_is_one_error_and_writes_nothing(sources, match, datasets_path):
     _tiny("tiny/c1-v0", 1, seed=1)
     _tiny("tiny/cbox-v0", 1, seed=1, env_id=BOX_ID)
+    _tiny("tiny/c32-v0", 1, seed=1, image_size=32)  # the same env, larger frames
     new_id = "tiny/c1-v0" if match == "already exists" else "tiny/cnew-v0"
     with pytest.raises(DatasetError, match=match):
         datasets.combine(sources, new_id)

@@ -25,7 +25,7 @@ from sb3_q2opt.datasets.format import (
     _DatasetWriter,
     _temp_episode_path,
 )
-from sb3_q2opt.datasets.validate import check_spaces, load
+from sb3_q2opt.datasets.validate import load
 
 __all__ = ["combine"]
 
@@ -63,12 +63,17 @@ def combine(
     first_env = first.spec.env_spec.id if first.spec.env_spec is not None else None
     for ds in loaded[1:]:
         name = ds.spec.dataset_id
-        try:
-            check_spaces(ds, first.observation_space, first.action_space)
-        except DatasetError as exc:
-            raise DatasetError(
-                f"dataset {dataset_id!r}: {name!r} does not fit {first.spec.dataset_id!r}: {exc}"
-            ) from exc
+        # equal spaces, not check_spaces' fit: a channel-first source would fit a channel-last
+        # one for a model, but its frames cannot share a dataset with them
+        for what, mine, theirs in (
+            ("observation", ds.observation_space, first.observation_space),
+            ("action", ds.action_space, first.action_space),
+        ):
+            if mine != theirs:
+                raise DatasetError(
+                    f"dataset {dataset_id!r}: {name!r} does not fit {first.spec.dataset_id!r}: "
+                    f"{what} space {mine} against {theirs}"
+                )
         env = ds.spec.env_spec.id if ds.spec.env_spec is not None else None
         if first_env and env and env != first_env:
             raise DatasetError(
@@ -108,6 +113,9 @@ def combine(
                         main.copy(group, out, name=_EPISODE_GROUP)
                     writer.commit(tmp, int(group.attrs.get("total_steps", len(group["rewards"]))))
         status = "complete"
+    except KeyboardInterrupt:
+        status = "interrupted"
+        raise
     finally:
         writer.finish(status)
     return writer.dataset()
