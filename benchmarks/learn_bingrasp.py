@@ -295,19 +295,15 @@ def pretrain(model: Q2Opt, args: argparse.Namespace) -> dict[str, Any]:
     from sb3_q2opt import datasets
 
     ds = datasets.load(args.pretrain, data_path=args.data_path)
-    if not args.replay_from:
-        added = model.warm_start(ds, args.pretrain_steps)
-        return {"pretrain_episodes": int(ds.total_episodes), "pretrain_transitions": added}
     # --replay-from: another dataset starts the replay; the critic still pretrains on --pretrain's
-    fill = datasets.load(args.replay_from, data_path=args.data_path)
+    fill = datasets.load(args.replay_from, data_path=args.data_path) if args.replay_from else ds
     added = model.warm_start(fill)
     if args.pretrain_steps:
         model.learn_offline(ds, args.pretrain_steps)
-    return {
-        "pretrain_episodes": int(ds.total_episodes),
-        "replay_episodes": int(fill.total_episodes),
-        "pretrain_transitions": added,
-    }
+    out = {"pretrain_episodes": int(ds.total_episodes), "pretrain_transitions": added}
+    if args.replay_from:
+        out["replay_episodes"] = int(fill.total_episodes)
+    return out
 
 
 def model_settings(args: argparse.Namespace) -> dict[str, Any]:
@@ -534,10 +530,10 @@ def main() -> None:
     if args.replay_from and not args.pretrain:
         p.error("--replay-from needs --pretrain DATASET (the data the critic pretrains on)")
     # before the scripted policy's test episodes: a wrong name fails at once
+    from sb3_q2opt import datasets
+
     for flag, name in (("--pretrain", args.pretrain), ("--replay-from", args.replay_from)):
         if name:
-            from sb3_q2opt import datasets
-
             try:
                 datasets.load(name, data_path=args.data_path)
             except datasets.DatasetError as exc:
@@ -561,17 +557,12 @@ def main() -> None:
     )
     if args.pretrain:
         n = results[0].get("pretrain_episodes")
-        if args.replay_from:
-            header += (
-                f"; replay started with {results[0].get('replay_episodes')} episodes of "
-                f"{args.replay_from}, {args.pretrain_steps} offline gradient steps first on "
-                f"the {n} of {args.pretrain}"
-            )
-        else:
-            header += (
-                f"; replay started with {n} episodes of {args.pretrain}, "
-                f"{args.pretrain_steps} offline gradient steps first"
-            )
+        filled = results[0].get("replay_episodes", n)
+        header += (
+            f"; replay started with {filled} episodes of {args.replay_from or args.pretrain}, "
+            f"{args.pretrain_steps} offline gradient steps first"
+            + (f" on the {n} of {args.pretrain}" if args.replay_from else "")
+        )
     table = write_table(header, scripted, results, out)
     plot(results, scripted, out / "learning_curves.png")
     print(table)
