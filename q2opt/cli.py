@@ -12,7 +12,8 @@ Subcommands::
     q2opt train --pretrain-episodes 0 ...   (BinGrasp without the recipe's warm start)
     q2opt eval MODEL.zip --episodes N [--protocol without-replacement] [--object-split test]
     q2opt collect --env BinGrasp-v1 --image-size 64 --policy scripted|oracle|random|MODEL.zip \\
-                  [--epsilon 0.2] --episodes N --dataset-id bingrasp/NAME-v0 [--workers K]
+                  [--epsilon 0.2] [--random-binary-probs 0.5 0.05] --episodes N
+                  --dataset-id bingrasp/NAME-v0 [--workers K]
 
 ``train`` uses the CPU recipe of :mod:`q2opt.recipe` unless a flag says otherwise: on BinGrasp
 the wrist view, and a warm start on 2000 scripted episodes that the first run records (under
@@ -625,7 +626,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def cmd_collect(args: argparse.Namespace) -> int:
     env_kwargs = _env_kwargs(args)
-    names = ("env", "policy", "epsilon", "episodes", "dataset_id", "workers")
+    names = ("env", "policy", "epsilon", "random_binary_probs", "episodes", "dataset_id", "workers")
     _header("collect", args, *names, env_kwargs=env_kwargs)
     try:
         ds = datasets.collect(
@@ -633,6 +634,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
             env_kwargs=env_kwargs,
             policy=args.policy,
             epsilon=args.epsilon,
+            random_binary_probs=args.random_binary_probs,
             episodes=args.episodes,
             dataset_id=args.dataset_id,
             workers=args.workers,
@@ -785,6 +787,15 @@ def build_parser() -> argparse.ArgumentParser:
     env_args(c)
     c.add_argument("--policy", default="scripted", help="scripted | oracle | random | MODEL.zip")
     c.add_argument("--epsilon", type=float, default=0.0)
+    c.add_argument(
+        "--random-binary-probs",
+        type=float,
+        nargs="+",
+        default=None,
+        metavar="P",
+        help="on-probability of each binary action dim in random actions (BinGrasp: close "
+        "terminate, e.g. 0.5 0.05); default uniform",
+    )
     c.add_argument("--episodes", type=positive_int, required=True)
     c.add_argument("--dataset-id", required=True, help="e.g. bingrasp/scripted-v0")
     c.add_argument("--workers", type=positive_int, default=1)

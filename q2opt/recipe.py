@@ -53,6 +53,8 @@ class WarmStart:
         after one)
     :param policy: the env's named policy that records it
     :param seed: the recording's seed, fixed: every training seed starts from the same data
+    :param random_binary_probs: on-probabilities of the binary dimensions in its random steps
+        (``collect``'s; None: uniform, BinGrasp's terminate half the time)
     """
 
     episodes: int
@@ -61,19 +63,24 @@ class WarmStart:
     settings: Mapping[str, Any] = field(default_factory=dict)
     policy: str = "scripted"
     seed: int = 0
+    random_binary_probs: tuple[float, ...] | None = None
 
     def dataset_id(self, env_id: str, env_kwargs: Mapping[str, Any]) -> str:
         """The Minari id of its dataset for this env: readable, and a hash of everything the
         episodes depend on (another image size, split or camera is another dataset)."""
         bare = _bare_id(env_id)
         what = [bare, dict(env_kwargs), self.policy, self.epsilon, self.episodes, self.seed]
+        tag = ""
+        if self.random_binary_probs is not None:  # absent from the hash when unset: ids stay
+            what.append([float(p) for p in self.random_binary_probs])
+            tag = "_rb" + "-".join(f"{round(100 * p)}" for p in self.random_binary_probs)
         digest = hashlib.sha1(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()
         size = env_kwargs.get("image_size")
         parts = [
             bare.rsplit("-v", 1)[0].lower(),
             env_kwargs.get("obs_mode"),
             f"{size}px" if size else None,
-            f"{self.policy}{self.episodes}_eps{round(100 * self.epsilon)}_s{self.seed}",
+            f"{self.policy}{self.episodes}_eps{round(100 * self.epsilon)}{tag}_s{self.seed}",
             digest[:8],
         ]
         name = "_".join(str(p) for p in parts if p)
@@ -114,6 +121,7 @@ class WarmStart:
             env_kwargs=dict(env_kwargs),
             policy=self.policy,
             epsilon=self.epsilon,
+            random_binary_probs=self.random_binary_probs,
             episodes=self.episodes,
             dataset_id=dataset_id,
             workers=workers,

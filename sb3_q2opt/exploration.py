@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from sb3_q2opt.protocol import binary_action_dims, make_named_policy, named_policies
+from sb3_q2opt.rollout import check_binary_probs
 
 __all__ = ["Exploration"]
 
@@ -125,12 +126,7 @@ class Exploration:
 
         :raises ValueError: naming the policies the env offers
         """
-        dims = binary_action_dims(env)
-        if len(self.binary_probs) not in (1, len(dims)):
-            raise ValueError(
-                f"random_binary_probs has {len(self.binary_probs)} values but the env has "
-                f"{len(dims)} binary action dimensions {dims}"
-            )
+        check_binary_probs(self.binary_probs, binary_action_dims(env))
         name = self.policy if isinstance(self.policy, str) else None
         offered = named_policies(env)
         if name is not None and name not in ("random", "scripted") and name not in offered:

@@ -8,14 +8,16 @@ A *predictor* is anything with SB3's ``predict(obs, state, episode_start, determ
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["Episode", "run_episodes", "stack_observations"]
+from sb3_q2opt.protocol import binary_action_dims
+
+__all__ = ["Episode", "check_binary_probs", "run_episodes", "stack_observations"]
 
 
 @dataclass
@@ -70,6 +72,47 @@ def _check_count(name: str, value: Any) -> int:
     return int(value)
 
 
+def check_binary_probs(probs: Any, dims: Sequence[int]) -> np.ndarray | None:
+    """``probs`` as one probability per binary dimension in ``dims`` (None stays None).
+
+    :raises ValueError: a value outside [0, 1], or neither one value nor one per dimension
+    """
+    if probs is None:
+        return None
+    try:
+        p = np.atleast_1d(np.asarray(probs, dtype=np.float64))
+    except (TypeError, ValueError):
+        p = np.full(1, np.nan)
+    if p.ndim != 1 or not np.all((p >= 0.0) & (p <= 1.0)):
+        raise ValueError(f"random_binary_probs must be numbers in [0, 1], got {probs!r}")
+    if len(p) not in (1, len(dims)):
+        raise ValueError(
+            f"random_binary_probs has {len(p)} values but the env has {len(dims)} binary "
+            f"action dimensions {tuple(dims)}"
+        )
+    return np.broadcast_to(p, (len(dims),)).copy()
+
+
+def _random_action_fn(
+    env: gym.Env, probs: Any, rng: np.random.Generator
+) -> Callable[[], np.ndarray]:
+    """A draw of one random action: ``env.action_space.sample()``, its binary dimensions on
+    with ``probs`` (from ``rng``) where given."""
+    dims = list(binary_action_dims(env))
+    p = check_binary_probs(probs, dims)
+    space = env.action_space
+    if p is None or not dims:
+        return space.sample
+
+    def draw() -> np.ndarray:
+        action = np.array(space.sample())
+        on = rng.random(len(dims)) < p
+        action[dims] = np.where(on, space.high[dims], space.low[dims])
+        return action
+
+    return draw
+
+
 def run_episodes(
     env: gym.Env,
     policy: Any,
@@ -80,6 +123,7 @@ def run_episodes(
     deterministic: bool = True,
     epsilon: float = 0.0,
     rng: np.random.Generator | None = None,
+    random_binary_probs: Sequence[float] | None = None,
     record_observations: bool = False,
     on_episode: Callable[[Episode], None] | None = None,
 ) -> list[Episode]:
@@ -96,11 +140,17 @@ def run_episodes(
     :param deterministic: passed to ``policy.predict``
     :param epsilon: probability of replacing each action by ``env.action_space.sample()``
     :param rng: random source of the epsilon draws (default: a fresh ``default_rng(0)``)
+    :param random_binary_probs: in random actions (``policy=None`` and the ε draws), the
+        probability that each of the env's binary action dimensions (its ``binary_action_dims``,
+        :mod:`sb3_q2opt.protocol`) is on (at its upper bound, else its lower), one value per
+        dimension or one for all, drawn from ``rng``; None: ``env.action_space.sample()`` as it is
+        (BinGrasp's terminate then comes with probability 0.5)
     :param record_observations: keep every observation in :attr:`Episode.observations`
     :param on_episode: called with each finished episode (e.g. a progress bar's update)
     :return: the episodes, in order
-    :raises ValueError: a VecEnv, a negative count, an epsilon outside [0, 1], too few seeds, or
-        a policy without ``predict``
+    :raises ValueError: a VecEnv, a negative count, an epsilon outside [0, 1], too few seeds,
+        a policy without ``predict``, or ``random_binary_probs`` outside [0, 1] or not one value
+        per binary dimension
     """
     if hasattr(env, "num_envs") and hasattr(env, "env_method"):
         raise ValueError("run_episodes needs a single gymnasium.Env, not a VecEnv")
@@ -113,6 +163,7 @@ def run_episodes(
     if len(seed_list) < episodes:
         raise ValueError(f"{episodes} episodes need {episodes} seeds, got {len(seed_list)}")
     rng = np.random.default_rng(0) if rng is None else rng
+    random_action = _random_action_fn(env, random_binary_probs, rng)
     out: list[Episode] = []
     for seed in seed_list:
         obs, info = env.reset(
@@ -123,7 +174,7 @@ def run_episodes(
         state, start = None, np.ones(1, dtype=bool)
         while True:
             if policy is None:
-                action = env.action_space.sample()
+                action = random_action()
             else:
                 action, state = policy.predict(
                     obs, state=state, episode_start=start, deterministic=deterministic
@@ -131,7 +182,7 @@ def run_episodes(
                 start = np.zeros(1, dtype=bool)
             # ε-greedy: a uniformly random action with probability ε (the paper's 0.2)
             if epsilon > 0.0 and rng.random() < epsilon:
-                action = env.action_space.sample()
+                action = random_action()
             action = np.asarray(action, dtype=getattr(env.action_space, "dtype", None))
             obs, reward, terminated, truncated, info = env.step(action)
             if frames is not None:

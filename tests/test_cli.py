@@ -463,6 +463,11 @@ def test_recipe_by_env_id_and_preset():
     same = dict(reversed(kwargs.items()))
     assert first == v1.warm_start.dataset_id("grasp_gym:BinGrasp-v1", same)
     assert first != v1.warm_start.dataset_id("BinGrasp-v1", {**kwargs, "object_split": "test"})
+    # the id earlier runs recorded under: a field added since must leave it as it was
+    assert first.endswith("_s0_c14d3dbb-v0")
+    boundary = dataclasses.replace(v1.warm_start, random_binary_probs=(0.5, 0.05))
+    other = boundary.dataset_id("BinGrasp-v1", kwargs)
+    assert "_scripted2000_eps20_rb50-5_s0_" in other and not other.endswith("_c14d3dbb-v0")
 
 
 def test_distributed_runs_without_the_recipes_warm_start(capsys):

@@ -319,6 +319,59 @@ def test_collect_with_predict_object_epsilon_and_kwargs():
     assert not np.allclose(acts[:, 0], 0.5)  # epsilon = 1: every action random
 
 
+def test_collect_random_binary_probs_set_the_binary_dims_of_random_actions():
+    # close (dim 4) always on, terminate (dim 5) never: the random policy runs to max_steps
+    ds = datasets.collect(
+        IMAGE_ID,
+        env_kwargs={"max_steps": 5},
+        policy="random",
+        random_binary_probs=(1.0, 0.0),
+        episodes=3,
+        dataset_id="tiny/rbp-v0",
+        progress_bar=False,
+    )
+    eps = _episodes(ds)
+    assert [len(ep) for ep in eps] == [5, 5, 5]
+    acts = np.concatenate([ep.actions for ep in eps])
+    np.testing.assert_array_equal(acts[:, 4], 1.0)
+    np.testing.assert_array_equal(acts[:, 5], -1.0)
+    assert np.unique(acts[:, 0]).size == len(acts)  # the continuous dims stay uniform
+    assert ds.storage.metadata["q2opt"]["random_binary_probs"] == [1.0, 0.0]
+    # the epsilon draws of a policy too: FixedPolicy stops at its third step unless a random
+    # action replaces that one, and random ones never stop here
+    noisy = datasets.collect(
+        IMAGE_ID,
+        env_kwargs={"max_steps": 8},
+        policy=FixedPolicy(),
+        epsilon=1.0,
+        random_binary_probs=0.0,
+        episodes=2,
+        dataset_id="tiny/rbp-v1",
+        progress_bar=False,
+    )
+    assert [len(ep) for ep in _episodes(noisy)] == [8, 8]
+    # unset, the random actions are uniform: some stop before max_steps
+    uniform = datasets.collect(
+        IMAGE_ID,
+        env_kwargs={"max_steps": 5},
+        policy="random",
+        episodes=6,
+        dataset_id="tiny/rbp-v2",
+        progress_bar=False,
+    )
+    assert min(len(ep) for ep in _episodes(uniform)) < 5
+    assert uniform.storage.metadata["q2opt"]["random_binary_probs"] is None
+    with pytest.raises(DatasetError, match="has no binary_action_dims"):
+        datasets.collect(
+            BOX_ID,
+            policy="random",
+            random_binary_probs=0.5,
+            episodes=1,
+            dataset_id="tiny/rbp-v3",
+            progress_bar=False,
+        )
+
+
 def _collect_with_1_and_2_workers(env_id: str, name: str, **kwargs):
     """Collect the same call with 1 and 2 workers; assert they hold the same episodes, in the
     same order (a replay filled from either is the same)."""
@@ -873,6 +926,9 @@ def test_unknown_and_malformed_ids(tiny_dataset):
         ({"episodes": 0}, "episodes must be"),
         ({"workers": 0}, "workers must be"),
         ({"env_kwargs": {"bogus": 1}}, "cannot make env"),
+        ({"random_binary_probs": (0.5, 0.5, 0.5)}, "has 3 values but the env has 2 binary"),
+        ({"random_binary_probs": 1.5}, r"must be numbers in \[0, 1\]"),
+        ({"random_binary_probs": "often"}, r"must be numbers in \[0, 1\], got 'often'"),
     ],
 )
 def test_collect_bad_arguments(kwargs, match):

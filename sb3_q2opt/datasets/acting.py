@@ -54,6 +54,8 @@ class _PolicySpec:
     path: str | None = None
     obj: Any = None
     deterministic: bool = True
+    #: binary dimensions' on-probabilities of its random actions (None: uniform samples)
+    random_binary_probs: tuple[float, ...] | None = None
 
     def describe(self) -> str:
         if self.kind == "model":
@@ -128,6 +130,7 @@ class _Actor:
             deterministic=self.spec.deterministic,
             epsilon=self.epsilon,
             rng=rng,
+            random_binary_probs=self.spec.random_binary_probs,
             record_observations=True,
         )
         return episode

@@ -14,7 +14,7 @@ import queue
 import signal
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +42,8 @@ from sb3_q2opt.datasets.format import (
     _temp_episode_path,
     _write_episode_file,
 )
+from sb3_q2opt.protocol import binary_action_dims
+from sb3_q2opt.rollout import check_binary_probs
 
 __all__ = ["collect"]
 
@@ -221,6 +223,7 @@ def collect(
     env_kwargs: dict[str, Any] | None = None,
     policy: Any = "scripted",
     epsilon: float = 0.0,
+    random_binary_probs: float | Sequence[float] | None = None,
     episodes: int,
     dataset_id: str,
     workers: int = 1,
@@ -252,6 +255,11 @@ def collect(
         ``Q2Opt`` model ``.zip`` (loaded with ``Q2Opt.load``), or any object with SB3's
         ``predict`` (``workers > 1`` needs it picklable)
     :param epsilon: probability of replacing the policy's action by a uniformly random one
+    :param random_binary_probs: in the random actions (``epsilon``'s and ``policy="random"``'s),
+        the probability that each of the env's ``binary_action_dims`` is on, one value per
+        dimension or one for all (e.g. BinGrasp's ``(0.5, 0.05)``: close as often as not,
+        terminate rarely, as ``Q2Opt``'s exploration with the recipe); None: uniform samples,
+        with which BinGrasp's terminate comes half the time
     :param episodes: number of episodes to record
     :param dataset_id: Minari id, ``(namespace/)name-v<version>``, e.g. ``"bingrasp/scripted-v0"``
     :param workers: number of env processes (1: collect in this process)
@@ -295,6 +303,18 @@ def collect(
     try:
         if spec.kind == "named":
             _check_named_policy(spec, env, env_id, dataset_id)
+        dims = binary_action_dims(env)
+        try:
+            probs = check_binary_probs(random_binary_probs, dims)
+            if probs is not None and not dims:
+                raise ValueError(
+                    f"random_binary_probs={random_binary_probs!r} but env {env_id!r} has no "
+                    "binary_action_dims"
+                )
+        except ValueError as exc:
+            raise DatasetError(f"dataset {dataset_id!r}: {exc}") from None
+        if probs is not None:
+            spec.random_binary_probs = tuple(float(p) for p in probs)
         env_meta = _env_metadata(env)
         writer = _DatasetWriter(
             dataset_id,
@@ -312,6 +332,7 @@ def collect(
                 **{k: env_meta.get(k) for k in _ENV_SETUP},
                 "policy": spec.describe(),
                 "epsilon": epsilon,
+                "random_binary_probs": spec.random_binary_probs,
                 "deterministic": spec.deterministic,
                 "seed": seed,
                 "episode_seeds": "SeedSequence(seed, spawn_key=(j,)).generate_state(2): "
