@@ -628,6 +628,20 @@ def _lock(folder: Path) -> bool:
     return False
 
 
+def _held_elsewhere(folder: Path) -> bool:
+    """Whether a live process other than this one holds ``folder/running.pid``."""
+    try:
+        pid = int((folder / "running.pid").read_text().strip() or 0)
+        if pid <= 0 or pid == os.getpid():
+            return False
+        os.kill(pid, 0)
+    except PermissionError:  # alive, another user's
+        return True
+    except (OSError, ValueError):  # no lock, or its process is gone
+        return False
+    return True
+
+
 def run_jobs(phases: list[list[Job]], parallel: int, out: Path, dry_run: bool = False) -> bool:
     """Run every job that is not done, ``parallel`` at a time, phase after phase.
 
@@ -670,9 +684,18 @@ def _rel(path: Path) -> str:
 
 
 def _run_phase(jobs: list[Job], parallel: int, out: Path) -> bool:
-    pending, running, ok = list(jobs), [], True
+    pending, running, waiting, ok = list(jobs), [], [], True
     try:
-        while pending or running:
+        while pending or running or waiting:
+            # a job another process runs: this phase waits for it (the next needs its outputs)
+            for job in list(waiting):
+                if _held_elsewhere(job.folder):
+                    continue
+                waiting.remove(job)
+                if job.done():
+                    print(f"  done in another process: {job.name}", flush=True)
+                else:  # that process stopped before the end: run it here
+                    pending.insert(0, job)
             while pending and len(running) < parallel:
                 job = pending.pop(0)
                 missing = job.missing_needs()
@@ -681,7 +704,8 @@ def _run_phase(jobs: list[Job], parallel: int, out: Path) -> bool:
                     ok = False
                     continue
                 if not _lock(job.folder):
-                    print(f"  skip (running in another process): {job.name}", flush=True)
+                    print(f"  waiting for another process, which runs: {job.name}", flush=True)
+                    waiting.append(job)
                     continue
                 _write_text(job.folder / "job.json", json.dumps(job.spec, indent=1) + "\n")
                 log = open(job.folder / "log.txt", "a")  # noqa: SIM115 - closed when it ends

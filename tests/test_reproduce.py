@@ -14,6 +14,8 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -510,6 +512,44 @@ def test_a_stale_lock_is_taken_and_a_live_one_is_not(tmp_path):
     finally:
         alive.kill()
         alive.wait()
+
+
+def test_a_job_another_process_runs_is_waited_for_then_taken_over_if_left_undone(
+    capsys, tmp_path
+):
+    folder = tmp_path / "job"
+    folder.mkdir()
+    out_file = folder / "out.txt"
+    job = reproduce.Job(name="shared", folder=folder, spec={"kind": "none"}, outputs=[out_file])
+    hold = (
+        "import os, sys, time; from pathlib import Path; f = Path(sys.argv[1]); "
+        "(f / 'running.pid').write_text(str(os.getpid())); time.sleep(1.5)"
+    )
+
+    def other_process(code: str) -> threading.Thread:
+        proc = subprocess.Popen([sys.executable, "-c", code, str(folder)])
+        reaper = threading.Thread(target=proc.wait)  # no zombie that looks alive to os.kill
+        reaper.start()
+        while not (folder / "running.pid").is_file():
+            time.sleep(0.05)
+        return reaper
+
+    # another process holds the job and finishes it: this one waits, then takes it as done
+    reaper = other_process(hold + "; (f / 'out.txt').write_text('x'); (f / 'running.pid').unlink()")
+    assert reproduce.run_jobs([[job]], 1, tmp_path)
+    reaper.join()
+    lines = capsys.readouterr().out
+    assert "waiting for another process, which runs: shared" in lines
+    assert "done in another process: shared" in lines
+    # it stops before the end, its lock left behind: this one runs the job itself (its worker
+    # then fails on the unknown kind, which is reported)
+    out_file.unlink()
+    reaper = other_process(hold)
+    assert not reproduce.run_jobs([[job]], 1, tmp_path)
+    reaper.join()
+    lines = capsys.readouterr().out
+    assert "waiting for another process" in lines and "start: shared" in lines
+    assert "FAILED" in lines and "done in another process" not in lines
 
 
 def test_pretrain_flags_reach_every_training_run_and_are_remembered_by_the_out(tmp_path):
