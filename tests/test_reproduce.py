@@ -514,9 +514,7 @@ def test_a_stale_lock_is_taken_and_a_live_one_is_not(tmp_path):
         alive.wait()
 
 
-def test_a_job_another_process_runs_is_waited_for_then_taken_over_if_left_undone(
-    capsys, tmp_path
-):
+def test_a_job_another_process_runs_is_waited_for_then_taken_over_if_left_undone(capsys, tmp_path):
     folder = tmp_path / "job"
     folder.mkdir()
     out_file = folder / "out.txt"
