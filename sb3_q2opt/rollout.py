@@ -103,6 +103,8 @@ def _random_action_fn(
     space = env.action_space
     if p is None or not dims:
         return space.sample
+    if not isinstance(space, gym.spaces.Box):
+        raise ValueError(f"random_binary_probs needs a Box action space, got {space}")
 
     def draw() -> np.ndarray:
         action = np.array(space.sample())

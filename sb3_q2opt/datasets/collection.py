@@ -306,10 +306,10 @@ def collect(
         dims = binary_action_dims(env)
         try:
             probs = check_binary_probs(random_binary_probs, dims)
-            if probs is not None and not dims:
+            if probs is not None and not (dims and isinstance(env.action_space, gym.spaces.Box)):
                 raise ValueError(
                     f"random_binary_probs={random_binary_probs!r} but env {env_id!r} has no "
-                    "binary_action_dims"
+                    "binary_action_dims in a Box action space"
                 )
         except ValueError as exc:
             raise DatasetError(f"dataset {dataset_id!r}: {exc}") from None
