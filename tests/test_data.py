@@ -910,6 +910,9 @@ def test_unknown_and_malformed_ids(tiny_dataset):
         datasets.load("tiny/nope-v0")
     with pytest.raises(DatasetError, match="malformed dataset id 'no version'"):
         datasets.load("no version")
+    # Minari's rule that the form does not show: a namespace of one character is refused
+    with pytest.raises(DatasetError, match="namespaces have 2 or more characters, 't' has 1"):
+        datasets.load("t/sample-v0")
     with pytest.raises(DatasetError, match="'tiny/sample-v0' already exists"):
         datasets.collect(
             IMAGE_ID, policy="random", episodes=1, dataset_id="tiny/sample-v0", progress_bar=False

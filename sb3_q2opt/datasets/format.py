@@ -115,9 +115,15 @@ def _check_dataset_id(dataset_id: Any) -> str | None:
     try:
         namespace, _, _ = parse_dataset_id(dataset_id)
     except (ValueError, TypeError):  # TypeError: no version (Minari's int(None))
+        namespace = dataset_id.rpartition("/")[0]
+        why = (
+            f": Minari's namespaces have 2 or more characters, {namespace!r} has 1"
+            if len(namespace) == 1
+            else ""
+        )
         raise DatasetError(
             f"malformed dataset id {dataset_id!r}: expected '(namespace/)name-v<version>', "
-            "e.g. 'bingrasp/scripted-v0'"
+            f"e.g. 'bingrasp/scripted-v0'{why}"
         ) from None
     return namespace
 
