@@ -603,6 +603,21 @@ def _plan_training(cfg: Config) -> list[list[Job]]:
     ]
 
 
+def _holder(folder: Path) -> int | None:
+    """The pid of the live process that holds ``folder/running.pid``; None: no lock, or its
+    process is gone."""
+    try:
+        pid = int((folder / "running.pid").read_text().strip() or 0)
+        if pid <= 0:
+            return None
+        os.kill(pid, 0)
+    except PermissionError:  # alive, another user's
+        return pid
+    except (OSError, ValueError):
+        return None
+    return pid
+
+
 def _lock(folder: Path) -> bool:
     """Take ``folder/running.pid``; False when another live process holds it."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -611,16 +626,10 @@ def _lock(folder: Path) -> bool:
         try:
             fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
         except FileExistsError:
-            try:
-                pid = int(path.read_text().strip() or 0)
-                if pid <= 0:
-                    raise ValueError(pid)
-                os.kill(pid, 0)
-            except (ValueError, ProcessLookupError):
+            pid = _holder(folder)
+            if pid is None:
                 path.unlink(missing_ok=True)  # left by a process that died
                 continue
-            except PermissionError:
-                return False
             return pid == os.getpid()
         with os.fdopen(fd, "w") as fh:
             fh.write(str(os.getpid()))
@@ -630,16 +639,7 @@ def _lock(folder: Path) -> bool:
 
 def _held_elsewhere(folder: Path) -> bool:
     """Whether a live process other than this one holds ``folder/running.pid``."""
-    try:
-        pid = int((folder / "running.pid").read_text().strip() or 0)
-        if pid <= 0 or pid == os.getpid():
-            return False
-        os.kill(pid, 0)
-    except PermissionError:  # alive, another user's
-        return True
-    except (OSError, ValueError):  # no lock, or its process is gone
-        return False
-    return True
+    return _holder(folder) not in (None, os.getpid())
 
 
 def run_jobs(phases: list[list[Job]], parallel: int, out: Path, dry_run: bool = False) -> bool:

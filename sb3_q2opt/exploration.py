@@ -85,9 +85,9 @@ class Exploration:
         _check_unit("epsilon", epsilon)
         _check_unit("exploration_mix", mix)
         _check_unit("exploration_epsilon", policy_epsilon)
-        probs = np.atleast_1d(np.asarray(binary_probs, dtype=np.float64))
-        if probs.ndim != 1 or not all(0.0 <= p <= 1.0 for p in probs):
-            raise ValueError(f"random_binary_probs must be numbers in [0, 1], got {binary_probs!r}")
+        probs = check_binary_probs(binary_probs, None)  # the env's dims: check_env
+        if probs is None:
+            raise ValueError("random_binary_probs must be numbers in [0, 1], got None")
         self.factory: Callable[[Any, int | None], Any] | None = None
         self.predictor: Any = None
         if isinstance(policy, str):

@@ -17,7 +17,13 @@ import numpy as np
 
 from sb3_q2opt.protocol import binary_action_dims
 
-__all__ = ["Episode", "check_binary_probs", "run_episodes", "stack_observations"]
+__all__ = [
+    "Episode",
+    "check_binary_probs",
+    "random_action_fn",
+    "run_episodes",
+    "stack_observations",
+]
 
 
 @dataclass
@@ -72,8 +78,9 @@ def _check_count(name: str, value: Any) -> int:
     return int(value)
 
 
-def check_binary_probs(probs: Any, dims: Sequence[int]) -> np.ndarray | None:
-    """``probs`` as one probability per binary dimension in ``dims`` (None stays None).
+def check_binary_probs(probs: Any, dims: Sequence[int] | None) -> np.ndarray | None:
+    """``probs`` as one probability per binary dimension in ``dims`` (None stays None; with
+    ``dims=None``, not yet known, only the values are checked).
 
     :raises ValueError: a value outside [0, 1], or neither one value nor one per dimension
     """
@@ -85,6 +92,8 @@ def check_binary_probs(probs: Any, dims: Sequence[int]) -> np.ndarray | None:
         p = np.full(1, np.nan)
     if p.ndim != 1 or not np.all((p >= 0.0) & (p <= 1.0)):
         raise ValueError(f"random_binary_probs must be numbers in [0, 1], got {probs!r}")
+    if dims is None:
+        return p
     if len(p) not in (1, len(dims)):
         raise ValueError(
             f"random_binary_probs has {len(p)} values but the env has {len(dims)} binary "
@@ -93,18 +102,25 @@ def check_binary_probs(probs: Any, dims: Sequence[int]) -> np.ndarray | None:
     return np.broadcast_to(p, (len(dims),)).copy()
 
 
-def _random_action_fn(
+def random_action_fn(
     env: gym.Env, probs: Any, rng: np.random.Generator
 ) -> Callable[[], np.ndarray]:
     """A draw of one random action: ``env.action_space.sample()``, its binary dimensions on
-    with ``probs`` (from ``rng``) where given."""
+    with ``probs`` (from ``rng``) where given.
+
+    :raises ValueError: ``probs`` given for an env without binary dimensions in a Box action
+        space, or not as :func:`check_binary_probs` wants
+    """
     dims = list(binary_action_dims(env))
     p = check_binary_probs(probs, dims)
     space = env.action_space
-    if p is None or not dims:
+    if p is None:
         return space.sample
-    if not isinstance(space, gym.spaces.Box):
-        raise ValueError(f"random_binary_probs needs a Box action space, got {space}")
+    if not (dims and isinstance(space, gym.spaces.Box)):
+        raise ValueError(
+            f"random_binary_probs={probs!r} but the env has no binary_action_dims in a Box "
+            f"action space (action space {space}, binary_action_dims {tuple(dims)})"
+        )
 
     def draw() -> np.ndarray:
         action = np.array(space.sample())
@@ -151,8 +167,8 @@ def run_episodes(
     :param on_episode: called with each finished episode (e.g. a progress bar's update)
     :return: the episodes, in order
     :raises ValueError: a VecEnv, a negative count, an epsilon outside [0, 1], too few seeds,
-        a policy without ``predict``, or ``random_binary_probs`` outside [0, 1] or not one value
-        per binary dimension
+        a policy without ``predict``, or ``random_binary_probs`` that
+        :func:`random_action_fn` refuses
     """
     if hasattr(env, "num_envs") and hasattr(env, "env_method"):
         raise ValueError("run_episodes needs a single gymnasium.Env, not a VecEnv")
@@ -165,7 +181,7 @@ def run_episodes(
     if len(seed_list) < episodes:
         raise ValueError(f"{episodes} episodes need {episodes} seeds, got {len(seed_list)}")
     rng = np.random.default_rng(0) if rng is None else rng
-    random_action = _random_action_fn(env, random_binary_probs, rng)
+    random_action = random_action_fn(env, random_binary_probs, rng)
     out: list[Episode] = []
     for seed in seed_list:
         obs, info = env.reset(

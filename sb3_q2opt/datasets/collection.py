@@ -43,7 +43,7 @@ from sb3_q2opt.datasets.format import (
     _write_episode_file,
 )
 from sb3_q2opt.protocol import binary_action_dims
-from sb3_q2opt.rollout import check_binary_probs
+from sb3_q2opt.rollout import check_binary_probs, random_action_fn
 
 __all__ = ["collect"]
 
@@ -303,16 +303,11 @@ def collect(
     try:
         if spec.kind == "named":
             _check_named_policy(spec, env, env_id, dataset_id)
-        dims = binary_action_dims(env)
-        try:
-            probs = check_binary_probs(random_binary_probs, dims)
-            if probs is not None and not (dims and isinstance(env.action_space, gym.spaces.Box)):
-                raise ValueError(
-                    f"random_binary_probs={random_binary_probs!r} but env {env_id!r} has no "
-                    "binary_action_dims in a Box action space"
-                )
+        try:  # what the workers' episodes would refuse, refused here first
+            random_action_fn(env, random_binary_probs, np.random.default_rng(0))
         except ValueError as exc:
             raise DatasetError(f"dataset {dataset_id!r}: {exc}") from None
+        probs = check_binary_probs(random_binary_probs, binary_action_dims(env))
         if probs is not None:
             spec.random_binary_probs = tuple(float(p) for p in probs)
         env_meta = _env_metadata(env)
