@@ -28,11 +28,15 @@ against its failures.
 
 ``--look-first`` also runs each model on the same episodes with :class:`LookBeforeStop`: a close
 and a stop in one action becomes the close alone, so that the policy decides after seeing its
-finger encoders. ``--replay PKL`` (the run's replay buffer: ``learn_bingrasp.py --keep-replay``,
-or a resumable checkpoint's) scores the terminal transitions of each group in it the same way
-(mean reward, mean ψ, AUC) on what the critic was trained on; ``--replay-ages`` bins them by how
-long ago they entered it. A critic calibrated and separating there but not on fresh episodes
-has memorised its own grasps.
+finger encoders. ``--move-first [MIN_MOVE]`` runs them with :class:`MoveBeforeClose`: a close
+that also moves the gripper is deferred, the move made with the gripper open, so that the close
+is judged from the view where it would happen; ``--close-in-place [MIN_MOVE]`` with
+:class:`CloseInPlace`: such a close is made either in place or as the move alone, whichever the
+critic rates higher. ``--replay PKL`` (the run's replay buffer: ``learn_bingrasp.py
+--keep-replay``, or a resumable checkpoint's) scores the terminal transitions of each group in
+it the same way (mean reward, mean ψ, AUC) on what the critic was trained on; ``--replay-ages``
+bins them by how long ago they entered it. A critic calibrated and separating there but not on
+fresh episodes has memorised its own grasps.
 
     python benchmarks/stop_probe.py runs/.../q2f/model.zip [more models] --episodes 100
 """
@@ -97,6 +101,75 @@ class LookBeforeStop:
         if stop_group(np.asarray(obs["state"]), np.asarray(action)) == "close and stop":
             action = np.array(action, dtype=np.float32, copy=True)
             action[TERMINATE_DIM] = -1.0
+        return action, state
+
+
+class MoveBeforeClose:
+    """A policy's own actions, except that a close from an open gripper that also moves it (any
+    of the four motion dims beyond ``min_move`` of its full step) becomes the move alone, the
+    gripper kept open and no stop: the policy then judges the close from the view where it would
+    close (results.md 1i-1j: critics rank "close here" from a view better than a move-and-close
+    from the view before it). At most ``max_defers`` closes per episode are deferred, so a
+    policy that keeps moving still closes. A probe of what judging the move costs.
+
+    :param policy: anything with SB3's ``predict``
+    :param min_move: largest motion dim (in units of the full step) that still closes as chosen
+    :param max_defers: deferred closes per episode (``episode_start`` starts the count again)
+    """
+
+    def __init__(self, policy: Any, min_move: float = 0.1, max_defers: int = 3) -> None:
+        self.policy, self.min_move, self.max_defers = policy, float(min_move), int(max_defers)
+        self.defers = 0  # in this episode
+        self.deferred = 0  # in all episodes
+
+    def predict(self, obs: Any, state: Any = None, episode_start: Any = None, deterministic=True):
+        if episode_start is not None and np.any(episode_start):
+            self.defers = 0
+        action, state = self.policy.predict(
+            obs, state=state, episode_start=episode_start, deterministic=deterministic
+        )
+        command = float(np.asarray(obs["state"])[0])
+        moves = float(np.max(np.abs(np.asarray(action)[:GRIPPER_DIM]))) > self.min_move
+        if command <= 0.5 and action[GRIPPER_DIM] > 0 and moves and self.defers < self.max_defers:
+            action = np.array(action, dtype=np.float32, copy=True)
+            action[GRIPPER_DIM] = action[TERMINATE_DIM] = -1.0
+            self.defers += 1
+            self.deferred += 1
+        return action, state
+
+
+class CloseInPlace:
+    """A policy's own actions, except that a close from an open gripper that also moves it
+    becomes whichever the acting critic rates higher (``policy.score_actions``): the same move
+    with the gripper open and no stop, or the close made where the gripper is (no motion, the
+    stop as chosen). The close is then judged from the view it is made in, as the script's closes
+    in the warm start are (results.md 1i: critics rank "close here" better than a move's
+    landing). A probe of what judging the move costs.
+
+    :param model: a ``Q2Opt`` model (``predict`` and ``policy.score_actions``)
+    :param min_move: largest motion dim (in units of the full step) that still closes as chosen
+    """
+
+    def __init__(self, model: Any, min_move: float = 0.1) -> None:
+        self.model, self.min_move = model, float(min_move)
+        self.in_place = self.moved = 0  # moving closes replaced, by what replaced them
+
+    def predict(self, obs: Any, state: Any = None, episode_start: Any = None, deterministic=True):
+        action, state = self.model.predict(
+            obs, state=state, episode_start=episode_start, deterministic=deterministic
+        )
+        command = float(np.asarray(obs["state"])[0])
+        moves = float(np.max(np.abs(np.asarray(action)[:GRIPPER_DIM]))) > self.min_move
+        if command <= 0.5 and action[GRIPPER_DIM] > 0 and moves:
+            move = np.array(action, dtype=np.float32, copy=True)
+            move[GRIPPER_DIM] = move[TERMINATE_DIM] = -1.0
+            here = np.array(action, dtype=np.float32, copy=True)
+            here[:GRIPPER_DIM] = 0.0
+            psi = self.model.policy.score_actions(obs, np.stack([move, here]))
+            pick = int(np.argmax(psi))
+            action = (move, here)[pick]
+            self.in_place += pick
+            self.moved += 1 - pick
         return action, state
 
 
@@ -245,6 +318,28 @@ def main(argv: list[str] | None = None) -> None:
         "action (LookBeforeStop)",
     )
     parser.add_argument(
+        "--move-first",
+        type=float,
+        nargs="?",
+        const=0.1,
+        default=None,
+        metavar="MIN_MOVE",
+        help="also run each model on the same episodes deferring a close that moves the gripper "
+        "by more than MIN_MOVE of a full step (default 0.1) to the next step (MoveBeforeClose)",
+    )
+    parser.add_argument("--max-defers", type=int, default=3, help="per episode, --move-first")
+    parser.add_argument(
+        "--close-in-place",
+        type=float,
+        nargs="?",
+        const=0.1,
+        default=None,
+        metavar="MIN_MOVE",
+        help="also run each model on the same episodes making a close that moves the gripper by "
+        "more than MIN_MOVE (default 0.1) either in place or as the move alone, whichever the "
+        "critic rates higher (CloseInPlace)",
+    )
+    parser.add_argument(
         "--replay",
         type=Path,
         default=None,
@@ -316,6 +411,45 @@ def main(argv: list[str] | None = None) -> None:
                         f"| ψ taken {r['psi_taken']:.3f} | AUC {_num(r['auc'])}",
                         flush=True,
                     )
+        if args.move_first is not None:
+            mover = MoveBeforeClose(model, args.move_first, args.max_defers)
+            moved = run_episodes(env, mover, args.episodes, seeds=seeds, record_observations=True)
+            won = [bool(e.infos[-1].get("is_success", False)) for e in moved]
+            own = [r["success"] for r in rows]
+            gained = sum(w and not o for w, o in zip(won, own, strict=True))
+            lost = sum(o and not w for w, o in zip(won, own, strict=True))
+            out_of_steps = sum(last_state_group(e) == "no stop" for e in moved)
+            print(
+                f"move before closing (MoveBeforeClose, min move {args.move_first}, at most "
+                f"{args.max_defers} per episode): success {np.mean(won):.2f} on the same episodes "
+                f"(+{gained} / -{lost}), {mover.deferred} closes deferred, "
+                f"{np.mean([len(e) for e in moved]):.1f} steps (own: "
+                f"{np.mean([r['length'] for r in rows]):.1f}), {out_of_steps} out of steps",
+                flush=True,
+            )
+            all_rows += [
+                {"model": f"{path} [move-first]", **r} for r in probe(model, moved, args.candidates)
+            ]
+        if args.close_in_place is not None:
+            placer = CloseInPlace(model, args.close_in_place)
+            placed = run_episodes(env, placer, args.episodes, seeds=seeds, record_observations=True)
+            won = [bool(e.infos[-1].get("is_success", False)) for e in placed]
+            own = [r["success"] for r in rows]
+            gained = sum(w and not o for w, o in zip(won, own, strict=True))
+            lost = sum(o and not w for w, o in zip(won, own, strict=True))
+            out_of_steps = sum(last_state_group(e) == "no stop" for e in placed)
+            print(
+                f"close in place (CloseInPlace, min move {args.close_in_place}): success "
+                f"{np.mean(won):.2f} on the same episodes (+{gained} / -{lost}); moving closes "
+                f"made in place {placer.in_place}, as the move alone {placer.moved}; "
+                f"{np.mean([len(e) for e in placed]):.1f} steps (own: "
+                f"{np.mean([r['length'] for r in rows]):.1f}), {out_of_steps} out of steps",
+                flush=True,
+            )
+            all_rows += [
+                {"model": f"{path} [close-in-place]", **r}
+                for r in probe(model, placed, args.candidates)
+            ]
         if args.replay:
             from stable_baselines3.common.save_util import load_from_pkl
 

@@ -179,12 +179,19 @@ def test_a_real_model_on_real_episodes_writes_one_row_per_episode(tmp_path, fast
     env.close()
     out = tmp_path / "rows.csv"
     argv = [str(tmp_path / "m.zip"), "--episodes", "2", "--image-size", "40", "--candidates", "8"]
-    stop_probe.main([*argv, "--csv", str(out)])
+    stop_probe.main([*argv, "--csv", str(out), "--move-first", "--close-in-place"])
     with out.open(newline="") as f:
         rows = list(csv.DictReader(f))
-    assert [r["seed"] for r in rows] == ["2", "3"]  # learn_bingrasp's test episodes of seed 0
+    # learn_bingrasp's test episodes of seed 0: as the model acts, then with each wrapper
+    assert [r["seed"] for r in rows] == ["2", "3"] * 3
+    assert [Path(r["model"]).name for r in rows] == (
+        ["m.zip"] * 2 + ["m.zip [move-first]"] * 2 + ["m.zip [close-in-place]"] * 2
+    )
     assert all(r["group"] in stop_probe.GROUPS for r in rows)
-    assert "group | outcome | episodes | success" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "group | outcome | episodes | success" in printed
+    assert "move before closing (MoveBeforeClose, min move 0.1, at most 3 per episode)" in printed
+    assert "close in place (CloseInPlace, min move 0.1)" in printed
 
 
 def test_look_before_stop_splits_only_a_close_and_stop_from_an_open_gripper():
@@ -203,3 +210,67 @@ def test_look_before_stop_splits_only_a_close_and_stop_from_an_open_gripper():
     for state, action in ((HOLDING, act(True, True)), (OPEN_STATE, act(False, True))):
         same, _ = stop_probe.LookBeforeStop(_Fixed(action)).predict({"state": state})
         np.testing.assert_array_equal(same, action)  # a stop after a close, or open: unchanged
+
+
+def test_move_before_close_defers_a_moving_close_at_most_max_defers_times_per_episode():
+    class _Fixed:
+        def __init__(self, action):
+            self.action = action
+
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            return self.action.copy(), state
+
+    grasp = act(True, True)
+    grasp[:4] = (0.3, -0.1, -0.5, 0.2)
+    mover = stop_probe.MoveBeforeClose(_Fixed(grasp), min_move=0.1, max_defers=2)
+    start = np.array([True])
+    first, _ = mover.predict({"state": OPEN_STATE}, episode_start=start)
+    np.testing.assert_array_equal(first[:4], grasp[:4])  # the same move ...
+    assert first[4] == -1.0 and first[5] == -1.0  # ... open, no stop
+    second, _ = mover.predict({"state": OPEN_STATE}, episode_start=np.array([False]))
+    assert second[4] == -1.0
+    third, _ = mover.predict({"state": OPEN_STATE}, episode_start=np.array([False]))
+    np.testing.assert_array_equal(third, grasp)  # two deferred: the third closes as chosen
+    again, _ = mover.predict({"state": OPEN_STATE}, episode_start=start)
+    assert again[4] == -1.0 and mover.deferred == 3  # a new episode counts again
+    still = act(True, True)
+    still[:4] = (0.05, -0.05, 0.0, 0.08)  # within min_move: closes in place as chosen
+    for state, action in ((OPEN_STATE, still), (HOLDING, grasp), (OPEN_STATE, act(False, True))):
+        same, _ = stop_probe.MoveBeforeClose(_Fixed(action)).predict({"state": state})
+        np.testing.assert_array_equal(same, action)  # small move, already closed, or no close
+
+
+def test_close_in_place_makes_a_moving_close_in_place_or_as_the_move_whichever_scores_higher():
+    class _Model:
+        def __init__(self, action, prefer_here):
+            self.action, self.prefer_here, self.scored = action, prefer_here, []
+            self.policy = self
+
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            return self.action.copy(), state
+
+        def score_actions(self, obs, actions):
+            self.scored.append(actions)
+            return np.array([0.2, 0.7]) if self.prefer_here else np.array([0.7, 0.2])
+
+    grasp = act(True, True)
+    grasp[:4] = (0.3, -0.1, -0.5, 0.2)
+    here_model = _Model(grasp, prefer_here=True)
+    placer = stop_probe.CloseInPlace(here_model)
+    here, _ = placer.predict({"state": OPEN_STATE})
+    np.testing.assert_array_equal(here, [0, 0, 0, 0, 1, 1])  # the close and stop, no motion
+    move, scored_here = here_model.scored[0]
+    # the move alone, open and not stopping
+    np.testing.assert_array_equal(move, np.float32([0.3, -0.1, -0.5, 0.2, -1, -1]))
+    np.testing.assert_array_equal(scored_here, here)
+    placer = stop_probe.CloseInPlace(_Model(grasp, prefer_here=False))
+    moved, _ = placer.predict({"state": OPEN_STATE})
+    np.testing.assert_array_equal(moved, move)
+    assert (placer.in_place, placer.moved) == (0, 1)
+    still = act(True, True)
+    still[:4] = (0.05, -0.05, 0.0, 0.08)
+    for state, action in ((OPEN_STATE, still), (HOLDING, grasp), (OPEN_STATE, act(False, True))):
+        model = _Model(action, prefer_here=True)
+        same, _ = stop_probe.CloseInPlace(model).predict({"state": state})
+        np.testing.assert_array_equal(same, action)  # small move, already closed, or no close
+        assert model.scored == []
