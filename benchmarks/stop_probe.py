@@ -292,6 +292,22 @@ def replay_calibration(
     return out
 
 
+def against_own(rows: list[dict], episodes: list[Episode]) -> str:
+    """How ``episodes`` (the same reset seeds, acted otherwise) compare with the model's own
+    ``rows``: success, episodes gained and lost, mean length against the own, and how many ran
+    out of steps."""
+    won = [bool(e.infos[-1].get("is_success", False)) for e in episodes]
+    own = [r["success"] for r in rows]
+    gained = sum(w and not o for w, o in zip(won, own, strict=True))
+    lost = sum(o and not w for w, o in zip(won, own, strict=True))
+    out_of_steps = sum(last_state_group(e) == "no stop" for e in episodes)
+    return (
+        f"success {np.mean(won):.2f} on the same episodes (+{gained} / -{lost}), "
+        f"{np.mean([len(e) for e in episodes]):.1f} steps "
+        f"(own: {np.mean([r['length'] for r in rows]):.1f}), {out_of_steps} out of steps"
+    )
+
+
 def _num(x: float) -> str:
     return "–" if np.isnan(x) else f"{x:.2f}"  # an AUC of one outcome only
 
@@ -394,16 +410,7 @@ def main(argv: list[str] | None = None) -> None:
             looked = run_episodes(
                 env, LookBeforeStop(model), args.episodes, seeds=seeds, record_observations=True
             )
-            won = [bool(e.infos[-1].get("is_success", False)) for e in looked]
-            own = [r["success"] for r in rows]
-            gained = sum(w and not o for w, o in zip(won, own, strict=True))
-            lost = sum(o and not w for w, o in zip(won, own, strict=True))
-            print(
-                f"look before stopping (LookBeforeStop): success {np.mean(won):.2f} on the same "
-                f"episodes (+{gained} / -{lost}), {np.mean([len(e) for e in looked]):.1f} steps "
-                f"(own: {np.mean([r['length'] for r in rows]):.1f})",
-                flush=True,
-            )
+            print(f"look before stopping (LookBeforeStop): {against_own(rows, looked)}", flush=True)
             for r in summary(probe(model, looked, args.candidates)):
                 if r["outcome"] == "all":
                     print(
@@ -414,17 +421,10 @@ def main(argv: list[str] | None = None) -> None:
         if args.move_first is not None:
             mover = MoveBeforeClose(model, args.move_first, args.max_defers)
             moved = run_episodes(env, mover, args.episodes, seeds=seeds, record_observations=True)
-            won = [bool(e.infos[-1].get("is_success", False)) for e in moved]
-            own = [r["success"] for r in rows]
-            gained = sum(w and not o for w, o in zip(won, own, strict=True))
-            lost = sum(o and not w for w, o in zip(won, own, strict=True))
-            out_of_steps = sum(last_state_group(e) == "no stop" for e in moved)
             print(
                 f"move before closing (MoveBeforeClose, min move {args.move_first}, at most "
-                f"{args.max_defers} per episode): success {np.mean(won):.2f} on the same episodes "
-                f"(+{gained} / -{lost}), {mover.deferred} closes deferred, "
-                f"{np.mean([len(e) for e in moved]):.1f} steps (own: "
-                f"{np.mean([r['length'] for r in rows]):.1f}), {out_of_steps} out of steps",
+                f"{args.max_defers} per episode): {against_own(rows, moved)}; "
+                f"{mover.deferred} closes deferred",
                 flush=True,
             )
             all_rows += [
@@ -433,17 +433,10 @@ def main(argv: list[str] | None = None) -> None:
         if args.close_in_place is not None:
             placer = CloseInPlace(model, args.close_in_place)
             placed = run_episodes(env, placer, args.episodes, seeds=seeds, record_observations=True)
-            won = [bool(e.infos[-1].get("is_success", False)) for e in placed]
-            own = [r["success"] for r in rows]
-            gained = sum(w and not o for w, o in zip(won, own, strict=True))
-            lost = sum(o and not w for w, o in zip(won, own, strict=True))
-            out_of_steps = sum(last_state_group(e) == "no stop" for e in placed)
             print(
-                f"close in place (CloseInPlace, min move {args.close_in_place}): success "
-                f"{np.mean(won):.2f} on the same episodes (+{gained} / -{lost}); moving closes "
-                f"made in place {placer.in_place}, as the move alone {placer.moved}; "
-                f"{np.mean([len(e) for e in placed]):.1f} steps (own: "
-                f"{np.mean([r['length'] for r in rows]):.1f}), {out_of_steps} out of steps",
+                f"close in place (CloseInPlace, min move {args.close_in_place}): "
+                f"{against_own(rows, placed)}; moving closes made in place {placer.in_place}, "
+                f"as the move alone {placer.moved}",
                 flush=True,
             )
             all_rows += [

@@ -274,3 +274,22 @@ def test_close_in_place_makes_a_moving_close_in_place_or_as_the_move_whichever_s
         same, _ = stop_probe.CloseInPlace(model).predict({"state": state})
         np.testing.assert_array_equal(same, action)  # small move, already closed, or no close
         assert model.scored == []
+
+
+def test_against_own_counts_gains_losses_and_episodes_out_of_steps():
+    def episode(success: bool, stop: bool, steps: int) -> Episode:
+        actions = np.stack([act(False, False)] * (steps - 1) + [act(True, stop)])
+        return Episode(
+            actions,
+            np.zeros(steps),
+            np.array([False] * (steps - 1) + [stop]),
+            np.array([False] * (steps - 1) + [not stop]),
+            [{}] * steps + [{"is_success": success}],
+            observations=[{"state": OPEN_STATE}] * (steps + 1),
+        )
+
+    own = [{"success": s, "length": n} for s, n in ((True, 2), (False, 4), (False, 6))]
+    other = [episode(False, True, 3), episode(True, True, 5), episode(False, False, 20)]
+    assert stop_probe.against_own(own, other) == (
+        "success 0.33 on the same episodes (+1 / -1), 9.3 steps (own: 4.0), 1 out of steps"
+    )
