@@ -104,6 +104,14 @@ class LookBeforeStop:
         return action, state
 
 
+def moving_close(obs: Any, action: np.ndarray, min_move: float) -> bool:
+    """Whether ``action`` closes the gripper, open in ``obs``, and also moves it: any of the four
+    motion dims beyond ``min_move`` of its full step."""
+    opened = float(np.asarray(obs["state"])[0]) <= 0.5
+    moves = float(np.max(np.abs(np.asarray(action)[:GRIPPER_DIM]))) > min_move
+    return opened and action[GRIPPER_DIM] > 0 and moves
+
+
 class MoveBeforeClose:
     """A policy's own actions, except that a close from an open gripper that also moves it (any
     of the four motion dims beyond ``min_move`` of its full step) becomes the move alone, the
@@ -128,9 +136,7 @@ class MoveBeforeClose:
         action, state = self.policy.predict(
             obs, state=state, episode_start=episode_start, deterministic=deterministic
         )
-        command = float(np.asarray(obs["state"])[0])
-        moves = float(np.max(np.abs(np.asarray(action)[:GRIPPER_DIM]))) > self.min_move
-        if command <= 0.5 and action[GRIPPER_DIM] > 0 and moves and self.defers < self.max_defers:
+        if self.defers < self.max_defers and moving_close(obs, action, self.min_move):
             action = np.array(action, dtype=np.float32, copy=True)
             action[GRIPPER_DIM] = action[TERMINATE_DIM] = -1.0
             self.defers += 1
@@ -158,9 +164,7 @@ class CloseInPlace:
         action, state = self.model.predict(
             obs, state=state, episode_start=episode_start, deterministic=deterministic
         )
-        command = float(np.asarray(obs["state"])[0])
-        moves = float(np.max(np.abs(np.asarray(action)[:GRIPPER_DIM]))) > self.min_move
-        if command <= 0.5 and action[GRIPPER_DIM] > 0 and moves:
+        if moving_close(obs, action, self.min_move):
             move = np.array(action, dtype=np.float32, copy=True)
             move[GRIPPER_DIM] = move[TERMINATE_DIM] = -1.0
             here = np.array(action, dtype=np.float32, copy=True)
@@ -333,28 +337,25 @@ def main(argv: list[str] | None = None) -> None:
         help="also run each model on the same episodes never closing and stopping in one "
         "action (LookBeforeStop)",
     )
-    parser.add_argument(
-        "--move-first",
-        type=float,
-        nargs="?",
-        const=0.1,
-        default=None,
-        metavar="MIN_MOVE",
-        help="also run each model on the same episodes deferring a close that moves the gripper "
-        "by more than MIN_MOVE of a full step (default 0.1) to the next step (MoveBeforeClose)",
-    )
+    for flag, what in (
+        ("--move-first", "deferring it to the next step (MoveBeforeClose)"),
+        (
+            "--close-in-place",
+            "making it either in place or as the move alone, whichever the critic rates higher "
+            "(CloseInPlace)",
+        ),
+    ):
+        parser.add_argument(
+            flag,
+            type=float,
+            nargs="?",
+            const=0.1,
+            default=None,
+            metavar="MIN_MOVE",
+            help="also run each model on the same episodes, a close that moves the gripper by "
+            f"more than MIN_MOVE of a full step (default 0.1) {what}",
+        )
     parser.add_argument("--max-defers", type=int, default=3, help="per episode, --move-first")
-    parser.add_argument(
-        "--close-in-place",
-        type=float,
-        nargs="?",
-        const=0.1,
-        default=None,
-        metavar="MIN_MOVE",
-        help="also run each model on the same episodes making a close that moves the gripper by "
-        "more than MIN_MOVE (default 0.1) either in place or as the move alone, whichever the "
-        "critic rates higher (CloseInPlace)",
-    )
     parser.add_argument(
         "--replay",
         type=Path,
@@ -418,30 +419,33 @@ def main(argv: list[str] | None = None) -> None:
                         f"| ψ taken {r['psi_taken']:.3f} | AUC {_num(r['auc'])}",
                         flush=True,
                     )
+        wrappers = []  # (csv tag, what it printed as, the wrapper, its own counts)
         if args.move_first is not None:
-            mover = MoveBeforeClose(model, args.move_first, args.max_defers)
-            moved = run_episodes(env, mover, args.episodes, seeds=seeds, record_observations=True)
-            print(
-                f"move before closing (MoveBeforeClose, min move {args.move_first}, at most "
-                f"{args.max_defers} per episode): {against_own(rows, moved)}; "
-                f"{mover.deferred} closes deferred",
-                flush=True,
+            wrappers.append(
+                (
+                    "move-first",
+                    f"move before closing (MoveBeforeClose, min move {args.move_first}, at most "
+                    f"{args.max_defers} per episode)",
+                    MoveBeforeClose(model, args.move_first, args.max_defers),
+                    lambda w: f"{w.deferred} closes deferred",
+                )
             )
-            all_rows += [
-                {"model": f"{path} [move-first]", **r} for r in probe(model, moved, args.candidates)
-            ]
         if args.close_in_place is not None:
-            placer = CloseInPlace(model, args.close_in_place)
-            placed = run_episodes(env, placer, args.episodes, seeds=seeds, record_observations=True)
-            print(
-                f"close in place (CloseInPlace, min move {args.close_in_place}): "
-                f"{against_own(rows, placed)}; moving closes made in place {placer.in_place}, "
-                f"as the move alone {placer.moved}",
-                flush=True,
+            wrappers.append(
+                (
+                    "close-in-place",
+                    f"close in place (CloseInPlace, min move {args.close_in_place})",
+                    CloseInPlace(model, args.close_in_place),
+                    lambda w: (
+                        f"moving closes made in place {w.in_place}, as the move alone {w.moved}"
+                    ),
+                )
             )
+        for tag, label, wrapper, counts in wrappers:
+            acted = run_episodes(env, wrapper, args.episodes, seeds=seeds, record_observations=True)
+            print(f"{label}: {against_own(rows, acted)}; {counts(wrapper)}", flush=True)
             all_rows += [
-                {"model": f"{path} [close-in-place]", **r}
-                for r in probe(model, placed, args.candidates)
+                {"model": f"{path} [{tag}]", **r} for r in probe(model, acted, args.candidates)
             ]
         if args.replay:
             from stable_baselines3.common.save_util import load_from_pkl

@@ -29,6 +29,16 @@ def act(close: bool, stop: bool) -> np.ndarray:
     return a
 
 
+class _Fixed:
+    """A policy that always takes ``action``."""
+
+    def __init__(self, action):
+        self.action = action
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        return self.action.copy(), state
+
+
 def test_stop_groups():
     assert stop_probe.stop_group(OPEN_STATE, act(True, True)) == "close and stop"
     assert stop_probe.stop_group(OPEN_STATE, act(False, True)) == "stop open"
@@ -195,13 +205,6 @@ def test_a_real_model_on_real_episodes_writes_one_row_per_episode(tmp_path, fast
 
 
 def test_look_before_stop_splits_only_a_close_and_stop_from_an_open_gripper():
-    class _Fixed:
-        def __init__(self, action):
-            self.action = action
-
-        def predict(self, obs, state=None, episode_start=None, deterministic=True):
-            return self.action.copy(), state
-
     grasp = act(True, True)
     grasp[:4] = (0.3, -0.1, -0.5, 0.2)
     looked, _ = stop_probe.LookBeforeStop(_Fixed(grasp)).predict({"state": OPEN_STATE})
@@ -213,13 +216,6 @@ def test_look_before_stop_splits_only_a_close_and_stop_from_an_open_gripper():
 
 
 def test_move_before_close_defers_a_moving_close_at_most_max_defers_times_per_episode():
-    class _Fixed:
-        def __init__(self, action):
-            self.action = action
-
-        def predict(self, obs, state=None, episode_start=None, deterministic=True):
-            return self.action.copy(), state
-
     grasp = act(True, True)
     grasp[:4] = (0.3, -0.1, -0.5, 0.2)
     mover = stop_probe.MoveBeforeClose(_Fixed(grasp), min_move=0.1, max_defers=2)
