@@ -53,6 +53,7 @@ import numpy as np
 import torch
 
 import grasp_gym  # noqa: F401 - registers BinGrasp-v1
+from grasp_gym.envs.bin_grasp import close_in_place
 from q2opt.evaluation import EMPTY_CLOSURE, GRIPPER_DIM, TERMINATE_DIM
 from sb3_q2opt import Q2Opt
 from sb3_q2opt.rollout import Episode, run_episodes
@@ -104,14 +105,6 @@ class LookBeforeStop:
         return action, state
 
 
-def moving_close(obs: Any, action: np.ndarray, min_move: float) -> bool:
-    """Whether ``action`` closes the gripper, open in ``obs``, and also moves it: any of the four
-    motion dims beyond ``min_move`` of its full step."""
-    opened = float(np.asarray(obs["state"])[0]) <= 0.5
-    moves = float(np.max(np.abs(np.asarray(action)[:GRIPPER_DIM]))) > min_move
-    return opened and action[GRIPPER_DIM] > 0 and moves
-
-
 class MoveBeforeClose:
     """A policy's own actions, except that a close from an open gripper that also moves it (any
     of the four motion dims beyond ``min_move`` of its full step) becomes the move alone, the
@@ -136,9 +129,9 @@ class MoveBeforeClose:
         action, state = self.policy.predict(
             obs, state=state, episode_start=episode_start, deterministic=deterministic
         )
-        if self.defers < self.max_defers and moving_close(obs, action, self.min_move):
-            action = np.array(action, dtype=np.float32, copy=True)
-            action[GRIPPER_DIM] = action[TERMINATE_DIM] = -1.0
+        options = close_in_place(obs, action, self.min_move)
+        if self.defers < self.max_defers and options is not None:
+            action = options[0]  # the move alone
             self.defers += 1
             self.deferred += 1
         return action, state
@@ -164,14 +157,10 @@ class CloseInPlace:
         action, state = self.model.predict(
             obs, state=state, episode_start=episode_start, deterministic=deterministic
         )
-        if moving_close(obs, action, self.min_move):
-            move = np.array(action, dtype=np.float32, copy=True)
-            move[GRIPPER_DIM] = move[TERMINATE_DIM] = -1.0
-            here = np.array(action, dtype=np.float32, copy=True)
-            here[:GRIPPER_DIM] = 0.0
-            psi = self.model.policy.score_actions(obs, np.stack([move, here]))
-            pick = int(np.argmax(psi))
-            action = (move, here)[pick]
+        options = close_in_place(obs, action, self.min_move)
+        if options is not None:
+            pick = int(np.argmax(self.model.policy.score_actions(obs, options)))
+            action = options[pick]
             self.in_place += pick
             self.moved += 1 - pick
         return action, state

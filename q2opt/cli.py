@@ -589,6 +589,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             env_kwargs["image_size"] = int(shape[1] if shape[0] == 3 else shape[0])
     env_kwargs.update(_env_kwargs(args))
     env = _make_env(env_id, env_kwargs)
+    model.bind_alternatives(env)  # a model that acts with the env's action_alternatives
     _header("eval", args, "model", "protocol", env=env_id, env_kwargs=env_kwargs)
     try:
         if args.protocol == "without-replacement":

@@ -133,7 +133,8 @@ def evaluate(
 ) -> list[Episode]:
     """``episodes`` episodes of ``policy`` on ``env`` with reset seeds ``seed, seed + 1, ...``.
 
-    :param policy: a predictor (SB3's ``predict``: a model takes the env's raw observations)
+    :param policy: a predictor (SB3's ``predict``: a model takes the env's raw observations; a
+        ``Q2Opt`` model that acts with the env's ``action_alternatives`` takes this env's)
     :param env: a single Gymnasium env
     :param episodes: number of episodes
     :param seed: first reset seed (None: unseeded)
@@ -141,6 +142,9 @@ def evaluate(
     :param on_episode: called with each finished episode
     :return: the episodes
     """
+    bind = getattr(policy, "bind_alternatives", None)
+    if callable(bind):  # a Q2Opt model that acts with the env's action_alternatives rule
+        bind(env)
     seeds = None if seed is None else range(seed, seed + episodes)
     return run_episodes(
         env, policy, episodes, seeds=seeds, deterministic=deterministic, on_episode=on_episode

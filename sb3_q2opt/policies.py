@@ -12,6 +12,7 @@ where the action is merged into the convolutional features.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -318,6 +319,11 @@ class Q2OptPolicy(BasePolicy):
         self.risk = risk
         self.binary_action_dims = tuple(int(d) for d in binary_action_dims)
         self.cem_seed = int(cem_seed)
+        #: the env's ``action_alternatives`` rule, set by ``Q2Opt(action_alternatives=True)``
+        #: (not saved: the model asks its env again); None acts by CEM alone
+        self.alternatives: Any = None
+        self.replaced = 0  # actions the rule replaced
+        self.alternatives_unbound = False  # a rule is wanted but no env gave it (warn once)
         self.selector = CEMActionSelector.from_settings(
             kind,
             action_dim=int(np.prod(action_space.shape)),
@@ -396,6 +402,48 @@ class Q2OptPolicy(BasePolicy):
         with th.no_grad():
             actions, _ = self.select_actions(self.acting_critic, observation, generator)
         return actions
+
+    def predict(
+        self,
+        observation: Any,
+        state: Any = None,
+        episode_start: Any = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, Any]:
+        """SB3's ``predict`` (CEM, in ``_predict``), then the env's ``action_alternatives`` rule
+        where :attr:`alternatives` holds one (``Q2Opt(action_alternatives=True)``): an action it
+        offers alternatives for becomes the alternative the acting critic scores highest
+        (:meth:`score_actions`). :attr:`replaced` counts those actions."""
+        actions, state = super().predict(observation, state, episode_start, deterministic)
+        rule = self.alternatives
+        if rule is None:
+            if self.alternatives_unbound:
+                self.alternatives_unbound = False
+                warnings.warn(
+                    "this model acts with its env's action_alternatives but has no env: acting "
+                    "by CEM alone until model.set_env(env) or model.bind_alternatives(env)",
+                    stacklevel=2,
+                )
+            return actions, state
+        batch = actions.reshape(-1, actions.shape[-1])
+        rows = self._observation_rows(observation, len(batch))
+        for i, obs in enumerate(rows):
+            options = rule(obs, batch[i].copy())
+            if options is None:
+                continue
+            options = np.asarray(options, dtype=np.float32).reshape(-1, batch.shape[-1])
+            scores = self.score_actions(obs, options)
+            batch[i] = options[int(np.argmax(scores))]
+            self.replaced += 1
+        return batch.reshape(actions.shape), state
+
+    def _observation_rows(self, observation: Any, n: int) -> list[Any]:
+        """The ``n`` single observations of a batch (the observation itself when not batched)."""
+        if not self.obs_to_tensor(observation)[1]:  # SB3's test (images in either layout)
+            return [observation]
+        if isinstance(observation, dict):
+            return [{k: np.asarray(v)[i] for k, v in observation.items()} for i in range(n)]
+        return [np.asarray(observation)[i] for i in range(n)]
 
     def canonical(self, scaled: np.ndarray) -> np.ndarray:
         """Scaled actions as CEM encodes them: clipped to [−1, 1], binary dimensions exactly ±1

@@ -1,6 +1,6 @@
 """What ``sb3_q2opt`` reads from an env besides its Gymnasium spaces: the env-to-algorithm protocol.
 
-``sb3_q2opt`` imports no env package. An env (its *unwrapped* instance) may offer two optional
+``sb3_q2opt`` imports no env package. An env (its *unwrapped* instance) may offer three optional
 attributes, read through ``env.get_wrapper_attr`` (or ``VecEnv.get_attr`` on the first sub-env):
 
 ``binary_action_dims: tuple[int, ...]``
@@ -16,6 +16,15 @@ attributes, read through ``env.get_wrapper_attr`` (or ``VecEnv.get_attr`` on the
     ``collect(policy="scripted" | "oracle")`` look names up here. BinGrasp-v1 offers
     ``"scripted"`` (the paper's exploration policy) and ``"oracle"`` (a privileged near-optimal
     controller).
+
+``action_alternatives: Callable[[observation, action], array | None]``
+    A rule that may replace an action the policy chose: called with one observation (not a
+    batch) and that action (in the env's action space), it returns None (keep the action) or
+    (K, A) actions, of which the one the acting critic scores highest is taken instead.
+    ``Q2Opt(action_alternatives=True)`` acts with it (:meth:`Q2OptPolicy.predict
+    <sb3_q2opt.policies.Q2OptPolicy.predict>`), in training and in ``predict``. BinGrasp-v1
+    offers :func:`grasp_gym.envs.bin_grasp.close_in_place`: a close from an open gripper that
+    also moves becomes the move alone or the close made in place (docs/results.md 1v, 1w).
 """
 
 from __future__ import annotations
@@ -23,7 +32,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from typing import Any
 
-__all__ = ["binary_action_dims", "named_policies", "make_named_policy"]
+__all__ = ["action_alternatives", "binary_action_dims", "named_policies", "make_named_policy"]
 
 
 def _env_attr(env: Any, name: str) -> Any:
@@ -74,3 +83,15 @@ def make_named_policy(env: Any, name: str, seed: int | None = None) -> Any:
             f"env {env_id} offers no policy named {name!r} (its named_policies: {offered})"
         )
     return table[name](env, seed)
+
+
+def action_alternatives(env: Any) -> Callable[[Any, Any], Any] | None:
+    """The env's ``action_alternatives`` rule; None when it has none.
+
+    :param env: an env, a wrapper or a VecEnv
+    :raises ValueError: an attribute of that name that is not callable
+    """
+    rule = _env_attr(env, "action_alternatives")
+    if rule is not None and not callable(rule):
+        raise ValueError(f"the env's action_alternatives must be callable, got {rule!r}")
+    return rule

@@ -28,6 +28,7 @@ from sb3_q2opt.nstep import (
 )
 from sb3_q2opt.offline import learn_offline, warm_start
 from sb3_q2opt.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, Q2OptPolicy
+from sb3_q2opt.protocol import action_alternatives as protocol_alternatives
 from sb3_q2opt.protocol import binary_action_dims
 from sb3_q2opt.replay_io import compact, restore
 from sb3_q2opt.selector import CEMConfig
@@ -188,6 +189,10 @@ class Q2Opt(OffPolicyAlgorithm):
         ``exploration_policy`` still drives
     :param exploration_epsilon: probability that a step of ``exploration_policy`` is replaced by
         a random action
+    :param action_alternatives: act with the env's ``action_alternatives`` rule
+        (:mod:`sb3_q2opt.protocol`): an action it offers alternatives for, in training and in
+        ``predict``, becomes the alternative the acting critic scores highest (BinGrasp: closes
+        made in place; docs/results.md 1w). Saved as a flag; the rule comes from the env
     :param max_grad_norm: gradient-norm clip (None: no clipping)
     :param replay_buffer_class: replay buffer class (None: ReplayBuffer / DictReplayBuffer)
     :param replay_buffer_kwargs: its kwargs
@@ -245,6 +250,7 @@ class Q2Opt(OffPolicyAlgorithm):
         random_binary_probs: float | tuple[float, ...] = 0.5,
         exploration_mix: float = 0.0,
         exploration_epsilon: float = 0.0,
+        action_alternatives: bool = False,
         max_grad_norm: float | None = 10.0,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
@@ -282,6 +288,10 @@ class Q2Opt(OffPolicyAlgorithm):
             env = maybe_make_env(env, verbose)
             _check_action_space(env.action_space)
             exploration.check_env(env)
+        if not isinstance(action_alternatives, bool | np.bool_):
+            raise ValueError(
+                f"action_alternatives must be True or False, got {action_alternatives!r}"
+            )
         n_steps_on = check_n_steps_on(n_steps_on)
         if n_steps_on != "all" and n_steps == 1:
             raise ValueError(f"n_steps_on={n_steps_on!r} needs n_steps > 1 (got n_steps=1)")
@@ -337,6 +347,7 @@ class Q2Opt(OffPolicyAlgorithm):
         self.exploration_mix = exploration.mix
         self.exploration_epsilon = exploration.policy_epsilon
         self._exploration = exploration  # holds a custom policy object (not saved)
+        self.action_alternatives = bool(action_alternatives)
         self.max_grad_norm = max_grad_norm
         if isinstance(image_shift, bool) or not isinstance(image_shift, int) or image_shift < 0:
             raise ValueError(f"image_shift must be an int >= 0 (pixels), got {image_shift!r}")
@@ -393,6 +404,37 @@ class Q2Opt(OffPolicyAlgorithm):
             selector=self.policy.selector,
         )
         self._exploration = self.make_exploration()
+        self.bind_alternatives()
+
+    def bind_alternatives(self, env: Any = None) -> None:
+        """Give the policy the ``action_alternatives`` rule of ``env`` (default: the model's env)
+        where this model acts with one (``action_alternatives=True``; models saved before the
+        setting act by CEM alone). A model loaded without an env acts by CEM alone (``predict``
+        warns once) until this is called (``set_env`` and ``q2opt``'s evaluation call it).
+
+        :raises ValueError: ``action_alternatives=True`` and an env that offers no rule
+        """
+        env = self.env if env is None else env
+        wanted = bool(getattr(self, "action_alternatives", False))
+        rule = None
+        if wanted and env is not None:
+            rule = protocol_alternatives(env)
+            if rule is None:
+                raise ValueError(
+                    "action_alternatives=True: the env offers no action_alternatives rule "
+                    "(see sb3_q2opt.protocol)"
+                )
+        self.policy.alternatives = rule
+        self.policy.alternatives_unbound = wanted and rule is None  # predict warns once
+
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        if getattr(self, "action_alternatives", False) and protocol_alternatives(env) is None:
+            raise ValueError(  # before the env is replaced: the model keeps its own
+                "action_alternatives=True: the env offers no action_alternatives rule "
+                "(see sb3_q2opt.protocol)"
+            )
+        super().set_env(env, force_reset=force_reset)
+        self.bind_alternatives()
 
     def make_exploration(self) -> Exploration:
         """A new :class:`Exploration` from this model's settings (bound to its env on first
@@ -425,6 +467,8 @@ class Q2Opt(OffPolicyAlgorithm):
         )
         self.logger.record("rollout/exploring", float(self.num_timesteps < self.exploration_steps))
         self.logger.record("rollout/epsilon", self.current_epsilon)
+        if self.policy.alternatives is not None:  # actions the env's rule replaced, so far
+            self.logger.record("rollout/alternatives_taken", self.policy.replaced)
         return self.policy.unscale_action(scaled), scaled
 
     @property

@@ -15,7 +15,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 import grasp_gym  # noqa: F401 - registers BinGrasp-v0 / -v1
-from grasp_gym.envs.bin_grasp import BinGraspEnv
+from grasp_gym.envs.bin_grasp import BinGraspEnv, close_in_place
 from grasp_gym.policies import OracleGraspPolicy, ScriptedGraspPolicy
 from grasp_gym.sim import Sim
 
@@ -248,8 +248,33 @@ def test_subproc_vec_env_smoke():
         # named_policies crosses the process boundary (pickled by reference)
         tables = venv.get_attr("named_policies")
         assert [dict(t) for t in tables] == [dict(BinGraspEnv.named_policies)] * 2
+        assert venv.get_attr("action_alternatives") == [close_in_place] * 2  # so does the rule
     finally:
         venv.close()
+
+
+def test_close_in_place_offers_the_move_alone_and_the_close_in_place_for_a_moving_close():
+    opened, closed = {"state": np.array([0.0, 0.1, 0.5, 0.3])}, {"state": np.array([1.0, 0, 0, 0])}
+    action = np.array([0.5, -0.2, 0.0, 0.05, 1.0, 1.0], np.float32)
+    options = close_in_place(opened, action)
+    np.testing.assert_array_equal(
+        options,
+        np.array([[0.5, -0.2, 0.0, 0.05, -1.0, -1.0], [0.0, 0.0, 0.0, 0.0, 1.0, 1.0]], np.float32),
+    )
+    assert options.dtype == np.float32
+    assert close_in_place(closed, action) is None  # closed already: kept
+    assert close_in_place(opened, action * [1, 1, 1, 1, -1, 1]) is None  # no close: kept
+    small = np.array([0.09, -0.08, 0.05, 0.0, 1.0, -1.0], np.float32)
+    assert close_in_place(opened, small) is None  # moves at most min_move: kept
+    assert close_in_place(opened, small, min_move=0.05) is not None
+    assert close_in_place(np.zeros((32, 32, 3), np.uint8), action) is None  # rgb: no state
+    from sb3_q2opt import protocol
+
+    env = gym.make("BinGrasp-v1", image_size=32, num_objects=1)
+    try:
+        assert protocol.action_alternatives(env) is close_in_place
+    finally:
+        env.close()
 
 
 def test_named_policies_table():

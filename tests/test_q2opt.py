@@ -16,6 +16,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from sb3_q2opt import Q2Opt
+from sb3_q2opt.envs import ReachEnv
 from sb3_q2opt.policies import QuantileCritic
 
 
@@ -340,7 +341,7 @@ def test_protocol_reads_a_subproc_vec_env_without_the_attributes(reach_env):
 
     from sb3_q2opt import protocol
 
-    class Plain(gym.Env):  # no binary_action_dims, no named_policies
+    class Plain(gym.Env):  # no binary_action_dims, named_policies or action_alternatives
         observation_space = spaces.Box(-1, 1, (2,), np.float32)
         action_space = spaces.Box(-1, 1, (2,), np.float32)
 
@@ -348,6 +349,7 @@ def test_protocol_reads_a_subproc_vec_env_without_the_attributes(reach_env):
     try:
         assert protocol.binary_action_dims(vec) == ()
         assert protocol.named_policies(vec) == {}
+        assert protocol.action_alternatives(vec) is None
         assert vec.get_attr("binary_action_dims", indices=[1]) == [(2,)]  # workers still alive
     finally:
         vec.close()
@@ -393,3 +395,85 @@ def test_any_env_can_offer_its_own_exploration_policy(reach_env, fast):
     assert model.ep_success_buffer and all(model.ep_success_buffer)  # it always reaches
     with pytest.raises(ValueError, match="offers no such policy.*scripted"):
         Q2Opt("MlpPolicy", OwnPolicyEnv(), exploration_policy="oracle")
+
+
+def _two_corners(observation, action):
+    """An ``action_alternatives`` rule: any action that presses becomes one of two fixed ones."""
+    if action[2] <= 0:
+        return None
+    return np.array([[0.5, 0.5, 1.0], [-0.5, -0.5, 1.0]], np.float32)
+
+
+class _RuleEnv(ReachEnv):
+    action_alternatives = staticmethod(_two_corners)
+
+
+def test_the_env_s_action_alternatives_replace_a_chosen_action_by_the_one_scored_highest(fast):
+    env = _RuleEnv(max_steps=3)
+    model = Q2Opt("MlpPolicy", env, action_alternatives=True, **fast)
+    plain = Q2Opt("MlpPolicy", env, **fast)  # same seed and weights: CEM alone
+    assert model.policy.alternatives is _two_corners and plain.policy.alternatives is None
+    obs = np.stack([env.reset(seed=s)[0] for s in range(32)])
+    cem, _ = plain.predict(obs, deterministic=True)
+    acted, _ = model.predict(obs, deterministic=True)
+    press = cem[:, 2] > 0
+    assert press.any() and (~press).any()
+    np.testing.assert_array_equal(acted[~press], cem[~press])  # the rule kept them (None)
+    options = _two_corners(obs[0], np.array([0, 0, 1.0]))
+    for row, action in zip(obs[press], acted[press], strict=True):
+        best = options[int(np.argmax(model.policy.score_actions(row, options)))]
+        np.testing.assert_array_equal(action, best)
+    assert model.policy.replaced == int(press.sum())
+    singles = 0
+    for row in obs:  # one observation, not batched
+        one = model.predict(row, deterministic=True)[0]
+        alone = plain.predict(row, deterministic=True)[0]
+        assert one.shape == (3,)
+        if alone[2] > 0:
+            best = options[int(np.argmax(model.policy.score_actions(row, options)))]
+            np.testing.assert_array_equal(one, best)
+            singles += 1
+        else:
+            np.testing.assert_array_equal(one, alone)
+    assert singles
+    # in training too: after the hand-over every greedy press is one of the two
+    kwargs = {**fast, "exploration_steps": 0, "epsilon": 0.0, "learning_starts": 100}
+    learner = Q2Opt("MlpPolicy", _RuleEnv(max_steps=3), action_alternatives=True, **kwargs)
+    learner.learn(60)
+    taken = learner.replay_buffer.actions[: learner.replay_buffer.pos, 0]
+    pressed = taken[taken[:, 2] > 0]
+    assert len(pressed) and all((options == a).all(axis=1).any() for a in pressed)
+    assert learner.policy.replaced == len(pressed)  # ε = 0: every press is the rule's
+
+
+def test_action_alternatives_are_saved_as_a_flag_and_the_rule_comes_from_the_env(tmp_path, fast):
+    model = Q2Opt("MlpPolicy", _RuleEnv(max_steps=3), action_alternatives=True, **fast)
+    model.save(tmp_path / "m.zip")
+    obs = np.stack([_RuleEnv(max_steps=3).reset(seed=s)[0] for s in range(16)])
+    acted, _ = model.predict(obs, deterministic=True)
+    with_env = Q2Opt.load(tmp_path / "m.zip", env=_RuleEnv(max_steps=3))
+    assert with_env.action_alternatives and with_env.policy.alternatives is _two_corners
+    np.testing.assert_array_equal(with_env.predict(obs, deterministic=True)[0], acted)
+    bare = Q2Opt.load(tmp_path / "m.zip")
+    with pytest.warns(UserWarning, match="action_alternatives but has no env"):
+        bare.predict(obs, deterministic=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once
+        bare.predict(obs, deterministic=True)
+    bare.bind_alternatives(_RuleEnv())
+    np.testing.assert_array_equal(bare.predict(obs, deterministic=True)[0], acted)
+    from q2opt.evaluation import evaluate
+
+    fresh = Q2Opt.load(tmp_path / "m.zip")
+    evaluate(fresh, _RuleEnv(max_steps=3), 2, seed=0)  # binds the env it evaluates on
+    assert fresh.policy.alternatives is _two_corners
+
+
+def test_action_alternatives_refuse_an_env_without_a_rule_and_a_non_flag(fast):
+    with pytest.raises(ValueError, match="env offers no action_alternatives rule"):
+        Q2Opt("MlpPolicy", ReachEnv(), action_alternatives=True, **fast)
+    with pytest.raises(ValueError, match="action_alternatives must be True or False, got 'yes'"):
+        Q2Opt("MlpPolicy", ReachEnv(), action_alternatives="yes", **fast)
+    model = Q2Opt("MlpPolicy", _RuleEnv(), action_alternatives=True, **fast)
+    with pytest.raises(ValueError, match="env offers no action_alternatives rule"):
+        model.set_env(ReachEnv())

@@ -47,6 +47,38 @@ def wrist_camera(tcp: np.ndarray) -> Camera:
     )
 
 
+GRIPPER_DIM, TERMINATE_DIM = 4, 5  # the binary action dimensions (close, terminate)
+
+
+def close_in_place(
+    observation: Any, action: np.ndarray, min_move: float = 0.1
+) -> np.ndarray | None:
+    """The env's ``action_alternatives`` rule (:mod:`sb3_q2opt.protocol`): a close from an open
+    gripper that also moves it (any of the four motion dimensions beyond ``min_move`` of a full
+    step) is offered as two alternatives, the move alone (gripper kept open, no stop) and the
+    close made where the gripper is (no motion, the stop as chosen). The close is then judged
+    from the view it is made in, as the scripted policy's closes are (docs/results.md 1i, 1v).
+
+    :param observation: one observation with a ``"state"`` (its first entry the gripper command,
+        1 closed); any other observation gets None
+    :param action: the chosen action, in the env's action space
+    :param min_move: largest motion (per dimension, in units of the full step) that still
+        closes as chosen
+    :return: None (keep the action) or the two alternatives, (2, 6) float32
+    """
+    if not isinstance(observation, Mapping) or "state" not in observation:
+        return None
+    action = np.asarray(action, dtype=np.float32)
+    opened = float(np.asarray(observation["state"]).reshape(-1)[0]) <= 0.5
+    moves = float(np.max(np.abs(action[:GRIPPER_DIM]))) > min_move
+    if not (opened and action[GRIPPER_DIM] > 0 and moves):
+        return None
+    move, here = action.copy(), action.copy()
+    move[GRIPPER_DIM] = move[TERMINATE_DIM] = -1.0
+    here[:GRIPPER_DIM] = 0.0
+    return np.stack([move, here])
+
+
 def _check_camera(camera: Mapping[str, Any] | None) -> Camera:
     """``camera`` as a :class:`Camera`: None is ``CAMERA``; a mapping overrides its fields."""
     if camera is None:
@@ -186,6 +218,13 @@ class BinGraspEnv(gym.Env, EzPickle):
     ``predict``. The factories are module-level classes, so the table pickles by reference
     (``SubprocVecEnv.get_attr`` sends it between processes).
 
+    ## Action Alternatives
+
+    ``env.unwrapped.action_alternatives`` is :func:`close_in_place`: for an algorithm that asks
+    the env whether a chosen action has alternatives (``Q2Opt(action_alternatives=True)``), a
+    close from an open gripper that also moves becomes the move alone or the close made in
+    place, whichever the critic rates higher. Nothing in the MDP changes.
+
     ## Arguments
 
     ```python
@@ -236,11 +275,13 @@ class BinGraspEnv(gym.Env, EzPickle):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     #: Indices of the binary (open/close, terminate) action dimensions, for CEM.
-    binary_action_dims = (4, 5)
+    binary_action_dims = (GRIPPER_DIM, TERMINATE_DIM)
     #: The paper's discount factor, for algorithms.
     gamma = 0.9
     #: The env's own controllers by name, each called as ``factory(env, seed)`` (see above).
     named_policies: Mapping[str, Any] = NAMED_POLICIES
+    #: The rule ``Q2Opt(action_alternatives=True)`` acts with: closes made in place (see above).
+    action_alternatives = staticmethod(close_in_place)
 
     def __init__(
         self,
