@@ -431,7 +431,12 @@ class Q2OptPolicy(BasePolicy):
             options = rule(obs, batch[i].copy())
             if options is None:
                 continue
-            options = np.asarray(options, dtype=np.float32).reshape(-1, batch.shape[-1])
+            options = np.asarray(options, dtype=np.float32)
+            if options.ndim != 2 or options.shape[1] != batch.shape[-1] or not len(options):
+                raise ValueError(
+                    f"the env's action_alternatives returned shape {options.shape}; it must "
+                    f"return None or (K, {batch.shape[-1]}) actions with K >= 1"
+                )
             scores = self.score_actions(obs, options)
             batch[i] = options[int(np.argmax(scores))]
             self.replaced += 1

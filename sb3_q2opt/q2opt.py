@@ -118,6 +118,20 @@ def _replay_settings(
     return optimize_memory_usage, kwargs
 
 
+def _alternatives_rule(env: Any) -> Any:
+    """The ``action_alternatives`` rule of ``env``.
+
+    :raises ValueError: the env offers none
+    """
+    rule = protocol_alternatives(env)
+    if rule is None:
+        raise ValueError(
+            "action_alternatives=True: the env offers no action_alternatives rule "
+            "(see sb3_q2opt.protocol)"
+        )
+    return rule
+
+
 class Q2Opt(OffPolicyAlgorithm):
     """
     Quantile QT-Opt (Bodnar et al., "Quantile QT-Opt for Risk-Aware Vision-Based Robotic
@@ -418,21 +432,13 @@ class Q2Opt(OffPolicyAlgorithm):
         wanted = bool(getattr(self, "action_alternatives", False))
         rule = None
         if wanted and env is not None:
-            rule = protocol_alternatives(env)
-            if rule is None:
-                raise ValueError(
-                    "action_alternatives=True: the env offers no action_alternatives rule "
-                    "(see sb3_q2opt.protocol)"
-                )
+            rule = _alternatives_rule(env)
         self.policy.alternatives = rule
         self.policy.alternatives_unbound = wanted and rule is None  # predict warns once
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
-        if getattr(self, "action_alternatives", False) and protocol_alternatives(env) is None:
-            raise ValueError(  # before the env is replaced: the model keeps its own
-                "action_alternatives=True: the env offers no action_alternatives rule "
-                "(see sb3_q2opt.protocol)"
-            )
+        if getattr(self, "action_alternatives", False):
+            _alternatives_rule(env)  # refused before the env is replaced: the model keeps its own
         super().set_env(env, force_reset=force_reset)
         self.bind_alternatives()
 

@@ -475,5 +475,16 @@ def test_action_alternatives_refuse_an_env_without_a_rule_and_a_non_flag(fast):
     with pytest.raises(ValueError, match="action_alternatives must be True or False, got 'yes'"):
         Q2Opt("MlpPolicy", ReachEnv(), action_alternatives="yes", **fast)
     model = Q2Opt("MlpPolicy", _RuleEnv(), action_alternatives=True, **fast)
+    env = model.env
     with pytest.raises(ValueError, match="env offers no action_alternatives rule"):
         model.set_env(ReachEnv())
+    assert model.env is env and model.policy.alternatives is _two_corners  # nothing lost
+
+    class BadRuleEnv(ReachEnv):
+        action_alternatives = staticmethod(lambda obs, action: np.zeros((2, 5), np.float32))
+
+    bad = Q2Opt("MlpPolicy", BadRuleEnv(), action_alternatives=True, **fast)
+    with pytest.raises(
+        ValueError, match=r"returned shape \(2, 5\); it must return None or \(K, 3\)"
+    ):
+        bad.predict(np.zeros(3, np.float32))
