@@ -422,7 +422,7 @@ class Q2OptPolicy(BasePolicy):
                 warnings.warn(
                     "this model acts with its env's action_alternatives but has no env: acting "
                     "by CEM alone until model.set_env(env) or model.bind_alternatives(env)",
-                    stacklevel=2,
+                    stacklevel=3,  # the caller of model.predict
                 )
             return actions, state
         batch = actions.reshape(-1, actions.shape[-1])
