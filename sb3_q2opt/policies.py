@@ -426,7 +426,15 @@ class Q2OptPolicy(BasePolicy):
                 )
             return actions, state
         batch = actions.reshape(-1, actions.shape[-1])
-        rows = self._observation_rows(observation, len(batch))
+        # SB3's predict returned (A,) for one observation, (n, A) for a batch of n
+        if actions.ndim == 1:
+            rows = [observation]
+        elif isinstance(observation, dict):
+            rows = [
+                {k: np.asarray(v)[i] for k, v in observation.items()} for i in range(len(batch))
+            ]
+        else:
+            rows = list(np.asarray(observation))
         for i, obs in enumerate(rows):
             options = rule(obs, batch[i].copy())
             if options is None:
@@ -441,14 +449,6 @@ class Q2OptPolicy(BasePolicy):
             batch[i] = options[int(np.argmax(scores))]
             self.replaced += 1
         return batch.reshape(actions.shape), state
-
-    def _observation_rows(self, observation: Any, n: int) -> list[Any]:
-        """The ``n`` single observations of a batch (the observation itself when not batched)."""
-        if not self.obs_to_tensor(observation)[1]:  # SB3's test (images in either layout)
-            return [observation]
-        if isinstance(observation, dict):
-            return [{k: np.asarray(v)[i] for k, v in observation.items()} for i in range(n)]
-        return [np.asarray(observation)[i] for i in range(n)]
 
     def canonical(self, scaled: np.ndarray) -> np.ndarray:
         """Scaled actions as CEM encodes them: clipped to [−1, 1], binary dimensions exactly ±1
