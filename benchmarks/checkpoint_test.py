@@ -17,6 +17,15 @@ row ``final``. ``--plot PNG`` draws the rows (with a binomial standard-error ban
 run's 20-episode train-object evaluations (its ``eval.csv``), from the csvs alone:
 
     python benchmarks/checkpoint_test.py runs/.../q2f --seed 0 --plot-only --plot curve.png
+
+``--average FROM`` also scores one more network: the mean of the weights (θ, θ̄1 and θ̄2 alike)
+of every checkpoint from FROM env steps on, the row ``average_<FROM>-<last>``. This is stochastic
+weight averaging (Izmailov et al. 2018, "Averaging Weights Leads to Wider Optima and Better
+Generalization", which averages SGD's iterates along one run's plateau) applied to the critic a
+CEM policy acts with: a probe of whether the checkpoints' swings are noise around one good
+critic (docs/results.md 1y):
+
+    python benchmarks/checkpoint_test.py runs/repro/train/q2f/seed1/q2f --seed 1 --average 10000
 """
 
 from __future__ import annotations
@@ -76,13 +85,48 @@ def append_row(csv_path: Path, row: dict) -> None:
         writer.writerow(row)
 
 
-def score(path: Path, env, episodes: int, seed: int) -> dict:
-    """One saved model on ``episodes`` test episodes from reset seed ``seed``."""
+def averaged_model(paths: list[Path]):
+    """The model saved at ``paths[0]`` with every floating-point tensor of its policy (the
+    critic θ and its targets θ̄1, θ̄2) replaced by that tensor's mean over all ``paths``; integer
+    buffers stay the first model's.
+
+    :raises ValueError: fewer than two paths, or models whose networks differ in shape
+    """
+    from sb3_q2opt import Q2Opt
+
+    if len(paths) < 2:
+        raise ValueError(f"a weight average needs at least two checkpoints, got {len(paths)}")
+    model = Q2Opt.load(paths[0], device="cpu")
+    first = model.policy.state_dict()
+    total = {k: v.clone().double() for k, v in first.items() if v.is_floating_point()}
+    for path in paths[1:]:
+        state = Q2Opt.load(path, device="cpu").policy.state_dict()
+        for key, value in total.items():
+            other = state.get(key)
+            if other is None or other.shape != value.shape:
+                raise ValueError(
+                    f"{path} has another network than {paths[0]} ({key}: "
+                    f"{None if other is None else tuple(other.shape)} against {tuple(value.shape)})"
+                )
+            value += other.double()
+    averaged = {
+        k: (total[k] / len(paths)).to(v.dtype) if k in total else v for k, v in first.items()
+    }
+    model.policy.load_state_dict(averaged)
+    return model
+
+
+def score(path_or_model, env, episodes: int, seed: int) -> dict:
+    """One model (a saved path, or a loaded one) on ``episodes`` test episodes from reset seed
+    ``seed``."""
     from q2opt.evaluation import evaluate, regrasp_after_empty_close, success_rate
     from sb3_q2opt import Q2Opt
 
     start = time.time()
-    model = Q2Opt.load(path, device="cpu")
+    if isinstance(path_or_model, str | Path):
+        model = Q2Opt.load(path_or_model, device="cpu")
+    else:
+        model = path_or_model
     eps = evaluate(model, env, episodes, seed)
     empty, regrasp = regrasp_after_empty_close(eps)
     contacts = [int(ep.infos[-1].get("high_force_contacts", 0)) for ep in eps]
@@ -152,6 +196,12 @@ def main(argv: list[str] | None = None) -> int:
         metavar="SECONDS",
         help="keep looking for new checkpoints every SECONDS until model.zip is scored",
     )
+    parser.add_argument(
+        "--average",
+        type=int,
+        metavar="FROM",
+        help="also score the weight average of the checkpoints from FROM env steps on",
+    )
     parser.add_argument("--plot", type=Path, metavar="PNG", help="draw the csv's rows into PNG")
     parser.add_argument("--title", help="the plot's title (default: the run folder and seed)")
     parser.add_argument(
@@ -171,6 +221,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"no such run folder: {args.run}")
     if args.episodes < 1:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    if args.average is not None and args.average < 0:
+        parser.error(f"--average must be >= 0 env steps, got {args.average}")
     if not checkpoints(args.run) and args.watch is None:
         parser.error(
             f"{args.run} has no checkpoints/rl_model_<N>_steps.zip and no model.zip "
@@ -208,6 +260,33 @@ def main(argv: list[str] | None = None) -> int:
             if args.watch is None or "final" in scored(csv_path):
                 break
             time.sleep(args.watch)
+        if args.average is not None:
+            later = [
+                (n, p) for _, n, p in checkpoints(args.run) if n is not None and n >= args.average
+            ]
+            if len(later) < 2:
+                print(
+                    f"--average {args.average}: {len(later)} checkpoint(s) from there on, "
+                    "at least two are needed; nothing averaged",
+                    file=sys.stderr,
+                )
+                return 2
+            label = f"average_{later[0][0]}-{later[-1][0]}"
+            if label not in scored(csv_path):
+                row = {"checkpoint": label, "env_steps": ""}
+                try:
+                    model = averaged_model([p for _, p in later])
+                except ValueError as err:
+                    print(f"--average: {err}", file=sys.stderr)
+                    return 2
+                row.update(score(model, env, args.episodes, args.seed + 2))
+                append_row(csv_path, row)
+                print(
+                    f"{label}: the mean of {len(later)} checkpoints' weights, test success "
+                    f"{row['test_success']:.2f}, {row['mean_length']:.1f} steps "
+                    f"({row['wall_s']:.0f} s)",
+                    flush=True,
+                )
     except KeyboardInterrupt:
         print("stopped; the rows so far are kept, and the same command resumes", file=sys.stderr)
         return 130

@@ -81,3 +81,60 @@ def test_bad_input_is_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit):
         checkpoint_test.main([str(tmp_path), "--seed", "0", "--plot-only", "--plot", "x.png"])
     assert "no such csv" in capsys.readouterr().err
+
+
+def test_the_weight_average_is_the_mean_of_each_tensor_and_is_scored_as_one_more_row(
+    tmp_path, fast, capsys
+):
+    import torch
+
+    run = tmp_path / "q2f"
+    (run / "checkpoints").mkdir(parents=True)
+    env = gym.make("BinGrasp-v1", image_size=40, object_split="test", obs_mode="rgb_wrist_proprio")
+    model = Q2Opt("MultiInputPolicy", env, variant="q2f", **fast)
+    states = []
+    for steps, shift in ((5, 0.0), (7, 1.0), (9, 5.0)):  # shifted copies: the mean is known
+        with torch.no_grad():
+            for p in model.policy.parameters():
+                p.add_(shift)
+        states.append({k: v.clone() for k, v in model.policy.state_dict().items()})
+        model.save(run / "checkpoints" / f"rl_model_{steps}_steps.zip")
+    env.close()
+    paths = [run / "checkpoints" / f"rl_model_{n}_steps.zip" for n in (7, 9)]
+    averaged = checkpoint_test.averaged_model(paths).policy.state_dict()
+    for key, value in averaged.items():
+        if value.is_floating_point():
+            assert torch.allclose(value, (states[1][key] + states[2][key]) / 2, atol=1e-5), key
+        else:
+            assert torch.equal(value, states[1][key]), key
+    some = next(k for k, v in states[0].items() if v.is_floating_point() and v.numel() > 1)
+    assert not torch.allclose(averaged[some], states[1][some])  # the shift moved it: a real mean
+
+    argv = [str(run), "--seed", "0", "--episodes", "1", "--image-size", "40", "--average", "6"]
+    assert checkpoint_test.main(argv) == 0
+    with (run / "checkpoint_test.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["checkpoint"] for r in rows] == ["5", "7", "9", "average_7-9"]
+    assert rows[-1]["env_steps"] == "" and rows[-1]["episodes"] == "1"
+    assert "average_7-9: the mean of 2 checkpoints' weights" in capsys.readouterr().out
+    assert checkpoint_test.main(argv) == 0  # resumes: the average is not scored twice
+    with (run / "checkpoint_test.csv").open(newline="") as f:
+        assert len(list(csv.DictReader(f))) == 4
+
+    assert checkpoint_test.main([*argv[:-1], "9"]) == 2  # one checkpoint from 9 on
+    assert "1 checkpoint(s) from there on, at least two are needed" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="at least two checkpoints, got 1"):
+        checkpoint_test.averaged_model(paths[:1])
+    with pytest.raises(SystemExit):
+        checkpoint_test.main([*argv[:-1], "-1"])
+    assert "--average must be >= 0 env steps" in capsys.readouterr().err
+
+
+def test_a_weight_average_of_two_different_networks_is_refused_in_one_line(tmp_path, fast):
+    env = gym.make("BinGrasp-v1", image_size=40, object_split="test", obs_mode="rgb_wrist_proprio")
+    for variant in ("q2f", "qtopt"):
+        Q2Opt("MultiInputPolicy", env, variant=variant, **fast).save(tmp_path / f"{variant}.zip")
+    env.close()
+    with pytest.raises(ValueError, match="has another network than") as err:
+        checkpoint_test.averaged_model([tmp_path / "q2f.zip", tmp_path / "qtopt.zip"])
+    assert "\n" not in str(err.value)
