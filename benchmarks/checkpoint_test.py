@@ -86,33 +86,34 @@ def append_row(csv_path: Path, row: dict) -> None:
 
 
 def averaged_model(paths: list[Path]):
-    """The model saved at ``paths[0]`` with every floating-point tensor of its policy (the
-    critic θ and its targets θ̄1, θ̄2) replaced by that tensor's mean over all ``paths``; integer
-    buffers stay the first model's.
+    """The model saved at ``paths[0]`` with every parameter of its policy (the critic θ and its
+    targets θ̄1, θ̄2) replaced by that parameter's mean over all ``paths``: torch's
+    ``AveragedModel`` (its default, the equal-weight running mean of SWA), fed the checkpoints
+    in turn.
 
-    :raises ValueError: fewer than two paths, or models whose networks differ in shape
+    :raises ValueError: fewer than two paths, or models whose networks differ
     """
+    from torch.optim.swa_utils import AveragedModel
+
     from sb3_q2opt import Q2Opt
 
     if len(paths) < 2:
         raise ValueError(f"a weight average needs at least two checkpoints, got {len(paths)}")
     model = Q2Opt.load(paths[0], device="cpu")
-    first = model.policy.state_dict()
-    total = {k: v.clone().double() for k, v in first.items() if v.is_floating_point()}
+    shapes = {k: tuple(v.shape) for k, v in model.policy.state_dict().items()}
+    average = AveragedModel(model.policy, device="cpu")
+    average.update_parameters(model.policy)
     for path in paths[1:]:
-        state = Q2Opt.load(path, device="cpu").policy.state_dict()
-        for key, value in total.items():
-            other = state.get(key)
-            if other is None or other.shape != value.shape:
-                raise ValueError(
-                    f"{path} has another network than {paths[0]} ({key}: "
-                    f"{None if other is None else tuple(other.shape)} against {tuple(value.shape)})"
-                )
-            value += other.double()
-    averaged = {
-        k: (total[k] / len(paths)).to(v.dtype) if k in total else v for k, v in first.items()
-    }
-    model.policy.load_state_dict(averaged)
+        policy = Q2Opt.load(path, device="cpu").policy
+        theirs = {k: tuple(v.shape) for k, v in policy.state_dict().items()}
+        if theirs != shapes:
+            key = next(k for k in {**shapes, **theirs} if shapes.get(k) != theirs.get(k))
+            raise ValueError(
+                f"{path} has another network than {paths[0]} ({key}: "
+                f"{theirs.get(key)} against {shapes.get(key)})"
+            )
+        average.update_parameters(policy)
+    model.policy.load_state_dict(average.module.state_dict())
     return model
 
 
