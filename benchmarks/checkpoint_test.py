@@ -19,7 +19,8 @@ run's 20-episode train-object evaluations (its ``eval.csv``), from the csvs alon
     python benchmarks/checkpoint_test.py runs/.../q2f --seed 0 --plot-only --plot curve.png
 
 ``--average FROM`` also scores one more network: the mean of the weights (θ, θ̄1 and θ̄2 alike)
-of every checkpoint from FROM env steps on, the row ``average_<FROM>-<last>``. This is stochastic
+of every checkpoint from FROM env steps on, the row ``average_<first>-<last>`` (the env steps
+of the first and last checkpoint it takes in). This is stochastic
 weight averaging (Izmailov et al. 2018, "Averaging Weights Leads to Wider Optima and Better
 Generalization", which averages SGD's iterates along one run's plateau) applied to the critic a
 CEM policy acts with: a probe of whether the checkpoints' swings are noise around one good
