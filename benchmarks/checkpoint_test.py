@@ -20,11 +20,10 @@ run's 20-episode train-object evaluations (its ``eval.csv``), from the csvs alon
 
 ``--average FROM`` also scores one more network: the mean of the weights (θ, θ̄1 and θ̄2 alike)
 of every checkpoint from FROM env steps on, the row ``average_<first>-<last>`` (the env steps
-of the first and last checkpoint it takes in). This is stochastic
-weight averaging (Izmailov et al. 2018, "Averaging Weights Leads to Wider Optima and Better
-Generalization", which averages SGD's iterates along one run's plateau) applied to the critic a
-CEM policy acts with: a probe of whether the checkpoints' swings are noise around one good
-critic (docs/results.md 1y):
+of the first and last checkpoint it takes in). This is stochastic weight averaging (Izmailov et
+al. 2018, "Averaging Weights Leads to Wider Optima and Better Generalization", which averages
+SGD's iterates along one run's plateau) applied to the critic a CEM policy acts with: a probe of
+whether the checkpoints' swings are noise around one good critic (docs/results.md 1y):
 
     python benchmarks/checkpoint_test.py runs/repro/train/q2f/seed1/q2f --seed 1 --average 10000
 """
