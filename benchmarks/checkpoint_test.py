@@ -26,6 +26,12 @@ SGD's iterates along one run's plateau) applied to the critic a CEM policy acts 
 whether the checkpoints' swings are noise around one good critic (docs/results.md 1y):
 
     python benchmarks/checkpoint_test.py runs/repro/train/q2f/seed1/q2f --seed 1 --average 10000
+
+``--ensemble FROM`` scores the same checkpoints as one policy the other way round: each keeps
+its own weights, and CEM maximises the mean of their scores ψ (QT-Opt: the mean success
+probability), the row ``ensemble_<first>-<last>``. A snapshot ensemble (Huang et al. 2017,
+"Snapshot Ensembles: Train 1, Get M for Free") at acting time only: it averages the critics'
+judgements rather than their weights, so it does not need them to lie in one basin.
 """
 
 from __future__ import annotations
@@ -38,6 +44,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
+from torch import nn
 
 #: SB3's CheckpointCallback names: ``rl_model_<steps>_steps.zip``.
 _CHECKPOINT = re.compile(r"^rl_model_(\d+)_steps\.zip$")
@@ -117,6 +125,64 @@ def averaged_model(paths: list[Path]):
     return model
 
 
+class EnsembleCritic(nn.Module):
+    """The critic protocol of :mod:`sb3_q2opt.selector` over M critics of one variant: the
+    state embedding is the members' side by side, and the raw output is the one whose score ψ is
+    the mean of theirs. Distributional variants: the mean of the raw quantiles at the same τ (ψ
+    is linear in them, risk weights and distortions included); QT-Opt: the logit of the mean
+    success probability."""
+
+    def __init__(self, critics: list, variant: str) -> None:
+        super().__init__()
+        self.members = nn.ModuleList(critics)
+        self.variant = variant
+        self.sizes = [int(c.state_proj.out_features) for c in critics]
+
+    def embed_state(self, obs):
+        return torch.cat([m.embed_state(obs) for m in self.members], dim=-1)
+
+    def quantiles(self, state_emb, actions, taus=None):
+        parts = state_emb.split(self.sizes, dim=-1)
+        pairs = zip(self.members, parts, strict=True)
+        raw = torch.stack([m.quantiles(e, actions, taus) for m, e in pairs])
+        if self.variant == "qtopt":
+            return torch.logit(torch.sigmoid(raw).mean(dim=0), eps=1e-6)
+        return raw.mean(dim=0)
+
+
+def ensemble_model(paths: list[Path]):
+    """The model saved at ``paths[-1]``, acting with an :class:`EnsembleCritic` of every path's
+    acting critic (θ̄1 or θ, as each model acts). Only for scoring: it is not trained further.
+
+    :raises ValueError: fewer than two paths, or models of another variant, action space or
+        number of outputs
+    """
+    from sb3_q2opt import Q2Opt
+
+    if len(paths) < 2:
+        raise ValueError(f"an ensemble needs at least two checkpoints, got {len(paths)}")
+    models = [Q2Opt.load(path, device="cpu") for path in paths]
+    base = models[-1]
+
+    def key(model) -> tuple:
+        policy = model.policy
+        return (policy.critic.variant, policy.critic.n_quantiles, model.action_space.shape)
+
+    for path, model in zip(paths, models, strict=True):
+        if key(model) != key(base):
+            raise ValueError(
+                f"{path} cannot join an ensemble with {paths[-1]}: (variant, outputs, action "
+                f"shape) {key(model)} against {key(base)}"
+            )
+    critics = [model.policy.acting_critic for model in models]
+    ensemble = EnsembleCritic(critics, base.policy.critic.variant)
+    if base.policy.cem_config.acting_critic == "average":
+        base.policy.critic_target1 = ensemble
+    else:
+        base.policy.critic = ensemble
+    return base
+
+
 def score(path_or_model, env, episodes: int, seed: int) -> dict:
     """One model (a saved path, or a loaded one) on ``episodes`` test episodes from reset seed
     ``seed``."""
@@ -182,6 +248,39 @@ def plot(csv_path: Path, png_path: Path, eval_csv: Path | None, title: str) -> N
     plt.close(fig)
 
 
+def score_combined(kind: str, start: int, args: argparse.Namespace, env, csv_path: Path) -> int:
+    """Score the weight average (``kind="average"``) or the ensemble (``"ensemble"``) of the
+    run's checkpoints from env step ``start`` on as one more row, unless it has one; 0, or 2
+    with one line on stderr when there is nothing to combine."""
+    later = [(n, p) for _, n, p in checkpoints(args.run) if n is not None and n >= start]
+    if len(later) < 2:
+        print(
+            f"--{kind} {start}: {len(later)} checkpoint(s) from there on, "
+            "at least two are needed; nothing combined",
+            file=sys.stderr,
+        )
+        return 2
+    label = f"{kind}_{later[0][0]}-{later[-1][0]}"
+    if label in scored(csv_path):
+        return 0
+    build = averaged_model if kind == "average" else ensemble_model
+    try:
+        model = build([p for _, p in later])
+    except ValueError as err:
+        print(f"--{kind}: {err}", file=sys.stderr)
+        return 2
+    row = {"checkpoint": label, "env_steps": ""}
+    row.update(score(model, env, args.episodes, args.seed + 2))
+    append_row(csv_path, row)
+    what = "weights" if kind == "average" else "scores ψ"
+    print(
+        f"{label}: the mean of {len(later)} checkpoints' {what}, test success "
+        f"{row['test_success']:.2f}, {row['mean_length']:.1f} steps ({row['wall_s']:.0f} s)",
+        flush=True,
+    )
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("run", type=Path, help="learn_bingrasp.py's <out>/<variant> folder")
@@ -203,6 +302,12 @@ def main(argv: list[str] | None = None) -> int:
         metavar="FROM",
         help="also score the weight average of the checkpoints from FROM env steps on",
     )
+    parser.add_argument(
+        "--ensemble",
+        type=int,
+        metavar="FROM",
+        help="also score the ensemble (mean ψ) of the checkpoints from FROM env steps on",
+    )
     parser.add_argument("--plot", type=Path, metavar="PNG", help="draw the csv's rows into PNG")
     parser.add_argument("--title", help="the plot's title (default: the run folder and seed)")
     parser.add_argument(
@@ -222,15 +327,15 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"no such run folder: {args.run}")
     if args.episodes < 1:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
-    if args.average is not None and args.average < 0:
-        parser.error(f"--average must be >= 0 env steps, got {args.average}")
+    for flag in ("average", "ensemble"):
+        if getattr(args, flag) is not None and getattr(args, flag) < 0:
+            parser.error(f"--{flag} must be >= 0 env steps, got {getattr(args, flag)}")
     if not checkpoints(args.run) and args.watch is None:
         parser.error(
             f"{args.run} has no checkpoints/rl_model_<N>_steps.zip and no model.zip "
             "(learn_bingrasp.py --checkpoint-freq N saves them; --watch waits for them)"
         )
     import gymnasium as gym
-    import torch
 
     import grasp_gym  # noqa: F401 - registers BinGrasp
 
@@ -261,33 +366,9 @@ def main(argv: list[str] | None = None) -> int:
             if args.watch is None or "final" in scored(csv_path):
                 break
             time.sleep(args.watch)
-        if args.average is not None:
-            later = [
-                (n, p) for _, n, p in checkpoints(args.run) if n is not None and n >= args.average
-            ]
-            if len(later) < 2:
-                print(
-                    f"--average {args.average}: {len(later)} checkpoint(s) from there on, "
-                    "at least two are needed; nothing averaged",
-                    file=sys.stderr,
-                )
-                return 2
-            label = f"average_{later[0][0]}-{later[-1][0]}"
-            if label not in scored(csv_path):
-                row = {"checkpoint": label, "env_steps": ""}
-                try:
-                    model = averaged_model([p for _, p in later])
-                except ValueError as err:
-                    print(f"--average: {err}", file=sys.stderr)
-                    return 2
-                row.update(score(model, env, args.episodes, args.seed + 2))
-                append_row(csv_path, row)
-                print(
-                    f"{label}: the mean of {len(later)} checkpoints' weights, test success "
-                    f"{row['test_success']:.2f}, {row['mean_length']:.1f} steps "
-                    f"({row['wall_s']:.0f} s)",
-                    flush=True,
-                )
+        for kind, start in (("average", args.average), ("ensemble", args.ensemble)):
+            if start is not None and (rc := score_combined(kind, start, args, env, csv_path)):
+                return rc
     except KeyboardInterrupt:
         print("stopped; the rows so far are kept, and the same command resumes", file=sys.stderr)
         return 130

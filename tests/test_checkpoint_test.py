@@ -138,3 +138,81 @@ def test_a_weight_average_of_two_different_networks_is_refused_in_one_line(tmp_p
     with pytest.raises(ValueError, match="has another network than") as err:
         checkpoint_test.averaged_model([tmp_path / "q2f.zip", tmp_path / "qtopt.zip"])
     assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("variant", ["q2f", "qtopt"])
+def test_the_ensemble_scores_the_mean_of_its_members_scores(tmp_path, fast, variant):
+    import numpy as np
+    import torch
+
+    env = gym.make("BinGrasp-v1", image_size=40, object_split="test", obs_mode="rgb_wrist_proprio")
+    paths = []
+    for seed in (0, 1):  # two differently initialised critics
+        path = tmp_path / f"rl_model_{seed + 5}_steps.zip"
+        Q2Opt("MultiInputPolicy", env, variant=variant, **{**fast, "seed": seed}).save(path)
+        paths.append(path)
+    obs, _ = env.reset(seed=0)
+    members = [Q2Opt.load(p, device="cpu") for p in paths]
+    ensemble = checkpoint_test.ensemble_model(paths)
+    policy = ensemble.policy
+    assert isinstance(policy.acting_critic, checkpoint_test.EnsembleCritic)
+    obs_t, _ = policy.obs_to_tensor(obs)
+    actions = torch.rand(1, 5, env.action_space.shape[0]) * 2 - 1
+    taus = torch.rand(1, 4) if variant == "q2f" else None
+    selector = policy.selector
+    with torch.no_grad():
+        psis = [
+            selector.psi(c.quantiles(c.embed_state(obs_t), actions, taus))
+            for c in (m.policy.acting_critic for m in members)
+        ]
+        crit = policy.acting_critic
+        mixed = selector.psi(crit.quantiles(crit.embed_state(obs_t), actions, taus))
+    assert not torch.allclose(psis[0], psis[1])  # the members disagree: a real mean
+    assert torch.allclose(mixed, (psis[0] + psis[1]) / 2, atol=1e-5)
+
+    # two copies of one critic act as that critic does, action for action
+    twins = checkpoint_test.ensemble_model([paths[0], paths[0]])
+    for seed in range(3):
+        obs, _ = env.reset(seed=seed)
+        np.testing.assert_allclose(
+            twins.predict(obs, deterministic=True)[0],
+            members[0].predict(obs, deterministic=True)[0],
+            atol=1e-6,
+        )
+    env.close()
+
+
+def test_the_ensemble_is_scored_as_one_more_row_and_refuses_a_foreign_member(
+    tmp_path, fast, capsys
+):
+    run = tmp_path / "q2r"
+    (run / "checkpoints").mkdir(parents=True)
+    env = gym.make("BinGrasp-v1", image_size=40, object_split="test", obs_mode="rgb_wrist_proprio")
+    for steps in (5, 7, 9):
+        Q2Opt("MultiInputPolicy", env, variant="q2r", **{**fast, "seed": steps}).save(
+            run / "checkpoints" / f"rl_model_{steps}_steps.zip"
+        )
+    Q2Opt("MultiInputPolicy", env, variant="qtopt", **fast).save(tmp_path / "qtopt.zip")
+    env.close()
+    argv = [str(run), "--seed", "0", "--episodes", "1", "--image-size", "40", "--ensemble", "6"]
+    assert checkpoint_test.main(argv) == 0
+    with (run / "checkpoint_test.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["checkpoint"] for r in rows] == ["5", "7", "9", "ensemble_7-9"]
+    assert "ensemble_7-9: the mean of 2 checkpoints' scores ψ" in capsys.readouterr().out
+    assert checkpoint_test.main(argv) == 0  # resumes: not scored twice
+    with (run / "checkpoint_test.csv").open(newline="") as f:
+        assert len(list(csv.DictReader(f))) == 4
+
+    assert checkpoint_test.main([*argv[:-1], "9"]) == 2
+    assert "--ensemble 9: 1 checkpoint(s) from there on" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="cannot join an ensemble with") as err:
+        checkpoint_test.ensemble_model(
+            [tmp_path / "qtopt.zip", run / "checkpoints" / "rl_model_5_steps.zip"]
+        )
+    assert "\n" not in str(err.value)
+    with pytest.raises(ValueError, match="at least two checkpoints, got 1"):
+        checkpoint_test.ensemble_model([tmp_path / "qtopt.zip"])
+    with pytest.raises(SystemExit):
+        checkpoint_test.main([*argv[:-1], "-1"])
+    assert "--ensemble must be >= 0 env steps" in capsys.readouterr().err
