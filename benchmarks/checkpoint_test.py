@@ -45,7 +45,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import nn
 
 #: SB3's CheckpointCallback names: ``rl_model_<steps>_steps.zip``.
 _CHECKPOINT = re.compile(r"^rl_model_(\d+)_steps\.zip$")
@@ -125,39 +124,16 @@ def averaged_model(paths: list[Path]):
     return model
 
 
-class EnsembleCritic(nn.Module):
-    """The critic protocol of :mod:`sb3_q2opt.selector` over M critics of one variant: the
-    state embedding is the members' side by side, and the raw output is the one whose score ψ is
-    the mean of theirs. Distributional variants: the mean of the raw quantiles at the same τ (ψ
-    is linear in them, risk weights and distortions included); QT-Opt: the logit of the mean
-    success probability."""
-
-    def __init__(self, critics: list, variant: str) -> None:
-        super().__init__()
-        self.members = nn.ModuleList(critics)
-        self.variant = variant
-        self.sizes = [int(c.state_proj.out_features) for c in critics]
-
-    def embed_state(self, obs):
-        return torch.cat([m.embed_state(obs) for m in self.members], dim=-1)
-
-    def quantiles(self, state_emb, actions, taus=None):
-        parts = state_emb.split(self.sizes, dim=-1)
-        pairs = zip(self.members, parts, strict=True)
-        raw = torch.stack([m.quantiles(e, actions, taus) for m, e in pairs])
-        if self.variant == "qtopt":
-            return torch.logit(torch.sigmoid(raw).mean(dim=0), eps=1e-6)
-        return raw.mean(dim=0)
-
-
 def ensemble_model(paths: list[Path]):
-    """The model saved at ``paths[-1]``, acting with an :class:`EnsembleCritic` of every path's
-    acting critic (θ̄1 or θ, as each model acts). Only for scoring: it is not trained further.
+    """The model saved at ``paths[-1]``, acting with a :class:`~sb3_q2opt.ensemble.CriticEnsemble`
+    of every path's acting critic (θ̄1 or θ, as each model acts): CEM on the mean of their ψ.
+    Only for scoring: it is not trained further.
 
     :raises ValueError: fewer than two paths, or models of another variant, action space or
         number of outputs
     """
     from sb3_q2opt import Q2Opt
+    from sb3_q2opt.ensemble import CriticEnsemble
 
     if len(paths) < 2:
         raise ValueError(f"an ensemble needs at least two checkpoints, got {len(paths)}")
@@ -175,7 +151,7 @@ def ensemble_model(paths: list[Path]):
                 f"shape) {key(model)} against {key(base)}"
             )
     critics = [model.policy.acting_critic for model in models]
-    ensemble = EnsembleCritic(critics, base.policy.critic.variant)
+    ensemble = CriticEnsemble(critics)
     if base.policy.cem_config.acting_critic == "average":
         base.policy.critic_target1 = ensemble
     else:

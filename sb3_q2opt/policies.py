@@ -24,6 +24,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, Flatten
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
+from sb3_q2opt.ensemble import CriticEnsemble
 from sb3_q2opt.selector import CEMActionSelector, CEMConfig, observation_seed
 from sb3_q2opt.torch_layers import (  # noqa: F401  (old import paths: sb3_q2opt.policies.X)
     LARGE_IMAGE_SIZE,
@@ -243,6 +244,8 @@ class Q2OptPolicy(BasePolicy):
     :param net_arch: widths of the critic's final fully connected layers (default (64, 64))
     :param n_cos: n of the cosine τ embedding
     :param action_merge: how the critic merges the action: "add" or "film" (:class:`QuantileCritic`)
+    :param n_critics: K critics (each with θ̄1, θ̄2) acting on the mean of their ψ
+        (:mod:`sb3_q2opt.ensemble`); 1: the paper's single critic
     :param norm: "layer" or "none"
     :param activation_fn: activation
     :param features_extractor_class: trunk class (default: by policy and image size, see
@@ -256,9 +259,9 @@ class Q2OptPolicy(BasePolicy):
         override ``cem``
     """
 
-    critic: QuantileCritic
-    critic_target1: QuantileCritic
-    critic_target2: QuantileCritic
+    critic: QuantileCritic | CriticEnsemble
+    critic_target1: QuantileCritic | CriticEnsemble
+    critic_target2: QuantileCritic | CriticEnsemble
     default_features_extractor_class: type[BaseFeaturesExtractor] = AutoCNN
 
     def __init__(
@@ -278,6 +281,7 @@ class Q2OptPolicy(BasePolicy):
         norm: str = "layer",
         activation_fn: type[nn.Module] = nn.ReLU,
         action_merge: str = "add",
+        n_critics: int = 1,
         features_extractor_class: type[BaseFeaturesExtractor] | None = None,
         features_extractor_kwargs: dict[str, Any] | None = None,
         normalize_images: bool = True,
@@ -313,6 +317,11 @@ class Q2OptPolicy(BasePolicy):
         )
         if action_merge != "add":  # absent from older models' saved parameters
             self.net_args["action_merge"] = action_merge
+        if isinstance(n_critics, bool) or not isinstance(n_critics, int | np.integer):
+            raise ValueError(f"n_critics must be an int >= 1, got {n_critics!r}")
+        if n_critics < 1:
+            raise ValueError(f"n_critics must be an int >= 1, got {n_critics!r}")
+        self.n_critics = int(n_critics)
         self.cem_config = CEMConfig.from_keywords(
             {**(cem or CEMConfig()).keywords(), **cem_keywords}
         )
@@ -344,8 +353,15 @@ class Q2OptPolicy(BasePolicy):
         """N: q2r's midpoints, q2f's sampled τ in training, 1 for qtopt."""
         return self.net_args["n_quantiles"]
 
-    def make_critic(self) -> QuantileCritic:
-        """A fresh critic with its own features extractor."""
+    def make_critic(self) -> QuantileCritic | CriticEnsemble:
+        """A fresh critic with its own features extractor; with ``n_critics > 1`` an ensemble of
+        that many, each with its own features extractor and initialisation."""
+        if self.n_critics > 1:
+            return CriticEnsemble([self.make_member() for _ in range(self.n_critics)])
+        return self.make_member()
+
+    def make_member(self) -> QuantileCritic:
+        """One critic with its own features extractor."""
         features_extractor = self.make_features_extractor()
         return QuantileCritic(
             self.observation_space,
@@ -526,6 +542,8 @@ class Q2OptPolicy(BasePolicy):
                 features_extractor_kwargs=self.features_extractor_kwargs,
             )
         )
+        if self.n_critics > 1:  # absent from one-critic models, as before the setting
+            data["n_critics"] = self.n_critics
         return data
 
 

@@ -17,6 +17,7 @@ from stable_baselines3.common.utils import polyak_update
 
 from sb3_q2opt.augment import shift_observations
 from sb3_q2opt.bellman import BellmanUpdater
+from sb3_q2opt.ensemble import member
 from sb3_q2opt.exploration import Exploration
 from sb3_q2opt.losses import check_kappa
 from sb3_q2opt.nstep import (
@@ -213,7 +214,8 @@ class Q2Opt(OffPolicyAlgorithm):
     :param optimize_memory_usage: None: True for Box observations, False for Dict ones
     :param stats_window_size: episodes averaged in rollout logs
     :param tensorboard_log: tensorboard directory
-    :param policy_kwargs: policy kwargs (net_arch, hidden_dim, norm, features_extractor_class, ...)
+    :param policy_kwargs: policy kwargs (net_arch, hidden_dim, norm, features_extractor_class,
+        n_critics: K critics taking turns, acting on their mean ψ, :mod:`sb3_q2opt.ensemble`)
     :param verbose: verbosity
     :param seed: seed (also the seed of deterministic CEM)
     :param device: torch device
@@ -522,12 +524,13 @@ class Q2Opt(OffPolicyAlgorithm):
         next_obs = data.next_observations
         if self.image_shift:  # DrQ: s' shifted here, s in fit(), independently
             next_obs = shift_observations(next_obs, self.observation_space, self.image_shift)
+        k = self.training_member
         return self.bellman.targets(
             data.rewards,
             data.dones,
             next_obs,
-            self.policy.critic_target1,
-            self.policy.critic_target2,
+            member(self.policy.critic_target1, k),
+            member(self.policy.critic_target2, k),
             generator=generator,
             gamma=getattr(data, "discounts", None),
         )
@@ -544,7 +547,7 @@ class Q2Opt(OffPolicyAlgorithm):
         :param stats: lists that collect the step's numbers for the ``train/`` logs
         :return: the loss
         """
-        critic, kind = self.policy.critic, get_variant(self.variant)
+        critic, kind = member(self.policy.critic, self.training_member), get_variant(self.variant)
         obs = data.observations
         if self.image_shift:
             obs = shift_observations(obs, self.observation_space, self.image_shift)
@@ -554,7 +557,7 @@ class Q2Opt(OffPolicyAlgorithm):
         raw = critic.quantiles(critic.embed_state(obs), actions, taus).squeeze(1)  # (B, N)
         # Σ_i E_j ρ^κ_τi(q̂_j − q_i) (paper, eq. qh_loss), or QT-Opt's cross-entropy
         loss = kind.loss(raw, target, taus, self.kappa)
-        self.policy.optimizer.zero_grad()
+        self.policy.optimizer.zero_grad()  # to None: Adam leaves the other members alone
         loss.backward()
         if self.max_grad_norm is not None:
             th.nn.utils.clip_grad_norm_(critic.parameters(), self.max_grad_norm)
@@ -564,14 +567,23 @@ class Q2Opt(OffPolicyAlgorithm):
             _record(stats, kind.values(raw.detach()), loss, target, self.bellman.last_cem_scores)
         return float(loss.detach())
 
+    @property
+    def training_member(self) -> int:
+        """The critic the next gradient step trains: with ``n_critics = K`` the members take
+        turns (step n trains member n mod K); 0 for the paper's single critic."""
+        return self._n_updates % getattr(self.policy, "n_critics", 1)
+
     def _update_targets(self) -> None:
-        """θ̄1 ← τθ + (1 − τ)θ̄1 every gradient step; θ̄2 ← θ̄1 every ``target_lag`` steps."""
+        """θ̄1 ← τθ + (1 − τ)θ̄1 every gradient step; θ̄2 ← θ̄1 every ``target_lag`` steps: of
+        the member just trained, counted in its own steps (``n_critics > 1``)."""
+        k, n_critics = self.training_member, getattr(self.policy, "n_critics", 1)
+        own_steps = self._n_updates // n_critics + 1
         self._n_updates += 1
-        polyak_update(
-            self.policy.critic.parameters(), self.policy.critic_target1.parameters(), self.tau
-        )
-        if self._n_updates % self.target_lag == 0:
-            self.policy.critic_target2.load_state_dict(self.policy.critic_target1.state_dict())
+        online = member(self.policy.critic, k)
+        target1 = member(self.policy.critic_target1, k)
+        polyak_update(online.parameters(), target1.parameters(), self.tau)
+        if own_steps % self.target_lag == 0:
+            member(self.policy.critic_target2, k).load_state_dict(target1.state_dict())
 
     # ------------------------------------------------------------------ public API
 

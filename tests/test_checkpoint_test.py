@@ -12,6 +12,7 @@ import pytest
 
 import grasp_gym  # noqa: F401 - registers BinGrasp-v1
 from sb3_q2opt import Q2Opt
+from sb3_q2opt.ensemble import CriticEnsemble
 
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "checkpoint_test.py"
 _spec = importlib.util.spec_from_file_location("checkpoint_test", _PATH)
@@ -155,7 +156,7 @@ def test_the_ensemble_scores_the_mean_of_its_members_scores(tmp_path, fast, vari
     members = [Q2Opt.load(p, device="cpu") for p in paths]
     ensemble = checkpoint_test.ensemble_model(paths)
     policy = ensemble.policy
-    assert isinstance(policy.acting_critic, checkpoint_test.EnsembleCritic)
+    assert isinstance(policy.acting_critic, CriticEnsemble)
     obs_t, _ = policy.obs_to_tensor(obs)
     actions = torch.rand(1, 5, env.action_space.shape[0]) * 2 - 1
     taus = torch.rand(1, 4) if variant == "q2f" else None

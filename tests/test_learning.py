@@ -63,3 +63,26 @@ def test_variant_beats_random(variant, acting_critic, reach_env):
     random = _success(RandomPolicy(env.action_space, 0), reach_env, seed=123)
     assert random < 0.3
     assert learned > max(0.6, random + 0.35), (variant, acting_critic, learned, random)
+
+
+@pytest.mark.slow
+def test_a_critic_ensemble_beats_random(reach_env):
+    # two critics in turn, two gradient steps per env step: each member gets the updates of
+    # the one-critic test above (docs/results.md 1z)
+    env = reach_env(max_steps=2)
+    model = Q2Opt(
+        "MlpPolicy",
+        env,
+        variant="q2f",
+        buffer_size=5000,
+        learning_starts=100,
+        exploration_steps=100,
+        exploration_policy="random",
+        gradient_steps=2,
+        policy_kwargs={"n_critics": 2},
+        seed=0,
+    )
+    model.learn(500)
+    learned = _success(model, reach_env, seed=123)
+    random = _success(RandomPolicy(env.action_space, 0), reach_env, seed=123)
+    assert learned > max(0.6, random + 0.35), (learned, random)

@@ -125,6 +125,12 @@ class DistributedQ2Opt:
         self.policy, self.inline, self.seed = policy, bool(inline), seed
         self.rebuild_env_every = rebuild_env_every
         self.settings = dict(q2opt_kwargs)
+        n_critics = (self.settings.get("policy_kwargs") or {}).get("n_critics", 1)
+        if n_critics != 1:
+            raise ValueError(
+                f"policy_kwargs n_critics={n_critics!r}: the distributed run trains one critic "
+                "(its updaters label batches for the learner's); train an ensemble with Q2Opt"
+            )
         get = {k: self.settings.get(k, v) for k, v in _DEFAULTS.items()}
         self.batch_size = _count("batch_size", get["batch_size"])
         self.buffer_size = _count("buffer_size", get["buffer_size"])
