@@ -480,3 +480,21 @@ def test_distributed_runs_without_the_recipes_warm_start(capsys):
     warm = cli._recipe_warm_start(args, bin_grasp, {"obs_mode": "rgb_wrist_proprio"})
     assert (warm.episodes, args.pretrain_steps) == (2000, 1000)
     assert args.pretrain == warm.dataset_id("BinGrasp-v1", {"obs_mode": "rgb_wrist_proprio"})
+
+
+def test_train_and_eval_a_critic_ensemble_on_another_env(tmp_path, capsys):
+    from sb3_q2opt import Q2Opt
+    from sb3_q2opt.ensemble import CriticEnsemble
+
+    out = tmp_path / "pendulum"
+    argv = ["train", "--env", "Pendulum-v1", "--variant", "q2r", "--timesteps", "30"]
+    argv += ["--eval-freq", "30", "--eval-episodes", "1", "--final-episodes", "1", "--set"]
+    argv += ["learning_starts=10", "exploration_steps=10", "exploration_policy=random"]
+    argv += ["policy_kwargs={'n_critics': 2}", "--out", str(out)]
+    assert cli.main(argv) == 0
+    model = Q2Opt.load(out / "model.zip")
+    assert model.policy.n_critics == 2 and isinstance(model.policy.critic, CriticEnsemble)
+    assert model._n_updates == 20  # the two critics took turns: ten gradient steps each
+    capsys.readouterr()
+    assert cli.main(["eval", str(out / "model.zip"), "--episodes", "1", "--no-progress"]) == 0
+    assert "mean return" in capsys.readouterr().out
