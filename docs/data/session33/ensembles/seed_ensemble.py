@@ -1,6 +1,6 @@
 """Members and their ensemble (checkpoint_test.ensemble_model) on the same test episodes.
 
-    python docs/data/session33/ensembles/seed_ensemble.py OUT.csv RESET_SEED EPISODES MODEL...
+python docs/data/session33/ensembles/seed_ensemble.py OUT.csv RESET_SEED EPISODES MODEL...
 """
 
 import csv
