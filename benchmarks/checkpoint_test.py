@@ -44,7 +44,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 #: SB3's CheckpointCallback names: ``rl_model_<steps>_steps.zip``.
 _CHECKPOINT = re.compile(r"^rl_model_(\d+)_steps\.zip$")
@@ -129,8 +128,8 @@ def ensemble_model(paths: list[Path]):
     of every path's acting critic (θ̄1 or θ, as each model acts): CEM on the mean of their ψ.
     Only for scoring: it is not trained further.
 
-    :raises ValueError: fewer than two paths, or models of another variant, action space or
-        number of outputs
+    :raises ValueError: fewer than two paths, or models of another variant, number of outputs or
+        action shape
     """
     from sb3_q2opt import Q2Opt
     from sb3_q2opt.ensemble import CriticEnsemble
@@ -139,19 +138,11 @@ def ensemble_model(paths: list[Path]):
         raise ValueError(f"an ensemble needs at least two checkpoints, got {len(paths)}")
     models = [Q2Opt.load(path, device="cpu") for path in paths]
     base = models[-1]
-
-    def key(model) -> tuple:
-        policy = model.policy
-        return (policy.critic.variant, policy.critic.n_quantiles, model.action_space.shape)
-
-    for path, model in zip(paths, models, strict=True):
-        if key(model) != key(base):
-            raise ValueError(
-                f"{path} cannot join an ensemble with {paths[-1]}: (variant, outputs, action "
-                f"shape) {key(model)} against {key(base)}"
-            )
-    critics = [model.policy.acting_critic for model in models]
-    ensemble = CriticEnsemble(critics)
+    try:
+        ensemble = CriticEnsemble([model.policy.acting_critic for model in models])
+    except ValueError as err:
+        names = ", ".join(path.name for path in paths)
+        raise ValueError(f"{names} cannot join an ensemble with one another: {err}") from None
     if base.policy.cem_config.acting_critic == "average":
         base.policy.critic_target1 = ensemble
     else:
@@ -312,6 +303,7 @@ def main(argv: list[str] | None = None) -> int:
             "(learn_bingrasp.py --checkpoint-freq N saves them; --watch waits for them)"
         )
     import gymnasium as gym
+    import torch
 
     import grasp_gym  # noqa: F401 - registers BinGrasp
 

@@ -28,17 +28,19 @@ class CriticEnsemble(nn.Module):
     (ψ is linear in them, risk weights and distorted τ included); QT-Opt: the logit of the mean
     success probability.
 
-    :param critics: the members (at least one), all of one variant and output size
-    :raises ValueError: no members, or members of another variant or output size
+    :param critics: the members (at least one), all of one variant, output size and action shape
+    :raises ValueError: no members, or members that differ in any of those
     """
 
     def __init__(self, critics: list[nn.Module]) -> None:
         super().__init__()
         if not critics:
             raise ValueError("a CriticEnsemble needs at least one critic")
-        kinds = {(c.variant, c.n_quantiles) for c in critics}
+        kinds = {(c.variant, c.n_quantiles, tuple(c.action_space.shape)) for c in critics}
         if len(kinds) > 1:
-            raise ValueError(f"the critics of an ensemble differ in (variant, outputs): {kinds}")
+            raise ValueError(
+                f"the critics of an ensemble differ in (variant, outputs, action shape): {kinds}"
+            )
         self.members = nn.ModuleList(critics)
         self.sizes = [embed_dim(c) for c in critics]
 
@@ -68,12 +70,8 @@ class CriticEnsemble(nn.Module):
             return th.logit(th.sigmoid(raw).mean(dim=0), eps=1e-6)
         return raw.mean(dim=0)
 
-    def forward(self, obs: Any, actions: th.Tensor, taus: th.Tensor | None = None) -> th.Tensor:
-        return self.quantiles(self.embed_state(obs), actions.unsqueeze(1), taus).squeeze(1)
-
     def set_training_mode(self, mode: bool) -> None:
-        for m in self.members:
-            m.set_training_mode(mode)
+        """SB3's name for ``train(mode)`` (which reaches every member)."""
         self.train(mode)
 
 

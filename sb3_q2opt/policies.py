@@ -317,9 +317,11 @@ class Q2OptPolicy(BasePolicy):
         )
         if action_merge != "add":  # absent from older models' saved parameters
             self.net_args["action_merge"] = action_merge
-        if isinstance(n_critics, bool) or not isinstance(n_critics, int | np.integer):
-            raise ValueError(f"n_critics must be an int >= 1, got {n_critics!r}")
-        if n_critics < 1:
+        if (
+            isinstance(n_critics, bool)
+            or not isinstance(n_critics, int | np.integer)
+            or n_critics < 1
+        ):
             raise ValueError(f"n_critics must be an int >= 1, got {n_critics!r}")
         self.n_critics = int(n_critics)
         self.cem_config = CEMConfig.from_keywords(

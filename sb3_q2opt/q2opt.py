@@ -571,13 +571,13 @@ class Q2Opt(OffPolicyAlgorithm):
     def training_member(self) -> int:
         """The critic the next gradient step trains: with ``n_critics = K`` the members take
         turns (step n trains member n mod K); 0 for the paper's single critic."""
-        return self._n_updates % getattr(self.policy, "n_critics", 1)
+        return self._n_updates % self.policy.n_critics
 
     def _update_targets(self) -> None:
         """θ̄1 ← τθ + (1 − τ)θ̄1 every gradient step; θ̄2 ← θ̄1 every ``target_lag`` steps: of
         the member just trained, counted in its own steps (``n_critics > 1``)."""
-        k, n_critics = self.training_member, getattr(self.policy, "n_critics", 1)
-        own_steps = self._n_updates // n_critics + 1
+        k = self.training_member
+        own_steps = self._n_updates // self.policy.n_critics + 1
         self._n_updates += 1
         online = member(self.policy.critic, k)
         target1 = member(self.policy.critic_target1, k)
