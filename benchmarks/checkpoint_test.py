@@ -143,10 +143,7 @@ def ensemble_model(paths: list[Path]):
     except ValueError as err:
         names = ", ".join(path.name for path in paths)
         raise ValueError(f"{names} cannot join an ensemble with one another: {err}") from None
-    if base.policy.cem_config.acting_critic == "average":
-        base.policy.critic_target1 = ensemble
-    else:
-        base.policy.critic = ensemble
+    base.policy.set_acting_critic(ensemble)
     return base
 
 

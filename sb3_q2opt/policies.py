@@ -415,6 +415,15 @@ class Q2OptPolicy(BasePolicy):
         """The network the policy acts with: θ, or θ̄1 with ``acting_critic="average"``."""
         return self.critic_target1 if self.cem_config.acting_critic == "average" else self.critic
 
+    def set_acting_critic(self, critic: th.nn.Module) -> None:
+        """Put ``critic`` where the policy acts from (:attr:`acting_critic`): θ̄1 with
+        ``acting_critic="average"``, else θ. A method, not a property setter: ``nn.Module``
+        registers a module assigned to an attribute under that name instead of calling a setter."""
+        if self.cem_config.acting_critic == "average":
+            self.critic_target1 = critic
+        else:
+            self.critic = critic
+
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         generator = self._deterministic_generator(observation) if deterministic else None
         with th.no_grad():

@@ -303,6 +303,12 @@ def test_the_policy_acts_with_the_critic_acting_critic_names():
         expected, _ = policy.select_actions(chosen, th.as_tensor(obs), generator)
         np.testing.assert_array_equal(a, policy.unscale_action(expected.numpy()))
         results[acting] = (a, policy.score_actions(obs, actions))
+        other = policy.critic_target2  # set_acting_critic replaces only the network acted with
+        untouched = policy.critic if acting == "average" else policy.critic_target1
+        policy.set_acting_critic(other)
+        assert policy.acting_critic is other
+        assert (policy.critic if acting == "average" else policy.critic_target1) is untouched
+        assert "acting_critic" not in dict(policy.named_children())
     # the same initial θ, another θ̄1: the two settings act and score differently
     assert not np.array_equal(results["online"][1], results["average"][1])
     with pytest.raises(ValueError, match="acting_critic"):

@@ -23,11 +23,7 @@ spec.loader.exec_module(se)
 def member_model(path: Path, k: int):
     """The model at ``path`` acting with its member ``k`` alone (θ̄1 or θ, as it acts)."""
     model = Q2Opt.load(path, device="cpu")
-    policy = model.policy
-    if policy.cem_config.acting_critic == "average":
-        policy.critic_target1 = member(policy.critic_target1, k)
-    else:
-        policy.critic = member(policy.critic, k)
+    model.policy.set_acting_critic(member(model.policy.acting_critic, k))
     return model
 
 
