@@ -38,15 +38,12 @@ from __future__ import annotations
 
 import argparse
 import csv
-import re
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-#: SB3's CheckpointCallback names: ``rl_model_<steps>_steps.zip``.
-_CHECKPOINT = re.compile(r"^rl_model_(\d+)_steps\.zip$")
 FIELDS = (
     "checkpoint",
     "env_steps",
@@ -63,12 +60,10 @@ FIELDS = (
 def checkpoints(run: Path) -> list[tuple[str, int | None, Path]]:
     """(label, env steps, path) of the run's saved models, in order of env steps; the final
     ``model.zip`` last, as ``final`` (its env steps are the run's, not in its name)."""
-    found = []
-    for path in (run / "checkpoints").glob("rl_model_*_steps.zip"):
-        match = _CHECKPOINT.match(path.name)
-        if match:
-            found.append((int(match.group(1)), path))
-    out: list[tuple[str, int | None, Path]] = [(str(n), n, p) for n, p in sorted(found)]
+    from sb3_q2opt.ensemble import checkpoint_files
+
+    found = checkpoint_files(run / "checkpoints")
+    out: list[tuple[str, int | None, Path]] = [(str(n), n, p) for n, p in found]
     if (run / "model.zip").is_file():
         out.append(("final", None, run / "model.zip"))
     return out
@@ -124,27 +119,15 @@ def averaged_model(paths: list[Path]):
 
 
 def ensemble_model(paths: list[Path]):
-    """The model saved at ``paths[-1]``, acting with a :class:`~sb3_q2opt.ensemble.CriticEnsemble`
-    of every path's acting critic (θ̄1 or θ, as each model acts): CEM on the mean of their ψ.
-    Only for scoring: it is not trained further.
+    """The model saved at ``paths[-1]`` acting on the mean ψ of every path's critic (θ̄1 or θ,
+    as the run acts): :func:`sb3_q2opt.ensemble.ensemble_of`, the model ``q2opt ensemble``
+    saves. Scored here only; it is not trained further.
 
-    :raises ValueError: fewer than two paths, or models of another variant, number of outputs or
-        action shape
+    :raises ValueError: fewer than two paths, or models that cannot join one ensemble
     """
-    from sb3_q2opt import Q2Opt
-    from sb3_q2opt.ensemble import CriticEnsemble
+    from sb3_q2opt.ensemble import ensemble_of
 
-    if len(paths) < 2:
-        raise ValueError(f"an ensemble needs at least two checkpoints, got {len(paths)}")
-    models = [Q2Opt.load(path, device="cpu") for path in paths]
-    base = models[-1]
-    try:
-        ensemble = CriticEnsemble([model.policy.acting_critic for model in models])
-    except ValueError as err:
-        names = ", ".join(path.name for path in paths)
-        raise ValueError(f"{names} cannot join an ensemble with one another: {err}") from None
-    base.policy.set_acting_critic(ensemble)
-    return base
+    return ensemble_of(paths, device="cpu")
 
 
 def score(path_or_model, env, episodes: int, seed: int) -> dict:

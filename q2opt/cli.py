@@ -11,6 +11,7 @@ Subcommands::
     q2opt train --pretrain ID [--pretrain-steps 1000] ...   (online, the replay starting with ID)
     q2opt train --pretrain-episodes 0 ...   (BinGrasp without the recipe's warm start)
     q2opt eval MODEL.zip --episodes N [--protocol without-replacement] [--object-split test]
+    q2opt ensemble RUN/checkpoints --from 10000 --out ensemble.zip   (or MODEL.zip MODEL.zip ...)
     q2opt collect --env BinGrasp-v1 --image-size 64 --policy scripted|oracle|random|MODEL.zip \\
                   [--epsilon 0.2] [--random-binary-probs 0.5 0.05] --episodes N
                   --dataset-id bingrasp/NAME-v0 [--workers K]
@@ -621,6 +622,51 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------------------------- #
+# ensemble
+# --------------------------------------------------------------------------------------------- #
+
+
+def cmd_ensemble(args: argparse.Namespace) -> int:
+    from sb3_q2opt.ensemble import checkpoint_files, ensemble_of
+
+    if args.start < 0:
+        raise CliError(f"--from must be >= 0 env steps, got {args.start}")
+    paths: list[Path] = []
+    for given in map(Path, args.models):
+        if given.is_dir():
+            found = [path for _, path in checkpoint_files(given, start=args.start)]
+            if not found:
+                raise CliError(
+                    f"{given} holds no checkpoint (rl_model_<steps>_steps.zip) "
+                    f"from {args.start} env steps on"
+                )
+            paths.extend(found)
+        elif given.is_file():
+            paths.append(given)
+        else:
+            raise CliError(f"no such model file or checkpoint folder: {given}")
+    out = Path(args.out)
+    if out.suffix != ".zip":
+        out = out.with_name(out.name + ".zip")  # where SB3's save writes it
+    if any(out.resolve() == path.resolve() for path in paths):
+        raise CliError(f"--out {out} is one of the models it is built from: pick another path")
+    try:
+        model = ensemble_of(paths, device=args.device)
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
+    except Exception as exc:  # noqa: BLE001 - a damaged or foreign zip: say so in one line
+        raise CliError(f"cannot build the ensemble: {exc}") from exc
+    out.parent.mkdir(parents=True, exist_ok=True)
+    model.save(out)
+    names = paths[0].name if len(paths) == 1 else f"{paths[0].name} ... {paths[-1].name}"
+    print(
+        f"saved {out}: {model.policy.n_critics} critics from {len(paths)} models ({names}), "
+        f"acting on the mean of their scores; q2opt eval {out} scores it"
+    )
+    return 0
+
+
+# --------------------------------------------------------------------------------------------- #
 # collect
 # --------------------------------------------------------------------------------------------- #
 
@@ -658,7 +704,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The ``q2opt`` argument parser (its subcommands: train, eval, collect)."""
+    """The ``q2opt`` argument parser (its subcommands: train, eval, ensemble, collect)."""
     parser = argparse.ArgumentParser(
         prog="q2opt",
         description="Quantile QT-Opt on Gymnasium / Stable-Baselines3. With no arguments: the "
@@ -784,6 +830,31 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--rounds", type=positive_int, default=5, help="without-replacement: rounds")
     e.set_defaults(func=cmd_eval)
 
+    n = sub.add_parser(
+        "ensemble",
+        help="save several models (a run's checkpoints) as one that acts on their mean score",
+        description="Save one model that acts on the mean score ψ of every critic of the given "
+        "models (a snapshot ensemble of a run's checkpoints, docs/results.md 1ab); the last "
+        "model's settings and env are kept. q2opt eval and Q2Opt.load take the result.",
+    )
+    n.add_argument(
+        "models",
+        nargs="+",
+        help="MODEL.zip files and/or folders of SB3 checkpoints (rl_model_<steps>_steps.zip), "
+        "taken in env-step order",
+    )
+    n.add_argument(
+        "--from",
+        dest="start",
+        type=int,
+        default=0,
+        help="folders: only checkpoints from this many env steps on (default %(default)s)",
+    )
+    n.add_argument("--out", required=True, help="where to save the ensemble (.zip)")
+    n.add_argument("--device", default="auto")
+    n.add_argument("--threads", type=positive_int, default=None, help="torch threads")
+    n.set_defaults(func=cmd_ensemble)
+
     c = sub.add_parser("collect", help="record an episode dataset (Minari)")
     env_args(c)
     c.add_argument("--policy", default="scripted", help="scripted | oracle | random | MODEL.zip")
@@ -837,7 +908,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
-    args.threads = args.threads or default_threads()
+    args.threads = getattr(args, "threads", None) or default_threads()
     _set_threads(args.threads)
     try:
         return int(args.func(args) or 0)

@@ -8,16 +8,31 @@ scores ψ, as a deep ensemble averages its members' predictions (Lakshminarayana
 "Simple and Scalable Predictive Uncertainty Estimation using Deep Ensembles"); docs/results.md
 1z measured why: five Q2F-Opt critics of five seeds act better together than any one alone.
 The paper's agent has one critic (``n_critics=1``, the default).
+
+:func:`ensemble_of` builds such a model from saved ones: a snapshot ensemble of one run's
+checkpoints (Huang et al. 2017, "Snapshot Ensembles: Train 1, Get M for Free"; docs/results.md
+1ab), or the final models of several runs. It saves and loads as any ``Q2Opt`` model.
 """
 
 from __future__ import annotations
 
-from typing import Any
+import re
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import torch as th
 from torch import nn
 
-__all__ = ["CriticEnsemble", "embed_dim", "member"]
+if TYPE_CHECKING:
+    from sb3_q2opt.q2opt import Q2Opt
+
+__all__ = ["CriticEnsemble", "checkpoint_files", "embed_dim", "ensemble_of", "member"]
+
+#: SB3's ``CheckpointCallback`` names a saved model ``<prefix>_<env steps>_steps.zip``.
+_CHECKPOINT = re.compile(r"^(?P<prefix>.+)_(?P<steps>\d+)_steps\.zip$")
+#: The networks of a policy, each member's kept with its own.
+_NETWORKS = ("critic", "critic_target1", "critic_target2")
 
 
 class CriticEnsemble(nn.Module):
@@ -89,3 +104,80 @@ def member(critic: nn.Module, k: int) -> nn.Module:
     if k != 0:
         raise IndexError(f"a single critic has only member 0, not {k}")
     return critic
+
+
+def checkpoint_files(
+    folder: str | Path, start: int = 0, prefix: str = "rl_model"
+) -> list[tuple[int, Path]]:
+    """(env steps, path) of the models SB3's ``CheckpointCallback`` saved in ``folder``
+    (``<prefix>_<steps>_steps.zip``; its replay buffers are left out), from ``start`` env steps
+    on, in order of env steps."""
+    found = []
+    for path in Path(folder).glob(f"{prefix}_*_steps.zip"):
+        match = _CHECKPOINT.match(path.name)
+        if match and match["prefix"] == prefix and int(match["steps"]) >= start:
+            found.append((int(match["steps"]), path))
+    return sorted(found)
+
+
+def ensemble_of(paths: Sequence[str | Path], device: th.device | str = "auto") -> Q2Opt:
+    """
+    One model whose policy acts on the mean ψ of every critic saved at ``paths``: the model at
+    ``paths[-1]`` (its settings, env info, step counts and CEM seed) with
+    ``policy_kwargs["n_critics"]`` set to the number of critics, each member holding one saved
+    critic's θ, θ̄1 and θ̄2 (a K-critic model brings its K members). It acts as
+    :class:`CriticEnsemble` of the saved acting critics does, action for action, and
+    ``save`` / ``Q2Opt.load`` / ``q2opt eval`` take it as they take any model. Training it
+    further goes on as a K-critic run, with fresh Adam moments.
+
+    :param paths: at least two saved models of one variant, spaces and network
+    :param device: where the result lives (the saved models are read on the CPU)
+    :raises ValueError: fewer than two paths; models of another variant, number of outputs,
+        action shape, observation or action space, acting critic (``CEMConfig.acting_critic``)
+        or network than ``paths[-1]``
+    """
+    from sb3_q2opt.q2opt import Q2Opt  # here: the policies that Q2Opt builds import this module
+
+    paths = [Path(p) for p in paths]
+    if len(paths) < 2:
+        raise ValueError(f"an ensemble needs at least two saved models, got {len(paths)}")
+    models = [Q2Opt.load(path, device="cpu") for path in paths[:-1]]
+    base = Q2Opt.load(paths[-1], device=device)
+    sources: list[tuple[Path, dict[str, nn.Module]]] = []
+    for path, model in zip(paths, [*models, base], strict=True):
+        _check_joins(path, model, paths[-1], base)
+        for k in range(model.policy.n_critics):
+            nets = {name: member(getattr(model.policy, name), k) for name in _NETWORKS}
+            sources.append((path, nets))
+    try:
+        CriticEnsemble([nets["critic"] for _, nets in sources])
+    except ValueError as err:
+        names = ", ".join(path.name for path in paths)
+        raise ValueError(f"{names} cannot join an ensemble with one another: {err}") from None
+    base.policy_kwargs = {**base.policy_kwargs, "n_critics": len(sources)}
+    base._setup_model()  # the policy (and what binds to it) rebuilt with a member per critic
+    for k, (path, nets) in enumerate(sources):
+        for name, net in nets.items():
+            try:
+                getattr(base.policy, name).members[k].load_state_dict(net.state_dict())
+            except RuntimeError:
+                raise ValueError(
+                    f"{path.name} has another network than {paths[-1].name} ({name})"
+                ) from None
+    return base
+
+
+def _check_joins(path: Path, model: Q2Opt, base_path: Path, base: Q2Opt) -> None:
+    """The settings a member must share with the model it joins, beyond what
+    :class:`CriticEnsemble` checks."""
+    for what in ("observation_space", "action_space"):
+        if getattr(model, what) != getattr(base, what):
+            raise ValueError(
+                f"{path.name} has another {what.replace('_', ' ')} than {base_path.name}: "
+                f"{getattr(model, what)} against {getattr(base, what)}"
+            )
+    theirs, ours = model.policy.cem_config.acting_critic, base.policy.cem_config.acting_critic
+    if theirs != ours:
+        raise ValueError(
+            f"{path.name} acts with acting_critic={theirs!r}, {base_path.name} with {ours!r}"
+        )

@@ -212,7 +212,7 @@ def test_the_ensemble_is_scored_as_one_more_row_and_refuses_a_foreign_member(
             [tmp_path / "qtopt.zip", run / "checkpoints" / "rl_model_5_steps.zip"]
         )
     assert "\n" not in str(err.value)
-    with pytest.raises(ValueError, match="at least two checkpoints, got 1"):
+    with pytest.raises(ValueError, match="at least two saved models, got 1"):
         checkpoint_test.ensemble_model([tmp_path / "qtopt.zip"])
     with pytest.raises(SystemExit):
         checkpoint_test.main([*argv[:-1], "-1"])
