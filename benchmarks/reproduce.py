@@ -154,6 +154,7 @@ SAFETY_SEED = 30_000
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent  # the repository
 LEARN = HERE / "learn_bingrasp.py"
+CHECKPOINT_TEST = HERE / "checkpoint_test.py"
 BATCH = HERE / "batch_rl.py"
 
 #: Paper, Table sim_success: (success, std, median) over five sim runs.
@@ -483,10 +484,19 @@ def checkpoint_freq(cfg: Config) -> int:
     return cfg.eval_freq * max(1, cfg.timesteps // 10 // cfg.eval_freq)
 
 
+def snapshot_from(cfg: Config) -> int:
+    """The first checkpoint of a run's snapshot ensemble: the first at or after a fifth of the
+    run (10k of 50k), as in docs/results.md 1ab."""
+    freq = checkpoint_freq(cfg)
+    return freq * max(1, math.ceil(cfg.timesteps / 5 / freq))
+
+
 def follow_ups(cfg: Config, key: str, seed: int, folder: Path) -> list[dict[str, Any]]:
-    """What a training job evaluates as soon as its model exists: its policy under the safety
-    protocol, and for the neutral Q2F-Opt the acting-time table under every distortion
-    (:func:`acting_risks`). Each writes the csvs that the safety /
+    """What a training job evaluates as soon as its model exists: every checkpoint and the
+    snapshot ensemble of those from :func:`snapshot_from` on, on the run's own test episodes
+    (``checkpoint_test.py``: ``<run>/checkpoint_test.csv``); its policy under the safety
+    protocol; and for the neutral Q2F-Opt the acting-time table under every distortion
+    (:func:`acting_risks`). The safety and acting ones write the csvs that the safety /
     acting job of the seed would, so that those jobs find them done and need no model: an
     ``--out`` copied without its models (26 MB each) to another machine resumes there."""
     safety = safety_job(cfg, seed)  # the seed's job, for this one policy
@@ -496,11 +506,23 @@ def follow_ups(cfg: Config, key: str, seed: int, folder: Path) -> list[dict[str,
             "folder": os.path.relpath(safety.folder, folder),
             "policies": [key],
             "models": {key: os.path.relpath(model_path(cfg, key, seed), safety.folder)},
-        }
+        },
     ]
     if key == "q2f":
         acting = acting_job(cfg, seed)
         then.append({**acting.spec, "folder": os.path.relpath(acting.folder, folder)})
+    then.append(
+        {
+            "kind": "checkpoints",
+            "folder": ".",
+            "run": slug(key),
+            "argv": [
+                *("--seed", str(seed), "--env", ENV_ID, "--obs-mode", cfg.obs_mode),
+                *("--image-size", str(cfg.image_size), "--episodes", str(cfg.test_episodes)),
+                *("--ensemble", str(snapshot_from(cfg))),
+            ],
+        }
+    )
     return then
 
 
@@ -1146,8 +1168,18 @@ def work_record(spec: dict[str, Any]) -> None:
     _write_text(Path("dataset.json"), json.dumps(about, indent=1) + "\n")
 
 
+def work_checkpoints(spec: dict[str, Any]) -> None:
+    """checkpoint_test.py on a run that just ended: each checkpoint, then the snapshot
+    ensemble (a row of ``<run>/checkpoint_test.csv``; rows already there are kept)."""
+    try:
+        _run_tool(CHECKPOINT_TEST, [spec["run"], *spec["argv"]])
+    except SystemExit as exc:  # the follow-ups after it still run (work_train)
+        raise RuntimeError(f"checkpoint_test.py ended with status {exc.code}") from None
+
+
 WORK = {
     "train": work_train,
+    "checkpoints": work_checkpoints,
     "batch_rl": work_batch,
     "acting": work_acting,
     "safety": work_safety,
@@ -1342,22 +1374,54 @@ def table_variants(out: Path, runs: dict[str, list[dict[str, Any]]]) -> str | No
         CI_NOTE,
         "",
         "| method | seeds | test success | 95% CI (t) | median | best-eval checkpoint | "
-        "scripted, same episodes | paper, sim: success ± std (median) | paper, real robot |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "snapshot ensemble | scripted, same episodes | paper, sim: success ± std (median) | "
+        "paper, real robot |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    train = saved_settings(out).get("train", {})
+    start = snapshot_from(
+        Config(
+            "plot", out, timesteps=train.get("timesteps", 0), eval_freq=train.get("eval_freq", 0)
+        )
+    )
     for k in keys:
         rows = runs[k]
         s = Stat([_float(r["test_success"]) for r in rows])
         best = Stat([_float(r["test_success_best"]) for r in rows])
+        snapshot = Stat([v for r in rows if (v := snapshot_success(out, k, r, start)) is not None])
         scripted = Stat([_float(r["scripted"]) for r in rows])
         paper = PAPER_SIM.get(k)
         paper_text = f"{paper[0]:.3f} ± {paper[1]:.3f} ({paper[2]:.3f})" if paper else "—"
         real = f"{PAPER_REAL[k]:.3f}" if k in PAPER_REAL else "—"
         lines.append(
             f"| {label(k)} | {s.n} | {s.pm()} | {s.ci()} | {_num(s.median)} | {best.pm()} | "
-            f"{scripted.pm()} | {paper_text} | {real} |"
+            f"{snapshot.pm()} | {scripted.pm()} | {paper_text} | {real} |"
         )
+    lines += [
+        "",
+        "*Snapshot ensemble*: the run's checkpoints from a fifth of the run on acting as one "
+        "policy on the mean of their scores ψ, on the same test episodes (`checkpoint_test.py "
+        "--ensemble`; `q2opt ensemble` saves it as one model; "
+        "docs/results.md 1ab). Not in the paper.",
+    ]
     return "\n".join(lines)
+
+
+def snapshot_success(out: Path, key: str, row: dict[str, Any], start: int) -> float | None:
+    """The test success of a run's snapshot ensemble from checkpoint ``start`` on: the row
+    ``ensemble_<start>-<last>`` of its ``checkpoint_test.csv`` with the latest last checkpoint
+    (rows of other starts are probes by hand); None when it has none."""
+    seed = int(_float(row["seed"]))
+    path = out / "train" / slug(key) / f"seed{seed}" / str(row["run"]) / "checkpoint_test.csv"
+    if not path.is_file():
+        return None
+    found: dict[int, float] = {}
+    with path.open(newline="") as f:
+        for scored in csv.DictReader(f):
+            match = re.fullmatch(rf"ensemble_{start}-(\d+)", scored["checkpoint"])
+            if match:
+                found[int(match[1])] = _float(scored["test_success"])
+    return found[max(found)] if found else None
 
 
 def _risk_of(key: str) -> str:

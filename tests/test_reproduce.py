@@ -8,6 +8,7 @@ xdist group so that the pipeline runs once. The rest are plain unit tests of the
 
 from __future__ import annotations
 
+import csv
 import importlib.util
 import json
 import os
@@ -112,6 +113,16 @@ def test_quick_tables_hold_the_expected_rows_and_columns(pipeline):
     assert [r[1] for r in rows] == ["2", "2"]
     assert rows[0][-2] == "0.903 ± 0.005 (0.903)"  # paper, Table sim_success
     assert rows[1][-1] == "0.820"  # paper, Table real_results
+    # each run scored its checkpoints (30, 60 env steps), its final model and the snapshot
+    # ensemble of those from a fifth of the run on, as soon as it ended (follow_ups)
+    for run in ("qtopt", "q2f"):
+        for seed in (0, 1):
+            folder = out / "train" / run / f"seed{seed}" / run
+            with (folder / "checkpoint_test.csv").open(newline="") as f:
+                scored = [r["checkpoint"] for r in csv.DictReader(f)]
+            assert scored == ["30", "60", "final", "ensemble_30-60"], scored
+    assert "| snapshot ensemble |" in header and "*Snapshot ensemble*: the run" in header
+    assert all("±" in r[6] for r in rows), rows  # two seeds each: mean ± std
 
     rows = _table_rows(tables / "risk.md")
     assert [r[0] for r in rows] == ["Q2F-Opt (neutral)", "Q2F-Opt CVaR(0.4)"]
@@ -711,3 +722,29 @@ def test_adopt_joins_a_run_made_by_hand_with_the_same_settings(tmp_path, capsys)
     code, _, err = _run(capsys, ["adopt", str(tmp_path / "nothing"), "--out", str(out)])
     assert code == 2 and "no results.json" in err
     assert sorted(p.name for p in (out / "train").glob("*/seed*")) == ["seed3"]
+
+
+def test_the_snapshot_ensemble_starts_at_the_first_checkpoint_from_a_fifth_of_the_run():
+    def cfg(timesteps, eval_freq):
+        return reproduce.Config("variants", Path("."), timesteps=timesteps, eval_freq=eval_freq)
+
+    assert reproduce.checkpoint_freq(cfg(50_000, 2500)) == 5000
+    assert reproduce.snapshot_from(cfg(50_000, 2500)) == 10_000  # docs/results.md 1ab's
+    assert reproduce.snapshot_from(cfg(60, 30)) == 30  # --quick: checkpoints 30, 60
+    assert reproduce.snapshot_from(cfg(20_000, 0)) == 4000
+    assert reproduce.snapshot_from(cfg(12_000, 2500)) == 2500  # a fifth: 2400, the next is 2500
+
+
+def test_the_variants_table_reads_each_runs_ensemble_from_a_fifth_of_the_run(tmp_path):
+    row = {"seed": "1", "run": "q2r"}
+    assert reproduce.snapshot_success(tmp_path, "q2r", row, 10_000) is None  # no csv
+    folder = tmp_path / "train" / "q2r" / "seed1" / "q2r"
+    folder.mkdir(parents=True)
+    lines = ["checkpoint,env_steps,test_success", "10000,10000,0.4", "final,,0.5"]
+    lines += ["ensemble_5000-15000,,0.6"]  # a probe by hand: another start
+    (folder / "checkpoint_test.csv").write_text("\n".join(lines) + "\n")
+    assert reproduce.snapshot_success(tmp_path, "q2r", row, 10_000) is None  # not scored yet
+    lines += ["ensemble_10000-50000,,0.73", "ensemble_10000-20000,,0.65"]
+    (folder / "checkpoint_test.csv").write_text("\n".join(lines) + "\n")
+    assert reproduce.snapshot_success(tmp_path, "q2r", row, 10_000) == 0.73  # the longest
+    assert reproduce.snapshot_success(tmp_path, "q2r", row, 5000) == 0.6
