@@ -164,8 +164,8 @@ def plot(csv_path: Path, png_path: Path, eval_csv: Path | None, title: str) -> N
     import matplotlib.pyplot as plt
 
     with csv_path.open(newline="") as f:
-        rows = [r for r in csv.DictReader(f) if r["env_steps"]]
-    rows.sort(key=lambda r: int(r["env_steps"]))
+        every = list(csv.DictReader(f))
+    rows = sorted((r for r in every if r["env_steps"]), key=lambda r: int(r["env_steps"]))
     xs = np.array([int(r["env_steps"]) for r in rows])
     ps = np.array([float(r["test_success"]) for r in rows])
     se = np.sqrt(ps * (1 - ps) / np.array([int(r["episodes"]) for r in rows]))
@@ -184,6 +184,18 @@ def plot(csv_path: Path, png_path: Path, eval_csv: Path | None, title: str) -> N
             color="gray",
             label="evaluations, 20 train-object episodes",
         )
+    for (kind, first, last), value in combined_rows(every).items():
+        ls, color, what = _COMBINED_STYLE[kind]
+        ax.plot([first, last], [value, value], ls=ls, lw=2.5, color=color, alpha=0.8)
+        ax.annotate(
+            f"{what} {first // 1000}k–{last // 1000}k: {value:.2f}",
+            (last, value),
+            xytext=(-4, 4),
+            textcoords="offset points",
+            ha="right",
+            fontsize=7,
+            color=color,
+        )
     ax.set_xlabel("environment steps")
     ax.set_ylabel("grasp success rate")
     ax.set_ylim(-0.02, 1.02)
@@ -193,6 +205,24 @@ def plot(csv_path: Path, png_path: Path, eval_csv: Path | None, title: str) -> N
     fig.tight_layout()
     fig.savefig(png_path)
     plt.close(fig)
+
+
+#: how the plot draws a combined row: line style, colour, name
+_COMBINED_STYLE = {
+    "average": ("--", "tab:green", "weight average"),
+    "ensemble": ("-", "tab:red", "ensemble (mean ψ)"),
+}
+
+
+def combined_rows(rows: list[dict]) -> dict[tuple[str, int, int], float]:
+    """The ``average_A-B`` / ``ensemble_A-B`` rows' test success by (kind, A, B)."""
+    found = {}
+    for row in rows:
+        kind, _, span = row["checkpoint"].partition("_")
+        first, _, last = span.partition("-")
+        if kind in ("average", "ensemble") and first.isdigit() and last.isdigit():
+            found[kind, int(first), int(last)] = float(row["test_success"])
+    return found
 
 
 def score_combined(kind: str, start: int, args: argparse.Namespace, env, csv_path: Path) -> int:

@@ -67,6 +67,10 @@ def test_each_checkpoint_is_scored_once_on_the_same_episodes(tmp_path, fast):
     )
     assert checkpoint_test.main([*argv, "--plot-only", "--plot", str(tmp_path / "c.png")]) == 0
     assert (tmp_path / "c.png").stat().st_size > 0
+    rows = [{"checkpoint": c, "test_success": v} for c, v in (("7", "0.5"), ("final", "0.4"))]
+    rows += [{"checkpoint": "ensemble_5-9", "test_success": "0.7"}]
+    rows += [{"checkpoint": "average_7-9", "test_success": "0.45"}]
+    assert checkpoint_test.combined_rows(rows) == {("ensemble", 5, 9): 0.7, ("average", 7, 9): 0.45}
 
 
 def test_bad_input_is_one_line(tmp_path, capsys):
