@@ -11,6 +11,7 @@ Subcommands::
     q2opt train --pretrain ID [--pretrain-steps 1000] ...   (online, the replay starting with ID)
     q2opt train --pretrain-episodes 0 ...   (BinGrasp without the recipe's warm start)
     q2opt eval MODEL.zip --episodes N [--protocol without-replacement] [--object-split test]
+    q2opt train ... --checkpoint-freq 5000 --snapshot-from 10000   (also DIR/ensemble.zip, scored)
     q2opt ensemble RUN/checkpoints --from 10000 --out ensemble.zip   (or MODEL.zip MODEL.zip ...)
     q2opt collect --env BinGrasp-v1 --image-size 64 --policy scripted|oracle|random|MODEL.zip \\
                   [--epsilon 0.2] [--random-binary-probs 0.5 0.05] --episodes N
@@ -237,6 +238,7 @@ def _header(command: str, args: argparse.Namespace, *names: str, **values: Any) 
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    _check_snapshot(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.dataset:
@@ -327,7 +329,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                 args.timesteps, every=PROGRESS_STEPS, every_s=PROGRESS_SECONDS, write=write
             )
         )
-    t0 = time.time()
+    t0 = time.time()  # checkpoints saved from here on are this run's
     if run is not None:  # its bar or lines: env and gradient steps/s, samples/insert, lags
         model = run.learn(
             args.timesteps,
@@ -347,13 +349,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     )
 
     seed = args.seed + 20_000  # the final episodes: the model's and the scripted policy's
-    episodes = evaluate(
-        model,
-        eval_env,
-        args.final_episodes,
-        seed,
-        on_episode=_episode_log(args, "q2opt final eval", args.final_episodes),
-    )
+    episodes = _final_eval(args, model, eval_env, seed, "q2opt final eval")
     final = success_rate(episodes)
     rows.add_row(final, sum(ep.total_reward for ep in episodes) / len(episodes), len(episodes))
     scripted = scripted_success(
@@ -377,8 +373,87 @@ def cmd_train(args: argparse.Namespace) -> int:
     _print_regrasp(episodes)
     if scripted is not None:
         print(f"scripted exploration policy on the same episodes: {scripted:.3f}")
+    if args.snapshot_from is not None:
+        _snapshot_ensemble(args, out, model, t0, env_kwargs, seed)
     print(f"model: {model_path}\neval csv: {out / 'eval.csv'}\nplot: {out / 'learning_curve.png'}")
     return 0
+
+
+def _final_eval(
+    args: argparse.Namespace, model: Any, env: gym.Env, seed: int, what: str
+) -> list[Episode]:
+    """The ``--final-episodes`` episodes of ``model`` from reset seed ``seed``, their progress
+    lines headed ``what``."""
+    return evaluate(
+        model,
+        env,
+        args.final_episodes,
+        seed,
+        on_episode=_episode_log(args, what, args.final_episodes),
+    )
+
+
+def _check_snapshot(args: argparse.Namespace) -> None:
+    """``--snapshot-from`` refused before any work where the run cannot give it two models."""
+    if args.snapshot_from is None:
+        return
+    if args.dataset or args.snapshot_from < 0:
+        raise CliError(
+            "--snapshot-from takes an online run's checkpoints, from >= 0 env steps"
+            + (" (not --dataset)" if args.dataset else f", got {args.snapshot_from}")
+        )
+    n = len(_snapshot_steps(args.snapshot_from, args.checkpoint_freq, args.timesteps))
+    if n < 2:
+        raise CliError(
+            f"--snapshot-from {args.snapshot_from}: {n} model(s) from there on with "
+            f"--checkpoint-freq {args.checkpoint_freq} and --timesteps {args.timesteps}, "
+            "at least two are needed"
+        )
+
+
+def _snapshot_steps(start: int, freq: int, timesteps: int) -> list[int]:
+    """The env steps of a run's models from ``start`` on: its checkpoints every ``freq`` env
+    steps, and its final model where that is not one of them."""
+    steps = list(range(freq * -(-start // freq), timesteps + 1, freq))
+    if timesteps >= start and (not steps or steps[-1] != timesteps):
+        steps.append(timesteps)
+    return steps
+
+
+def _snapshot_ensemble(
+    args: argparse.Namespace,
+    out: Path,
+    model: Q2Opt,
+    started: float,
+    env_kwargs: dict[str, Any],
+    seed: int,
+) -> None:
+    """``--snapshot-from N``: the run's checkpoints from N env steps on (and its final model
+    where no checkpoint was saved at the end) saved as ``ensemble.zip`` (``q2opt ensemble``),
+    then scored on the final episodes. A run whose checkpoints are missing says so and
+    keeps its model."""
+    from sb3_q2opt.ensemble import checkpoint_files, ensemble_of
+
+    found = checkpoint_files(out / "checkpoints", args.snapshot_from, prefix="q2opt")
+    ours = [(n, p) for n, p in found if n <= model.num_timesteps and p.stat().st_mtime >= started]
+    paths = [p for _, p in ours]
+    if not ours or ours[-1][0] < model.num_timesteps:
+        paths.append(out / "model.zip")
+    if len(paths) < 2:
+        print(f"snapshot ensemble: {len(paths)} model(s) of this run from {args.snapshot_from} on")
+        return
+    ensemble = ensemble_of(paths, device=args.device)
+    setattr(ensemble, ENV_INFO_KEY, {"id": args.env, "kwargs": env_kwargs})
+    ensemble.save(out / "ensemble.zip", include=[ENV_INFO_KEY])
+    eval_env = _make_env(args.env, env_kwargs)
+    try:
+        episodes = _final_eval(args, ensemble, eval_env, seed, "q2opt snapshot ensemble")
+    finally:
+        eval_env.close()
+    print(
+        f"snapshot ensemble of {len(paths)} models from {args.snapshot_from} env steps on, "
+        f"the same episodes: {result_line(episodes)}\nensemble: {out / 'ensemble.zip'}"
+    )
 
 
 def _print_regrasp(episodes: list[Episode]) -> None:
@@ -634,11 +709,14 @@ def cmd_ensemble(args: argparse.Namespace) -> int:
     paths: list[Path] = []
     for given in map(Path, args.models):
         if given.is_dir():
-            found = [path for _, path in checkpoint_files(given, start=args.start)]
+            try:
+                found = [path for _, path in checkpoint_files(given, args.start, args.prefix)]
+            except ValueError as exc:
+                raise CliError(f"{exc} with --prefix") from exc
             if not found:
                 raise CliError(
-                    f"{given} holds no checkpoint (rl_model_<steps>_steps.zip) "
-                    f"from {args.start} env steps on"
+                    f"{given} holds no checkpoint ({args.prefix or '<prefix>'}_<steps>_steps.zip)"
+                    f" from {args.start} env steps on"
                 )
             paths.extend(found)
         elif given.is_file():
@@ -786,6 +864,14 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--eval-episodes", type=positive_int, default=MAIN_JOB["eval_episodes"])
     t.add_argument("--final-episodes", type=positive_int, default=50)
     t.add_argument("--checkpoint-freq", type=positive_int, default=10_000)
+    t.add_argument(
+        "--snapshot-from",
+        type=int,
+        default=None,
+        metavar="N",
+        help="also save the checkpoints from N env steps on as one model acting on their mean "
+        "score (ensemble.zip, as q2opt ensemble does) and score it on the final episodes",
+    )
     t.add_argument("--out", default=MAIN_JOB["out"])
     t.add_argument("--dataset", default=None, help="train offline from this Minari dataset id")
     t.add_argument("--gradient-steps", type=positive_int, default=1000)
@@ -840,8 +926,13 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument(
         "models",
         nargs="+",
-        help="MODEL.zip files and/or folders of SB3 checkpoints (rl_model_<steps>_steps.zip), "
-        "taken in env-step order",
+        help="MODEL.zip files and/or folders of SB3 checkpoints (<prefix>_<steps>_steps.zip: "
+        "q2opt train's q2opt_..., SB3's rl_model_...), taken in env-step order",
+    )
+    n.add_argument(
+        "--prefix",
+        default=None,
+        help="folders: the checkpoints' name prefix (default: the one the folder holds)",
     )
     n.add_argument(
         "--from",

@@ -107,17 +107,27 @@ def member(critic: nn.Module, k: int) -> nn.Module:
 
 
 def checkpoint_files(
-    folder: str | Path, start: int = 0, prefix: str = "rl_model"
+    folder: str | Path, start: int = 0, prefix: str | None = None
 ) -> list[tuple[int, Path]]:
     """(env steps, path) of the models SB3's ``CheckpointCallback`` saved in ``folder``
     (``<prefix>_<steps>_steps.zip``; its replay buffers are left out), from ``start`` env steps
-    on, in order of env steps."""
-    found = []
-    for path in Path(folder).glob(f"{prefix}_*_steps.zip"):
+    on, in order of env steps.
+
+    :param prefix: the callback's ``name_prefix`` (SB3's default ``rl_model``, ``q2opt train``'s
+        ``q2opt``); None: whichever the folder holds
+    :raises ValueError: ``prefix=None`` and checkpoints of more than one prefix in ``folder``
+    """
+    found: dict[str, list[tuple[int, Path]]] = {}
+    for path in Path(folder).glob("*_steps.zip"):
         match = _CHECKPOINT.match(path.name)
-        if match and match["prefix"] == prefix and int(match["steps"]) >= start:
-            found.append((int(match["steps"]), path))
-    return sorted(found)
+        if match and prefix in (None, match["prefix"]) and int(match["steps"]) >= start:
+            found.setdefault(match["prefix"], []).append((int(match["steps"]), path))
+    if len(found) > 1:
+        raise ValueError(
+            f"{folder} holds checkpoints of several runs (prefixes {', '.join(sorted(found))}): "
+            "name one"
+        )
+    return sorted(next(iter(found.values()), []))
 
 
 def ensemble_of(paths: Sequence[str | Path], device: th.device | str = "auto") -> Q2Opt:

@@ -498,3 +498,33 @@ def test_train_and_eval_a_critic_ensemble_on_another_env(tmp_path, capsys):
     capsys.readouterr()
     assert cli.main(["eval", str(out / "model.zip"), "--episodes", "1", "--no-progress"]) == 0
     assert "mean return" in capsys.readouterr().out
+
+
+def test_train_saves_its_snapshot_ensemble_and_refuses_one_it_cannot_make(tmp_path, capsys):
+    from sb3_q2opt import Q2Opt
+
+    out = tmp_path / "pendulum"
+    stale = out / "checkpoints" / "q2opt_25_steps.zip"  # an earlier run's, in the same --out
+    stale.parent.mkdir(parents=True)
+    stale.write_text("not this run's")
+    os.utime(stale, (0, 0))
+    argv = ["train", "--env", "Pendulum-v1", "--variant", "q2r", "--timesteps", "30"]
+    argv += ["--eval-freq", "30", "--eval-episodes", "1", "--final-episodes", "1", "--set"]
+    argv += ["learning_starts=10", "exploration_steps=10", "exploration_policy=random"]
+    argv += ["--checkpoint-freq", "10", "--out", str(out), "--no-progress"]
+    assert cli.main([*argv, "--snapshot-from", "10"]) == 0
+    printed = capsys.readouterr().out
+    assert "snapshot ensemble of 3 models from 10 env steps on, the same episodes:" in printed
+    ensemble = Q2Opt.load(out / "ensemble.zip")
+    assert ensemble.policy.n_critics == 3 and ensemble.num_timesteps == 30  # 10, 20, 30
+    assert cli.main(["eval", str(out / "ensemble.zip"), "--episodes", "1", "--no-progress"]) == 0
+    assert "mean return" in capsys.readouterr().out  # the env it was trained on, from the model
+
+    for extra, message in (
+        (["--snapshot-from", "30"], "--snapshot-from 30: 1 model(s) from there on"),
+        (["--snapshot-from", "-1"], "from >= 0 env steps, got -1"),
+        (["--snapshot-from", "10", "--dataset", "x/y-v0"], "(not --dataset)"),
+    ):
+        assert cli.main([*argv, *extra]) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err

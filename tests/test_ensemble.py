@@ -238,12 +238,17 @@ def test_checkpoint_files_are_sb3_checkpoints_in_env_step_order(tmp_path):
         "rl_model_x_steps.zip",  # not SB3's name
     ):
         (tmp_path / name).write_text("")
-    assert [n for n, _ in checkpoint_files(tmp_path)] == [2500, 5000, 10000]
-    assert checkpoint_files(tmp_path, start=5000) == [
+    assert checkpoint_files(tmp_path, start=5000, prefix="rl_model") == [
         (5000, tmp_path / "rl_model_5000_steps.zip"),
         (10000, tmp_path / "rl_model_10000_steps.zip"),
     ]
+    with pytest.raises(ValueError, match="several runs \\(prefixes other, rl_model\\)"):
+        checkpoint_files(tmp_path)  # which run's? say so
+    assert [n for n, _ in checkpoint_files(tmp_path, prefix="rl_model")] == [2500, 5000, 10000]
     assert [n for n, _ in checkpoint_files(tmp_path, prefix="other")] == [7]
+    (tmp_path / "other_7_steps.zip").unlink()
+    assert [n for n, _ in checkpoint_files(tmp_path)] == [2500, 5000, 10000]  # the one run's
+    assert checkpoint_files(tmp_path / "missing") == []
 
 
 def test_the_ensemble_command_saves_a_model_that_eval_takes(reach_env, tmp_path, capsys):
@@ -265,7 +270,8 @@ def test_the_ensemble_command_saves_a_model_that_eval_takes(reach_env, tmp_path,
 
     first = run / "rl_model_5_steps.zip"
     bad = [
-        ([str(run), "--from", "10"], "holds no checkpoint (rl_model_<steps>_steps.zip) from 10"),
+        ([str(run), "--from", "10"], "holds no checkpoint (<prefix>_<steps>_steps.zip) from 10"),
+        ([str(run), "--prefix", "q2opt"], "holds no checkpoint (q2opt_<steps>_steps.zip) from 0"),
         ([str(tmp_path / "none.zip"), str(first)], "no such model file or checkpoint folder"),
         ([str(run), "--out", str(first)], "is one of the models it is built from"),
         ([str(first)], "at least two saved models, got 1"),
