@@ -733,7 +733,8 @@ def cmd_ensemble(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from exc
     except Exception as exc:  # noqa: BLE001 - a damaged or foreign zip: say so in one line
-        raise CliError(f"cannot build the ensemble: {exc}") from exc
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise CliError(f"cannot build the ensemble: {first}") from exc
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)
     names = paths[0].name if len(paths) == 1 else f"{paths[0].name} ... {paths[-1].name}"
@@ -939,6 +940,7 @@ def build_parser() -> argparse.ArgumentParser:
         dest="start",
         type=int,
         default=0,
+        metavar="N",
         help="folders: only checkpoints from this many env steps on (default %(default)s)",
     )
     n.add_argument("--out", required=True, help="where to save the ensemble (.zip)")

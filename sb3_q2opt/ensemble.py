@@ -142,7 +142,8 @@ def ensemble_of(paths: Sequence[str | Path], device: th.device | str = "auto") -
 
     :param paths: at least two saved models of one variant, spaces and network
     :param device: where the result lives (the saved models are read on the CPU)
-    :raises ValueError: fewer than two paths; models of another variant, number of outputs,
+    :raises ValueError: fewer than two paths; a file that does not load; models of another
+        variant, number of outputs,
         action shape, observation or action space, acting critic (``CEMConfig.acting_critic``)
         or network than ``paths[-1]``
     """
@@ -151,8 +152,8 @@ def ensemble_of(paths: Sequence[str | Path], device: th.device | str = "auto") -
     paths = [Path(p) for p in paths]
     if len(paths) < 2:
         raise ValueError(f"an ensemble needs at least two saved models, got {len(paths)}")
-    models = [Q2Opt.load(path, device="cpu") for path in paths[:-1]]
-    base = Q2Opt.load(paths[-1], device=device)
+    models = [_load(Q2Opt, path, "cpu") for path in paths[:-1]]
+    base = _load(Q2Opt, paths[-1], device)
     sources: list[tuple[Path, dict[str, nn.Module]]] = []
     for path, model in zip(paths, [*models, base], strict=True):
         _check_joins(path, model, paths[-1], base)
@@ -175,6 +176,15 @@ def ensemble_of(paths: Sequence[str | Path], device: th.device | str = "auto") -
                     f"{path.name} has another network than {paths[-1].name} ({name})"
                 ) from None
     return base
+
+
+def _load(cls: type[Q2Opt], path: Path, device: th.device | str) -> Q2Opt:
+    """``cls.load``, its failure one line that names the file."""
+    try:
+        return cls.load(path, device=device)
+    except Exception as exc:  # noqa: BLE001 - a missing, damaged or foreign file
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise ValueError(f"cannot load {path}: {first.removeprefix('Error: ')}") from None
 
 
 def _check_joins(path: Path, model: Q2Opt, base_path: Path, base: Q2Opt) -> None:

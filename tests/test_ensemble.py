@@ -215,8 +215,12 @@ def test_models_that_cannot_join_one_ensemble_are_refused_in_one_line(reach_env,
     wide = tmp_path / "wide.zip"
     _model(reach_env(max_steps=2, image=8), n_critics=1).save(wide)
     _, big = _saved(env, tmp_path, "big.zip", policy_kwargs={"net_arch": [32]})
+    junk = tmp_path / "junk.zip"
+    junk.write_text("not a model")
     cases = [
         ([q2f], "at least two saved models, got 1"),
+        ([junk, q2f], "cannot load .*junk.zip: the file .*junk.zip wasn't a zip-file"),
+        ([q2f, tmp_path / "none.zip"], "cannot load .*none.zip: "),
         ([qtopt, q2f], "cannot join an ensemble with one another"),
         ([online, q2f], "acts with acting_critic='online', q2f.zip with 'average'"),
         ([wide, q2f], "wide.zip has another observation space than q2f.zip"),
