@@ -1001,7 +1001,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
-    args.threads = getattr(args, "threads", None) or default_threads()
+    args.threads = args.threads or default_threads()
     _set_threads(args.threads)
     try:
         return int(args.func(args) or 0)
