@@ -65,6 +65,7 @@ from q2opt.evaluation import (
     scripted_success,
     success_rate,
 )
+from q2opt.cli import ENV_INFO_KEY
 from q2opt.recipe import parse_settings
 from sb3_q2opt import Q2Opt
 
@@ -215,6 +216,8 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
     else:
         model, pretrained, train_s_before, eval_rows = _resume(run_dir, env, point)
         model.set_logger(configure(str(run_dir / "logs"), ["csv"]))
+    # the env it learns on, saved in every checkpoint: `q2opt eval` / `q2opt ensemble` read it
+    setattr(model, ENV_INFO_KEY, {"id": args.env, "kwargs": train_kwargs})
     keep_best = KeepBestSuccess(run_dir / "best_model.zip")
     keep_best.best = max((r["success_rate"] for r in eval_rows), default=-1.0)
     rows = EvalCsvCallback(

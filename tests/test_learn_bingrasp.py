@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import grasp_gym  # noqa: F401  (BinGrasp-v1 for the tests that record a dataset)
+from q2opt.cli import main
 from sb3_q2opt import Q2Opt
 
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "learn_bingrasp.py"
@@ -24,7 +25,9 @@ def _run(*argv: str) -> subprocess.CompletedProcess:
     )
 
 
-def test_a_run_shorter_than_one_evaluation_still_writes_its_table_plot_and_checkpoints(tmp_path):
+def test_a_run_shorter_than_one_evaluation_still_writes_its_table_plot_and_checkpoints(
+    tmp_path, capsys
+):
     out = tmp_path / "run"
     argv = ["--eval-freq", "1000", "--checkpoint-freq", "20", "--keep-replay", "--out", str(out)]
     proc = _run(*argv, *TINY)
@@ -35,6 +38,14 @@ def test_a_run_shorter_than_one_evaluation_still_writes_its_table_plot_and_check
     assert saved == ["rl_model_20_steps.zip", "rl_model_40_steps.zip"]
     model = Q2Opt.load(out / "qtopt" / "checkpoints" / "rl_model_40_steps.zip")
     assert model.num_timesteps == 40
+    # each checkpoint names the env it learned on, as `q2opt train`'s do: `q2opt eval` needs no
+    # --env / --image-size / --obs-mode for it
+    assert model.q2opt_env["id"] == "BinGrasp-v1"
+    assert model.q2opt_env["kwargs"]["image_size"] == 40
+    assert model.q2opt_env["kwargs"]["object_split"] == "train"
+    assert main(["eval", str(out / "qtopt" / "checkpoints" / "rl_model_40_steps.zip"),
+                 "--episodes", "1", "--object-split", "test", "--threads", "1"]) == 0  # fmt: skip
+    assert "image_size': 40" in capsys.readouterr().out
     # --keep-replay: what the critic was trained on, every transition of the run
     model.load_replay_buffer(out / "qtopt" / "replay_buffer.pkl")
     assert model.replay_buffer.size() == 40
