@@ -32,6 +32,12 @@ its own weights, and CEM maximises the mean of their scores ψ (QT-Opt: the mean
 probability), the row ``ensemble_<first>-<last>``. A snapshot ensemble (Huang et al. 2017,
 "Snapshot Ensembles: Train 1, Get M for Free") at acting time only: it averages the critics'
 judgements rather than their weights, so it does not need them to lie in one basin.
+``--every STEPS`` takes only the checkpoints at multiples of STEPS (the row
+``ensemble_<first>-<last>_every<STEPS>``): what a run saving every STEPS env steps would have
+kept, from a run that saved more often (docs/results.md 1ad):
+
+    python benchmarks/checkpoint_test.py runs/repro/train/q2r/seed0/q2r --seed 0 \
+        --ensemble 10000 --every 10000
 """
 
 from __future__ import annotations
@@ -229,7 +235,9 @@ def score_combined(kind: str, start: int, args: argparse.Namespace, env, csv_pat
     """Score the weight average (``kind="average"``) or the ensemble (``"ensemble"``) of the
     run's checkpoints from env step ``start`` on as one more row, unless it has one; 0, or 2
     with one line on stderr when there is nothing to combine."""
+    every = args.every or 1
     later = [(n, p) for _, n, p in checkpoints(args.run) if n is not None and n >= start]
+    later = [(n, p) for n, p in later if n % every == 0]
     if len(later) < 2:
         print(
             f"--{kind} {start}: {len(later)} checkpoint(s) from there on, "
@@ -237,7 +245,7 @@ def score_combined(kind: str, start: int, args: argparse.Namespace, env, csv_pat
             file=sys.stderr,
         )
         return 2
-    label = f"{kind}_{later[0][0]}-{later[-1][0]}"
+    label = f"{kind}_{later[0][0]}-{later[-1][0]}" + (f"_every{every}" if args.every else "")
     if label in scored(csv_path):
         return 0
     build = averaged_model if kind == "average" else ensemble_model
@@ -285,6 +293,13 @@ def main(argv: list[str] | None = None) -> int:
         metavar="FROM",
         help="also score the ensemble (mean ψ) of the checkpoints from FROM env steps on",
     )
+    parser.add_argument(
+        "--every",
+        type=int,
+        metavar="STEPS",
+        help="with --average / --ensemble: only the checkpoints at multiples of STEPS env steps "
+        "(what a run saving every STEPS would have kept); the row gets _every<STEPS>",
+    )
     parser.add_argument("--plot", type=Path, metavar="PNG", help="draw the csv's rows into PNG")
     parser.add_argument("--title", help="the plot's title (default: the run folder and seed)")
     parser.add_argument(
@@ -304,6 +319,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"no such run folder: {args.run}")
     if args.episodes < 1:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    if args.every is not None and args.every < 1:
+        parser.error(f"--every must be >= 1 env steps, got {args.every}")
+    if args.every is not None and args.average is None and args.ensemble is None:
+        parser.error("--every needs --average FROM or --ensemble FROM")
     for flag in ("average", "ensemble"):
         if getattr(args, flag) is not None and getattr(args, flag) < 0:
             parser.error(f"--{flag} must be >= 0 env steps, got {getattr(args, flag)}")

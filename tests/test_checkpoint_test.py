@@ -221,3 +221,21 @@ def test_the_ensemble_is_scored_as_one_more_row_and_refuses_a_foreign_member(
     with pytest.raises(SystemExit):
         checkpoint_test.main([*argv[:-1], "-1"])
     assert "--ensemble must be >= 0 env steps" in capsys.readouterr().err
+
+    # --every: only the checkpoints at multiples of it (5 and 9 are not multiples of 2)
+    for steps in (6, 8):
+        Q2Opt.load(run / "checkpoints" / "rl_model_5_steps.zip").save(
+            run / "checkpoints" / f"rl_model_{steps}_steps.zip"
+        )
+    assert checkpoint_test.main([*argv, "--every", "2"]) == 0
+    with (run / "checkpoint_test.csv").open(newline="") as f:
+        labels = [r["checkpoint"] for r in csv.DictReader(f)]
+    assert labels[-1] == "ensemble_6-8_every2"
+    assert "ensemble_6-8_every2: the mean of 2 checkpoints' scores ψ" in capsys.readouterr().out
+    assert checkpoint_test.combined_rows([{"checkpoint": labels[-1], "test_success": "1"}]) == {}
+    with pytest.raises(SystemExit):
+        checkpoint_test.main([*argv, "--every", "0"])
+    assert "--every must be >= 1 env steps, got 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        checkpoint_test.main([*argv[:-2], "--every", "2"])
+    assert "--every needs --average FROM or --ensemble FROM" in capsys.readouterr().err
