@@ -4,7 +4,10 @@ Builds three Minari datasets on the *train* objects:
 
 1. ``online``: every transition of an online QT-Opt run (``Q2Opt(variant="qtopt")`` trained for
    ``--online-steps`` env steps, scripted exploration first, then epsilon-greedy CEM), exported
-   with ``sb3_q2opt.datasets.export_replay_buffer``;
+   with ``sb3_q2opt.datasets.export_replay_buffer``. ``--online-run DIR`` takes a finished run's
+   replay instead: a ``learn_bingrasp.py --keep-replay`` folder (``DIR/model.zip`` and
+   ``DIR/replay_buffer.pkl``), such as experiment 1's QT-Opt run of the same seed
+   (``benchmarks/reproduce.py batch_rl`` does this), and no online run is trained here;
 2. ``scripted``: the scripted exploration policy (``collect(policy="scripted")``; paper: 46%);
 3. ``oracle``: the privileged near-optimal :class:`grasp_gym.policies.OracleGraspPolicy`
    (paper: 89%), ``collect(policy="oracle")``, which binds it to collect's own env.
@@ -56,6 +59,7 @@ DATA_SETTINGS = (
     "episodes",
     "oracle_epsilon",
     "online_steps",
+    "online_run",
     "exploration_steps",
     "learning_starts",
     "train_freq",
@@ -169,6 +173,43 @@ def build_online(args: argparse.Namespace, data_path: Path) -> tuple[Any, float]
     model.save(models / "online_qtopt.zip")
     saved.write_text(json.dumps({"success": success}))
     env.close()
+    return dataset, success
+
+
+def adopt_online(args: argparse.Namespace, data_path: Path) -> tuple[Any, float]:
+    """``--online-run DIR``: export a finished online run's replay (``DIR/replay_buffer.pkl``)
+    as the online dataset and score its model (``DIR/model.zip``) on this run's test episodes;
+    return both. Reused when an earlier call made them from the same run."""
+    run = Path(args.online_run)
+    saved = Path(args.out) / "models" / "online_qtopt.json"
+    if saved.is_file() and json.loads(saved.read_text()).get("run") == str(run.resolve()):
+        dataset = _reuse("bingrasp/online-v0", data_path, None)
+        if dataset is not None:
+            return dataset, float(json.loads(saved.read_text())["success"])
+    else:
+        _reuse("bingrasp/online-v0", data_path, episodes=-1)
+    env = _make_vec(args, "train", args.seed)
+    try:  # SB3 checks that the run's spaces are this env's
+        model = Q2Opt.load(run / "model.zip", env=env, device="cpu")
+    except ValueError as err:
+        env.close()
+        raise SystemExit(
+            f"--online-run {run}: its model does not fit this run's --image-size "
+            f"{args.image_size} --obs-mode {args.obs_mode} ({str(err).splitlines()[0][:120]})"
+        ) from None
+    model.load_replay_buffer(run / "replay_buffer.pkl")
+    dataset = datasets.export_replay_buffer(
+        model,
+        "bingrasp/online-v0",
+        data_path=data_path,
+        description=f"every transition in the replay of the online run {run} "
+        f"({model.num_timesteps} env steps, and whatever its replay started with)",
+    )
+    env.close()
+    model.replay_buffer = None  # gigabytes: not needed to act
+    success = evaluate(model, args, args.eval_episodes, desc="eval online policy")
+    saved.parent.mkdir(parents=True, exist_ok=True)
+    saved.write_text(json.dumps({"success": success, "run": str(run.resolve())}))
     return dataset, success
 
 
@@ -287,7 +328,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--image-size", type=int, default=None, help="64 (--quick: 48)")
     p.add_argument(
         "--obs-mode",
         choices=["rgb", "rgb_proprio", "rgb_wrist_proprio"],
@@ -304,6 +345,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--fresh", action="store_true", help="rebuild the datasets of an earlier run")
     p.add_argument("--episodes", type=int, default=120, help="episodes per collected dataset")
     p.add_argument("--online-steps", type=int, default=600, help="env steps of the online run")
+    p.add_argument(
+        "--online-run",
+        metavar="DIR",
+        help="the online dataset from this finished run's replay (a learn_bingrasp.py "
+        "--keep-replay <out>/<variant> folder: model.zip, replay_buffer.pkl), not a run here",
+    )
     p.add_argument("--exploration-steps", type=int, default=300, help="scripted steps, online")
     p.add_argument("--learning-starts", type=int, default=150, help="online run")
     p.add_argument("--train-freq", type=int, default=2, help="online env steps per grad step")
@@ -326,8 +373,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="only measure OracleGraspPolicy's success on N train and N test episodes",
     )
     args = p.parse_args(argv)
+    if args.image_size is None:
+        args.image_size = 48 if args.quick else 64
     if args.quick:
-        args.image_size, args.episodes, args.online_steps = 48, 4, 60
+        args.episodes, args.online_steps = 4, 60
         args.exploration_steps, args.learning_starts, args.train_freq = 40, 40, 4
         args.gradient_steps, args.eval_every, args.curve_episodes = 4, 2, 1
         args.eval_episodes, args.batch_size = 2, 8
@@ -342,6 +391,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parse_settings(args.set)
     except ValueError as err:
         raise SystemExit(f"--set: {err}") from None
+    if args.online_run is not None:
+        run = Path(args.online_run)
+        for name in ("model.zip", "replay_buffer.pkl"):
+            if not (run / name).is_file():
+                raise SystemExit(
+                    f"--online-run {run}: no {name} there (a finished learn_bingrasp.py "
+                    "--keep-replay run folder has both)"
+                )
     return args
 
 
@@ -370,7 +427,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for d in args.datasets:
         start = time.time()
         if d == "online":
-            datasets[d], online_success = build_online(args, data_path)
+            build = build_online if args.online_run is None else adopt_online
+            datasets[d], online_success = build(args, data_path)
         elif d == "scripted":
             datasets[d] = build_collected(args, data_path, "scripted")
         else:
@@ -378,7 +436,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         timings[f"build {d}"] = time.time() - start
     collected = {d: float(episode_successes(ds).mean()) for d, ds in datasets.items()}
     sizes = {d: int(ds.total_steps) for d, ds in datasets.items()}
-    print("datasets:", {d: f"{sizes[d]} steps, {collected[d]:.0%} success" for d in datasets})
+    counts = {d: int(ds.total_episodes) for d, ds in datasets.items()}
+    for d in datasets:
+        print(f"dataset {d}: {counts[d]} episodes, {sizes[d]} steps, {collected[d]:.0%} success")
     if "online" in datasets:
         print(f"online QT-Opt policy on test objects: {online_success:.2f}")
     curves: dict[tuple[str, str], list[tuple[int, float]]] = {}
@@ -390,29 +450,39 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             timings[f"{m} on {d}"] = time.time() - start
             # Written after every method, so an interrupted run keeps what finished.
             header, table, summary = write_results(
-                args, out, collected, sizes, online_success, curves, timings, time.time() - t0
-            )
+                args, out, collected, (sizes, counts), online_success, curves, timings,
+                time.time() - t0,
+            )  # fmt: skip
     print(header + "\n\n" + table)
     return summary
+
+
+def online_run(args: argparse.Namespace) -> str:
+    """What the online dataset is, in a few words."""
+    if args.online_run is None:
+        return f"{args.online_steps} env steps"
+    return f"the replay of {args.online_run}"
 
 
 def write_results(
     args: argparse.Namespace,
     out: Path,
     collected: dict[str, float],
-    sizes: dict[str, int],
+    sizes: tuple[dict[str, int], dict[str, int]],
     online_success: float,
     curves: dict[tuple[str, str], list[tuple[int, float]]],
     timings: dict[str, float],
     wall: float,
 ) -> tuple[str, str, dict[str, Any]]:
-    """Write results.md, curves.csv, summary.json and batch_rl.png under ``out``."""
+    """Write results.md, curves.csv, summary.json and batch_rl.png under ``out`` (``sizes``:
+    each dataset's steps and episodes)."""
+    steps_of, episodes_of = sizes
     final = {k: c[-1][1] for k, c in curves.items()}
     table = results_table(args, collected, online_success, final)
     header = (
         f"BinGrasp-v1 {args.image_size}x{args.image_size} {args.obs_mode}, Q2Opt defaults + "
         f"{parse_settings(args.set) or 'nothing'}; datasets on train objects "
-        f"({args.episodes} episodes each; online run {args.online_steps} env steps); "
+        f"({args.episodes} episodes each; online run {online_run(args)}); "
         f"{args.gradient_steps} offline gradient steps per method, batch {args.batch_size}; "
         f"success on test objects over {args.eval_episodes} seeded episodes (deterministic CEM); "
         f"seed {args.seed}; wall clock {wall / 60:.1f} min"
@@ -427,7 +497,8 @@ def write_results(
     summary = {
         "args": vars(args),
         "collected_success": collected,
-        "dataset_steps": sizes,
+        "dataset_steps": steps_of,
+        "dataset_episodes": episodes_of,
         "online_success": online_success,
         "final": {f"{m}/{d}": v for (m, d), v in final.items()},
         "timings_s": timings,

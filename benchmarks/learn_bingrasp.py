@@ -57,6 +57,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 
 import grasp_gym  # noqa: F401 - registers BinGrasp-v0 / -v1
+from q2opt.cli import ENV_INFO_KEY
 from q2opt.evaluation import (
     EvalCsvCallback,
     acting_through,
@@ -65,7 +66,6 @@ from q2opt.evaluation import (
     scripted_success,
     success_rate,
 )
-from q2opt.cli import ENV_INFO_KEY
 from q2opt.recipe import parse_settings
 from sb3_q2opt import Q2Opt
 

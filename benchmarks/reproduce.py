@@ -35,7 +35,10 @@ Experiments (``docs/reproduction.md`` has the paper's claims and numbers beside 
 - ``safety``: every policy of ``risk`` (plus QT-Opt, Q2R-Opt and the scripted policy) under the
   paper's protocol, grasping without replacement (6 objects, 6 attempts, 5 rounds), counting
   ``info["high_force_contacts"]`` and ``info["max_contact_force"]``. Trains what is missing.
-- ``batch_rl``: ``benchmarks/batch_rl.py`` once per seed (three datasets x three methods).
+- ``batch_rl``: ``benchmarks/batch_rl.py`` once per seed (three datasets x three methods,
+  10 000 offline gradient steps each). Its replay data is the replay of the ``variants``
+  QT-Opt run of the same seed and ``--out`` (as the paper's is its online QT-Opt run's), which
+  keeps its replay for this (``learn_bingrasp.py --keep-replay``): run ``variants`` first.
 - ``plot``: every table (markdown) and plot (png) from the saved csvs alone, no model needed.
 - ``export``: a copy of the results without models, replays or datasets, with this machine's
   paths made relative (:func:`export`), to share or to keep in a repository.
@@ -109,7 +112,9 @@ BUDGET: dict[str, dict[str, Any]] = {
         "attempts": 6,
         "rounds": 5,
         "episodes": 2000,  # batch_rl: episodes per collected dataset
-        "gradient_steps": None,  # batch_rl: offline steps per method (None: --timesteps)
+        # batch_rl: offline steps per method: as many as the 10k protocol's online runs make,
+        # which reach the plateau of the 50k runs (docs/results.md 1o)
+        "gradient_steps": 10_000,
         "set": [],
         "risks": None,  # RISKS
         "pretrain_episodes": None,  # the recipe's warm start (q2opt/recipe.py): 2000 episodes
@@ -327,8 +332,10 @@ class Config:
         }
 
     def batch_argv(self) -> list[str]:
-        """batch_rl.py's flags (but ``--seed`` and ``--out``)."""
-        shared = ["--obs-mode", self.obs_mode, "--set", *self.settings]
+        """batch_rl.py's flags (but ``--seed``, ``--out`` and ``--online-run``: the replay
+        data is experiment 1's QT-Opt run of the seed, :func:`batch_job`)."""
+        shared = ["--obs-mode", self.obs_mode, "--image-size", str(self.image_size)]
+        shared += ["--set", *self.settings]
         if self.quick:
             argv = ["--quick"]
             if self.episodes:
@@ -339,10 +346,7 @@ class Config:
         steps = self.gradient_steps or self.timesteps
         return [
             *shared,
-            *("--image-size", str(self.image_size)),
             *("--episodes", str(self.episodes)),
-            *("--online-steps", str(self.timesteps)),
-            *("--exploration-steps", "5000", "--learning-starts", "1000", "--train-freq", "1"),
             *("--gradient-steps", str(steps), "--eval-every", str(max(steps // 10, 1))),
             *("--curve-episodes", "20", "--eval-episodes", str(self.test_episodes)),
             *("--batch-size", "64"),
@@ -403,6 +407,7 @@ class Job:
     :param needs: files that must exist before it can start (the models it evaluates)
     :param need_outputs: per need, the output it is needed for (None: every output): a need
         whose output exists already is not needed (its model may be gone: see :func:`follow_ups`)
+    :param hint: what makes a missing need, said after it
     """
 
     name: str
@@ -411,6 +416,7 @@ class Job:
     outputs: list[Path]
     needs: list[Path] = field(default_factory=list)
     need_outputs: list[Path | None] = field(default_factory=list)
+    hint: str = ""
 
     def done(self) -> bool:
         return all(p.is_file() for p in self.outputs)
@@ -445,6 +451,8 @@ def train_job(cfg: Config, variant: str, risk: str | None, seed: int) -> Job:
         *("--test-episodes", str(cfg.test_episodes)),
         *("--threads", "1", "--no-progress", "--out", "."),
         *("--checkpoint-freq", str(checkpoint_freq(cfg)), "--resume"),
+        # its replay, kept: experiment 4's replay data (batch_job)
+        *(["--keep-replay"] if variant == "qtopt" and risk in (None, "neutral") else []),
         *cfg.pretrain_argv(resolve=True),
         *("--set", *cfg.settings),
     ]
@@ -588,11 +596,25 @@ def safety_job(cfg: Config, seed: int) -> Job:
     )
 
 
+def online_run(cfg: Config, seed: int) -> Path:
+    """The run whose replay is experiment 4's replay data: experiment 1's QT-Opt run of the
+    seed (the paper's is its online QT-Opt run's), which keeps its replay for it."""
+    key = run_key("qtopt", None)
+    return cfg.out / "train" / slug(key) / f"seed{seed}" / slug(key)
+
+
 def batch_job(cfg: Config, seed: int) -> Job:
     folder = cfg.out / "batch_rl" / f"seed{seed}"
-    argv = [*cfg.batch_argv(), "--seed", str(seed), "--out", ".", "--no-progress"]
+    run = online_run(cfg, seed)
+    argv = [*cfg.batch_argv(), "--online-run", os.path.relpath(run, folder)]
+    argv += ["--seed", str(seed), "--out", ".", "--no-progress"]
     spec = {"kind": "batch_rl", "seed": seed, "argv": argv}
-    return Job(f"batch RL seed {seed}", folder, spec, [folder / "result.csv"])
+    needs = [run / "model.zip", run / "replay_buffer.pkl"]
+    hint = (
+        f"its replay data is experiment 1's QT-Opt run of seed {seed}: run `reproduce.py "
+        f"variants --seeds {seed} --variants qtopt` with this --out first"
+    )
+    return Job(f"batch RL seed {seed}", folder, spec, [folder / "result.csv"], needs, hint=hint)
 
 
 def plan(cfg: Config) -> list[list[Job]]:
@@ -722,7 +744,11 @@ def _run_phase(jobs: list[Job], parallel: int, out: Path) -> bool:
                 job = pending.pop(0)
                 missing = job.missing_needs()
                 if missing:
-                    print(f"  cannot start {job.name}: {_rel(missing[0])} is missing", flush=True)
+                    hint = f"; {job.hint}" if job.hint else ""
+                    print(
+                        f"  cannot start {job.name}: {_rel(missing[0])} is missing{hint}",
+                        flush=True,
+                    )
                     ok = False
                     continue
                 if not _lock(job.folder):
@@ -999,6 +1025,9 @@ def work_batch(spec: dict[str, Any]) -> None:
     for d, rate in summary["collected_success"].items():
         steps = summary["dataset_steps"][d]
         rows.append({"kind": "collected", "method": "", "dataset": d, "value": rate, "n": steps})
+        if d in summary.get("dataset_episodes", {}):  # (not in summaries before session 36)
+            count = summary["dataset_episodes"][d]
+            rows.append({"kind": "episodes", "method": "", "dataset": d, "value": count})
     online = summary["online_success"]
     rows.append({"kind": "online", "method": "qtopt", "dataset": "online", "value": online})
     for name, value in summary["final"].items():
@@ -1657,8 +1686,8 @@ def table_batch(out: Path) -> str | None:
         header,
         "Final success of each method trained offline, on unseen objects. " + CI_NOTE,
         "",
-        "| dataset | its policy's success | steps (per seed) | QT-Opt | Q2R-Opt | Q2F-Opt "
-        "| paper |",
+        "| dataset | its policy's success | episodes, steps (per seed) | QT-Opt | Q2R-Opt "
+        "| Q2F-Opt | paper |",
         "|---|---|---|---|---|---|---|",
     ]
     names = {
@@ -1672,9 +1701,11 @@ def table_batch(out: Path) -> str | None:
             continue
         steps = []
         for seed_data in found.values():
-            steps += [
-                r["n"] for r in seed_data["rows"] if (r["kind"], r["dataset"]) == ("collected", d)
-            ]
+            by_kind = {r["kind"]: r for r in seed_data["rows"] if r["dataset"] == d}
+            if "collected" in by_kind:
+                count = by_kind.get("episodes", {}).get("value")
+                n = by_kind["collected"]["n"]
+                steps.append(n if count is None else f"{int(float(count))} ep., {n}")
         cells = [_batch_values(found, "final", m, d).pm() for m in ("qtopt", "q2r", "q2f")]
         lines.append(
             f"| {names[d]} | {collected.pm()} | {'/'.join(steps)} | {' | '.join(cells)} | "
@@ -2131,7 +2162,7 @@ def parse_args(argv: Sequence[str] | None = None) -> Config:
         p.add_argument(
             "--gradient-steps",
             type=_positive,
-            help="batch_rl: offline steps per method (--timesteps)",
+            help="batch_rl: offline steps per method (10000)",
         )
     sub.add_parser("plot", parents=[common], help="tables and plots from the saved csvs")
     a = sub.add_parser(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 from pathlib import Path
 
 import numpy as np
@@ -89,3 +90,48 @@ def test_results_table_layout(args):
     assert table[0].endswith("| QT-Opt | Q2R-Opt | Q2F-Opt |")
     assert table[3] == ("| scripted exploration policy (40%; paper 46%) | 0.25 | 0.25 | 0.25 |")
     assert table[-1] == "| *online QT-Opt policy itself (reference)* | 0.50 | | |"
+
+
+def _finished_run(args, folder: Path, image_size: int | None = None) -> int:
+    """A learn_bingrasp.py --keep-replay folder in little: model.zip and replay_buffer.pkl of a
+    short QT-Opt run; the number of transitions its replay holds."""
+    a = batch_rl.parse_args(["--quick", "--no-progress"])
+    a.image_size = image_size or args.image_size
+    env = batch_rl._make_vec(a, "train", 3)
+    model = batch_rl._new_model(
+        "qtopt", env, a, buffer_size=100, learning_starts=20, exploration_steps=20
+    )
+    model.learn(30)
+    folder.mkdir(parents=True)
+    model.save(folder / "model.zip")
+    model.save_replay_buffer(folder / "replay_buffer.pkl")
+    env.close()
+    return model.replay_buffer.size()
+
+
+def test_an_online_run_elsewhere_gives_the_online_dataset_and_reference(args, tmp_path):
+    run = tmp_path / "experiment1" / "qtopt"
+    held = _finished_run(args, run)
+    argv = ["--quick", "--no-progress", "--out", str(tmp_path / "b"), "--online-run", str(run)]
+    argv += ["--datasets", "online", "--methods", "qtopt"]
+    summary = batch_rl.main(argv)
+    assert summary["dataset_steps"]["online"] == held  # every transition of its replay
+    assert 0.0 <= summary["online_success"] <= 1.0
+    saved = json.loads((tmp_path / "b" / "models" / "online_qtopt.json").read_text())
+    assert saved["run"] == str(run.resolve())
+    assert not (tmp_path / "b" / "models" / "online_qtopt.zip").exists()  # no run trained here
+    assert f"online run the replay of {run}" in (tmp_path / "b" / "results.md").read_text()
+    # again: the dataset and the reference are reused, not exported and scored anew
+    (run / "replay_buffer.pkl").write_bytes(b"gone")
+    assert batch_rl.main(argv)["online_success"] == summary["online_success"]
+
+
+def test_a_bad_online_run_is_one_line(args, tmp_path):
+    with pytest.raises(SystemExit, match="no model.zip there"):
+        batch_rl.parse_args(["--online-run", str(tmp_path)])
+    other = tmp_path / "other"
+    _finished_run(args, other, image_size=40)  # another image size than --quick's 48
+    argv = ["--quick", "--no-progress", "--out", str(tmp_path / "b"), "--online-run", str(other)]
+    with pytest.raises(SystemExit, match="its model does not fit this run's --image-size 48") as e:
+        batch_rl.main([*argv, "--datasets", "online", "--methods", "qtopt"])
+    assert "\n" not in str(e.value)

@@ -152,6 +152,10 @@ def test_quick_tables_hold_the_expected_rows_and_columns(pipeline):
 
     rows = _table_rows(tables / "batch_rl.md")
     assert [r[0].split()[0] for r in rows] == ["replay", "scripted", "near-optimal", "*the"]
+    summary = json.loads((out / "batch_rl" / "seed0" / "summary.json").read_text())
+    held = {k: summary[f"dataset_{k}"]["online"] for k in ("episodes", "steps")}
+    assert rows[0][2] == f"{held['episodes']} ep., {held['steps']}"  # "say how many"
+    assert summary["args"]["online_run"] == "../../train/qtopt/seed0/qtopt"  # experiment 1's
     assert rows[0][3].endswith("(1 seed)")  # one seed: no std, no interval
 
 
@@ -748,3 +752,28 @@ def test_the_variants_table_reads_each_runs_ensemble_from_a_fifth_of_the_run(tmp
     (folder / "checkpoint_test.csv").write_text("\n".join(lines) + "\n")
     assert reproduce.snapshot_success(tmp_path, "q2r", row, 10_000) == 0.73  # the longest
     assert reproduce.snapshot_success(tmp_path, "q2r", row, 5000) == 0.6
+
+
+def test_batch_rl_takes_the_replay_of_experiment_1s_qtopt_run_of_its_seed(tmp_path, capsys):
+    variants = reproduce.parse_args(["variants", "--seeds", "2", "--out", str(tmp_path)])
+    (_, trains) = reproduce.plan(variants)
+    keeps = {j.spec["variant"]: "--keep-replay" in j.spec["argv"] for j in trains}
+    assert keeps == {"qtopt": True, "q2r": False, "q2f": False}  # only the one batch RL reads
+    cfg = reproduce.parse_args(["batch_rl", "--seeds", "2", "--out", str(tmp_path)])
+    ((job,),) = reproduce.plan(cfg)
+    run = tmp_path / "train" / "qtopt" / "seed2" / "qtopt"  # the variants job's learn_bingrasp
+    assert trains[0].folder / "qtopt" == run
+    a = job.spec["argv"]
+    assert (job.folder / a[a.index("--online-run") + 1]).resolve() == run.resolve()
+    assert a[a.index("--gradient-steps") + 1] == "10000" and "--online-steps" not in a
+    assert a[a.index("--image-size") + 1] == "64" and a[a.index("--episodes") + 1] == "2000"
+    assert job.needs == [run / "model.zip", run / "replay_buffer.pkl"]
+    # without that run: one line that says what is missing and which command makes it
+    code, out, _ = _run(capsys, ["batch_rl", "--seeds", "2", "--out", str(tmp_path)])
+    assert code == 1
+    (line,) = [x for x in out.splitlines() if "cannot start" in x]
+    assert line.strip().startswith("cannot start batch RL seed 2: ")
+    assert line.endswith(
+        "model.zip is missing; its replay data is experiment 1's QT-Opt run of seed 2: run "
+        "`reproduce.py variants --seeds 2 --variants qtopt` with this --out first"
+    )
