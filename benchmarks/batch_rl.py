@@ -182,10 +182,11 @@ def adopt_online(args: argparse.Namespace, data_path: Path) -> tuple[Any, float]
     return both. Reused when an earlier call made them from the same run."""
     run = Path(args.online_run)
     saved = Path(args.out) / "models" / "online_qtopt.json"
-    if saved.is_file() and json.loads(saved.read_text()).get("run") == str(run.resolve()):
+    made = json.loads(saved.read_text()) if saved.is_file() else {}
+    if made.get("run") == str(run.resolve()):
         dataset = _reuse("bingrasp/online-v0", data_path, None)
         if dataset is not None:
-            return dataset, float(json.loads(saved.read_text())["success"])
+            return dataset, float(made["success"])
     else:
         _reuse("bingrasp/online-v0", data_path, episodes=-1)
     env = _make_vec(args, "train", args.seed)
@@ -450,9 +451,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             timings[f"{m} on {d}"] = time.time() - start
             # Written after every method, so an interrupted run keeps what finished.
             header, table, summary = write_results(
-                args, out, collected, (sizes, counts), online_success, curves, timings,
+                args,
+                out,
+                collected,
+                sizes,
+                online_success,
+                curves,
+                timings,
                 time.time() - t0,
-            )  # fmt: skip
+                episodes=counts,
+            )
     print(header + "\n\n" + table)
     return summary
 
@@ -468,15 +476,15 @@ def write_results(
     args: argparse.Namespace,
     out: Path,
     collected: dict[str, float],
-    sizes: tuple[dict[str, int], dict[str, int]],
+    sizes: dict[str, int],
     online_success: float,
     curves: dict[tuple[str, str], list[tuple[int, float]]],
     timings: dict[str, float],
     wall: float,
+    episodes: dict[str, int] | None = None,
 ) -> tuple[str, str, dict[str, Any]]:
-    """Write results.md, curves.csv, summary.json and batch_rl.png under ``out`` (``sizes``:
-    each dataset's steps and episodes)."""
-    steps_of, episodes_of = sizes
+    """Write results.md, curves.csv, summary.json and batch_rl.png under ``out`` (``sizes``
+    and ``episodes``: each dataset's steps and episodes)."""
     final = {k: c[-1][1] for k, c in curves.items()}
     table = results_table(args, collected, online_success, final)
     header = (
@@ -497,8 +505,8 @@ def write_results(
     summary = {
         "args": vars(args),
         "collected_success": collected,
-        "dataset_steps": steps_of,
-        "dataset_episodes": episodes_of,
+        "dataset_steps": sizes,
+        "dataset_episodes": episodes or {},
         "online_success": online_success,
         "final": {f"{m}/{d}": v for (m, d), v in final.items()},
         "timings_s": timings,
