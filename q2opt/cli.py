@@ -11,16 +11,20 @@ Subcommands::
     q2opt train --pretrain ID [--pretrain-steps 1000] ...   (online, the replay starting with ID)
     q2opt train --pretrain-episodes 0 ...   (BinGrasp without the recipe's warm start)
     q2opt eval MODEL.zip --episodes N [--protocol without-replacement] [--object-split test]
-    q2opt train ... --checkpoint-freq 5000 --snapshot-from 10000   (also DIR/ensemble.zip, scored)
+    q2opt train ... --checkpoint-freq 5000 --snapshot-from 10000   (also DIR/ensemble.zip, scored;
+                                            BinGrasp runs of >= 15000 env steps do it by default)
     q2opt ensemble RUN/checkpoints --from 10000 --out ensemble.zip   (or MODEL.zip MODEL.zip ...)
     q2opt collect --env BinGrasp-v1 --image-size 64 --policy scripted|oracle|random|MODEL.zip \\
                   [--epsilon 0.2] [--random-binary-probs 0.5 0.05] --episodes N
                   --dataset-id bingrasp/NAME-v0 [--workers K]
 
 ``train`` uses the CPU recipe of :mod:`q2opt.recipe` unless a flag says otherwise: on BinGrasp
-the wrist view, and a warm start on 2000 scripted episodes that the first run records (under
-``MINARI_DATASETS_PATH``, ~12 minutes on 2 cores) and later runs reuse. ``--preset paper`` is the
-paper's settings and observation, with no warm start.
+the wrist view, a warm start on 2000 scripted episodes that the first run records (under
+``MINARI_DATASETS_PATH``, 2-12 minutes on 2 cores) and later runs reuse, and in runs of 15 000 env
+steps or more a snapshot ensemble of the checkpoints from 10 000 env steps on as the final policy
+(``DIR/ensemble.zip``, scored beside the last model; ``--no-snapshot`` keeps the last model
+alone). ``--preset paper`` is the paper's settings and observation, with no warm start and no
+ensemble.
 
 Each command first prints a header line with its settings (``threads N`` among them). Progress:
 on a terminal a progress bar; otherwise (a pipe, a log file) a plain line every 500 env steps or
@@ -93,6 +97,8 @@ MAIN_JOB = {
 }
 
 ENV_INFO_KEY = "q2opt_env"  # attribute saved inside the model .zip: env id and kwargs
+#: ``train``'s env steps between checkpoints where neither a flag nor the recipe sets them.
+CHECKPOINT_FREQ = 10_000
 #: Progress lines off a terminal: train every this many env steps or seconds ...
 PROGRESS_STEPS, PROGRESS_SECONDS = 500, 30.0
 #: ... evaluations every this many episodes (or seconds).
@@ -249,11 +255,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     pretrain = _pretrain_dataset(args)  # before the env: its observation settings come first
     args.env = args.env or _dataset_env_id(pretrain) or DEFAULT_ENV
     recipe = env_recipe(args.env, args.preset)
+    _resolve_snapshot(args, recipe)
     dataset_env = {} if pretrain is None else datasets.dataset_env_kwargs(pretrain)
     env_kwargs = {**recipe.env_kwargs, **dataset_env, **_env_kwargs(args)}
     eval_env = _make_env(args.env, env_kwargs)  # validates the env arguments before anything else
     warm = None if pretrain is not None else _recipe_warm_start(args, recipe, env_kwargs)
     names = ("env", "variant", "risk", "timesteps", "preset", "n_envs", "device", "out")
+    names += ("checkpoint_freq", "snapshot_from")
     if pretrain is not None or warm is not None:
         names += ("pretrain", "pretrain_steps")
     _header("train", args, *names, env_kwargs=env_kwargs)
@@ -351,14 +359,17 @@ def cmd_train(args: argparse.Namespace) -> int:
     seed = args.seed + 20_000  # the final episodes: the model's and the scripted policy's
     episodes = _final_eval(args, model, eval_env, seed, "q2opt final eval")
     final = success_rate(episodes)
-    rows.add_row(final, sum(ep.total_reward for ep in episodes) / len(episodes), len(episodes))
+    rows.add_row(final, _mean_return(episodes), len(episodes))
     scripted = scripted_success(
         eval_env,
         args.final_episodes,
         seed,
         on_episode=_episode_log(args, "q2opt scripted baseline", args.final_episodes),
     )
-    eval_env.close()
+    try:
+        snapshot = _snapshot_ensemble(args, out, model, t0, env_kwargs, eval_env, seed)
+    finally:
+        eval_env.close()
     title = (
         f"{args.variant}"
         + (f" {args.risk}" if args.risk else "")
@@ -366,17 +377,35 @@ def cmd_train(args: argparse.Namespace) -> int:
         + (f" {env_kwargs['image_size']}px" if env_kwargs.get("image_size") else "")
     )
     metric = "success_rate" if reports_success(episodes) else "mean_reward"
+    ensemble_point = None
+    if snapshot is not None:
+        value = success_rate(snapshot[1]) if metric == "success_rate" else _mean_return(snapshot[1])
+        ensemble_point = (f"snapshot ensemble ({len(snapshot[0])} models)", value)
     plot_learning_curve(
-        out / "eval.csv", out / "learning_curve.png", title, baseline=scripted, metric=metric
+        out / "eval.csv",
+        out / "learning_curve.png",
+        title,
+        baseline=scripted,
+        metric=metric,
+        ensemble=ensemble_point,
     )
     print(f"{result_line(episodes)} after {model.num_timesteps} steps ({time.time() - t0:.0f} s)")
     _print_regrasp(episodes)
     if scripted is not None:
         print(f"scripted exploration policy on the same episodes: {scripted:.3f}")
-    if args.snapshot_from is not None:
-        _snapshot_ensemble(args, out, model, t0, env_kwargs, seed)
+    if snapshot is not None:
+        print(
+            f"final policy, the snapshot ensemble of {len(snapshot[0])} models from "
+            f"{args.snapshot_from} env steps on, the same episodes: {result_line(snapshot[1])}"
+        )
+        _print_regrasp(snapshot[1])
+        print(f"ensemble: {out / 'ensemble.zip'}")
     print(f"model: {model_path}\neval csv: {out / 'eval.csv'}\nplot: {out / 'learning_curve.png'}")
     return 0
+
+
+def _mean_return(episodes: list[Episode]) -> float:
+    return sum(ep.total_reward for ep in episodes) / len(episodes)
 
 
 def _final_eval(
@@ -394,20 +423,41 @@ def _final_eval(
 
 
 def _check_snapshot(args: argparse.Namespace) -> None:
-    """``--snapshot-from`` refused before any work where the run cannot give it two models."""
+    """``--snapshot-from`` / ``--no-snapshot`` refused before any work where they contradict
+    each other or ask an ensemble of an offline run."""
     if args.snapshot_from is None:
         return
+    if args.no_snapshot:
+        raise CliError(f"--snapshot-from {args.snapshot_from} and --no-snapshot: use one")
     if args.dataset or args.snapshot_from < 0:
         raise CliError(
             "--snapshot-from takes an online run's checkpoints, from >= 0 env steps"
             + (" (not --dataset)" if args.dataset else f", got {args.snapshot_from}")
         )
-    n = len(_snapshot_steps(args.snapshot_from, args.checkpoint_freq, args.timesteps))
+
+
+def _resolve_snapshot(args: argparse.Namespace, recipe: Recipe) -> None:
+    """Fill in ``--checkpoint-freq`` and ``--snapshot-from`` where no flag gave them, from the
+    recipe's snapshot ensemble (:class:`q2opt.recipe.Snapshot`; BinGrasp's: a checkpoint every
+    tenth of the run, at most every 5000 env steps, the ensemble from a fifth of the run and
+    10 000 env steps on, where two checkpoints are there) unless ``--no-snapshot`` or the recipe
+    has none (then a checkpoint every :data:`CHECKPOINT_FREQ` env steps and the last model
+    alone); refuse a ``--snapshot-from`` that leaves fewer than two models."""
+    snap = None if args.no_snapshot else recipe.snapshot
+    if args.checkpoint_freq is None:
+        args.checkpoint_freq = snap.checkpoint_freq(args.timesteps) if snap else CHECKPOINT_FREQ
+    freq = args.checkpoint_freq
+    if args.snapshot_from is None:
+        if snap is not None:
+            first = snap.first(args.timesteps, freq)
+            if len(range(first, args.timesteps + 1, freq)) >= 2:  # two checkpoints: else the
+                args.snapshot_from = first  # run is too short to level off, its last model acts
+        return
+    n = len(_snapshot_steps(args.snapshot_from, freq, args.timesteps))
     if n < 2:
         raise CliError(
             f"--snapshot-from {args.snapshot_from}: {n} model(s) from there on with "
-            f"--checkpoint-freq {args.checkpoint_freq} and --timesteps {args.timesteps}, "
-            "at least two are needed"
+            f"--checkpoint-freq {freq} and --timesteps {args.timesteps}, at least two are needed"
         )
 
 
@@ -426,12 +476,16 @@ def _snapshot_ensemble(
     model: Q2Opt,
     started: float,
     env_kwargs: dict[str, Any],
+    env: gym.Env,
     seed: int,
-) -> None:
-    """``--snapshot-from N``: the run's checkpoints from N env steps on (and its final model
-    where no checkpoint was saved at the end) saved as ``ensemble.zip`` (``q2opt ensemble``),
-    then scored on the final episodes. A run whose checkpoints are missing says so and
-    keeps its model."""
+) -> tuple[list[Path], list[Episode]] | None:
+    """``--snapshot-from N`` (the recipe's by default): the run's checkpoints from N env steps
+    on (and its final model where no checkpoint was saved at the end) saved as
+    ``ensemble.zip`` (``q2opt ensemble``), then scored on the final episodes. Returns its
+    members and episodes; None without ``--snapshot-from``, or where this run's checkpoints
+    are missing (said in a line; the model is kept)."""
+    if args.snapshot_from is None:
+        return None
     from sb3_q2opt.ensemble import checkpoint_files, ensemble_of
 
     found = checkpoint_files(out / "checkpoints", args.snapshot_from, prefix="q2opt")
@@ -441,19 +495,11 @@ def _snapshot_ensemble(
         paths.append(out / "model.zip")
     if len(paths) < 2:
         print(f"snapshot ensemble: {len(paths)} model(s) of this run from {args.snapshot_from} on")
-        return
+        return None
     ensemble = ensemble_of(paths, device=args.device)
     setattr(ensemble, ENV_INFO_KEY, {"id": args.env, "kwargs": env_kwargs})
     ensemble.save(out / "ensemble.zip", include=[ENV_INFO_KEY])
-    eval_env = _make_env(args.env, env_kwargs)
-    try:
-        episodes = _final_eval(args, ensemble, eval_env, seed, "q2opt snapshot ensemble")
-    finally:
-        eval_env.close()
-    print(
-        f"snapshot ensemble of {len(paths)} models from {args.snapshot_from} env steps on, "
-        f"the same episodes: {result_line(episodes)}\nensemble: {out / 'ensemble.zip'}"
-    )
+    return paths, _final_eval(args, ensemble, env, seed, "q2opt snapshot ensemble")
 
 
 def _print_regrasp(episodes: list[Episode]) -> None:
@@ -864,14 +910,27 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--eval-freq", type=positive_int, default=MAIN_JOB["eval_freq"])
     t.add_argument("--eval-episodes", type=positive_int, default=MAIN_JOB["eval_episodes"])
     t.add_argument("--final-episodes", type=positive_int, default=50)
-    t.add_argument("--checkpoint-freq", type=positive_int, default=10_000)
+    t.add_argument(
+        "--checkpoint-freq",
+        type=positive_int,
+        default=None,
+        help="env steps between checkpoints (default: the recipe's; BinGrasp's a tenth of "
+        f"--timesteps, at most every 5000; else {CHECKPOINT_FREQ})",
+    )
     t.add_argument(
         "--snapshot-from",
         type=int,
         default=None,
         metavar="N",
         help="also save the checkpoints from N env steps on as one model acting on their mean "
-        "score (ensemble.zip, as q2opt ensemble does) and score it on the final episodes",
+        "score (ensemble.zip, as q2opt ensemble does) and score it on the final episodes "
+        "(default: the recipe's; BinGrasp's from the first checkpoint at a fifth of the run "
+        "and at 10000 env steps, in runs of 15000 env steps or more)",
+    )
+    t.add_argument(
+        "--no-snapshot",
+        action="store_true",
+        help="no snapshot ensemble: the last model alone is the final policy",
     )
     t.add_argument("--out", default=MAIN_JOB["out"])
     t.add_argument("--dataset", default=None, help="train offline from this Minari dataset id")

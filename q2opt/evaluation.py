@@ -265,6 +265,7 @@ def plot_learning_curve(
     title: str,
     baseline: float | None = None,
     metric: str = "success_rate",
+    ensemble: tuple[str, float] | None = None,
 ) -> None:
     """Plot evaluation success rate (or mean return) against environment steps from an
     ``eval.csv``.
@@ -274,6 +275,8 @@ def plot_learning_curve(
     :param title: the plot's title
     :param baseline: a horizontal line (the scripted policy's success rate), or None
     :param metric: ``"success_rate"`` or ``"mean_reward"`` (for envs that report no success)
+    :param ensemble: (label, value) of a final policy scored beside the last model (``q2opt
+        train``'s snapshot ensemble), drawn at the last step, or None
     """
     if metric not in ("success_rate", "mean_reward"):
         raise ValueError(f"metric must be 'success_rate' or 'mean_reward', got {metric!r}")
@@ -294,6 +297,9 @@ def plot_learning_curve(
     ax.plot(xs, ys, marker="o", label="evaluation (deterministic CEM)")
     if final is not None:
         ax.plot(final[0], final[1], marker="*", ms=11, ls="", label=f"final ({final[2]} episodes)")
+    if ensemble is not None and xs:
+        x = final[0] if final is not None else xs[-1]
+        ax.plot(x, ensemble[1], marker="P", ms=10, ls="", color="tab:red", label=ensemble[0])
     if baseline is not None:
         ax.axhline(baseline, color="gray", ls="--", label=f"scripted policy ({baseline:.0%})")
     ax.set_xlabel("environment steps")

@@ -16,7 +16,13 @@ the env lives here, in the app layer that knows both packages. For BinGrasp (doc
   (1e);
 - after it, 20% of the episodes are still the teacher's, itself 20% random, and random actions
   terminate with probability 0.05 (not 0.5) so that exploration does not end half the episodes
-  (issue 11, item 3).
+  (issue 11, item 3);
+- in runs long enough to level off, the final policy is a snapshot ensemble
+  (:class:`Snapshot`): a checkpoint every tenth of the run (at most every 5000 env steps), and
+  those from a fifth of the run on, and from 10 000 env steps on, acting as one model
+  (``ensemble.zip``; the last model alone stays ``model.zip``). At 50 000 env steps it grasps
+  0.72-0.73 where the last model grasps 0.48-0.51 (1ab, 1ad). Shorter runs (under 15 000 env
+  steps) keep their last model.
 
 At 10 000 online steps, over seeds 0-2, this recipe grasps 0.57 ± 0.09 of the unseen objects
 with Q2F-Opt, 0.52 ± 0.07 with Q2R-Opt and 0.38 ± 0.16 with QT-Opt, against the scripted
@@ -30,6 +36,7 @@ import argparse
 import ast
 import hashlib
 import json
+import math
 import os
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -38,7 +45,7 @@ from typing import Any
 
 from sb3_q2opt import datasets
 
-__all__ = ["Recipe", "WarmStart", "env_recipe", "parse_settings", "positive_int"]
+__all__ = ["Recipe", "Snapshot", "WarmStart", "env_recipe", "parse_settings", "positive_int"]
 
 
 @dataclass(frozen=True)
@@ -134,12 +141,48 @@ class WarmStart:
 
 
 @dataclass(frozen=True)
+class Snapshot:
+    """The final policy as a *snapshot ensemble*: the run's checkpoints from where its models
+    have levelled off, acting as one model on their mean score
+    (:func:`sb3_q2opt.ensemble.ensemble_of`).
+
+    Snapshot ensembles are Huang et al.'s (ICLR 2017, "Snapshot Ensembles: Train 1, Get M for
+    Free"). On BinGrasp at 50 000 env steps the single models of a run level off from ~10 000 on
+    at ~0.5 and scatter by ±0.05 from one checkpoint to the next, while their nine checkpoints
+    from 10 000 on, every 5000, grasp 0.72-0.73 of the unseen objects together (docs/results.md
+    1ab, 1ad). Before a run levels off its early checkpoints pull the ensemble down: in the
+    1000-step main job the ensemble from 200 steps on grasps less than the last model alone.
+
+    :param checkpoints: checkpoints per run: one every ``timesteps // checkpoints`` env steps ...
+    :param min_freq: ... but not more often than every ``min_freq``
+    :param start: share of the run before which checkpoints stay out ...
+    :param min_start: ... and env steps before which they stay out, however long the run; the
+        first member is the first checkpoint at or after both
+    """
+
+    checkpoints: int = 10
+    min_freq: int = 5000
+    start: float = 0.2
+    min_start: int = 10_000
+
+    def checkpoint_freq(self, timesteps: int) -> int:
+        """Env steps between checkpoints for a run of ``timesteps``."""
+        return max(self.min_freq, timesteps // self.checkpoints)
+
+    def first(self, timesteps: int, freq: int) -> int:
+        """The env steps of the ensemble's first checkpoint, for checkpoints every ``freq``."""
+        return freq * max(1, math.ceil(max(self.min_start, timesteps * self.start) / freq))
+
+
+@dataclass(frozen=True)
 class Recipe:
-    """env kwargs, ``Q2Opt`` settings and an optional warm start."""
+    """env kwargs, ``Q2Opt`` settings, an optional warm start and an optional snapshot
+    ensemble as the final policy."""
 
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
     settings: Mapping[str, Any] = field(default_factory=dict)
     warm_start: WarmStart | None = None
+    snapshot: Snapshot | None = None
 
 
 #: By env id and preset.
@@ -159,6 +202,7 @@ _RECIPES: Mapping[str, Mapping[str, Recipe]] = MappingProxyType(
                     gradient_steps=1000,
                     settings={"exploration_steps": 0, "learning_starts": 0},
                 ),
+                snapshot=Snapshot(),
             ),
             # the paper's state: the over-the-shoulder image, gripper status and height
             "paper": Recipe(env_kwargs={"obs_mode": "rgb_proprio"}),

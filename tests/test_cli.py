@@ -104,6 +104,9 @@ def test_train_writes_model_csv_plot_and_summary(trained):
     assert int(rows[-1]["episodes"]) == 2 and int(rows[-1]["timesteps"]) == 40
     assert "success rate" in printed
     assert "scripted exploration policy on the same episodes" in printed
+    # too short to level off: the last model is the final policy, no snapshot ensemble
+    assert "checkpoint freq 5000, snapshot from None" in printed.splitlines()[0]
+    assert not (out / "ensemble.zip").exists() and "snapshot ensemble" not in printed
 
 
 def test_train_header_and_progress_lines_off_a_terminal(trained):
@@ -186,6 +189,8 @@ def test_default_threads_is_half_the_cpus_at_most_four():
         (["train", "--env", "CartPole-v1", "--pretrain-episodes", "3", "--out", "{tmp}"], "no wa"),
         (["train", "--pretrain-episodes", "3", "--distributed", "--out", "{tmp}"], "one process"),
         (["train", "--buffer-size", str(10**9), "--out", "{tmp}"], "does not fit in memory"),
+        (["train", "--snapshot-from", "5", "--no-snapshot", "--out", "{tmp}"], "use one"),
+        (["train", "--timesteps", "100", "--snapshot-from", "100", "--out", "{tmp}"], "1 model(s)"),
     ],
 )
 def test_user_errors_are_one_line(tmp_path, capsys, monkeypatch, argv, message):
@@ -392,6 +397,8 @@ def test_paper_preset(tmp_path, capsys):
     assert (tuple(model.random_binary_probs), model.exploration_mix) == ((0.5,), 0.0)
     shown = capsys.readouterr().out
     assert "preset paper" in shown and "pretrain" not in shown
+    assert "snapshot from None" in shown and "snapshot ensemble" not in shown  # the last model
+    assert not (tmp_path / "ensemble.zip").exists()
 
 
 def test_collect_prints_progress_lines_off_a_terminal(tmp_path, capsys, monkeypatch):
@@ -455,6 +462,17 @@ def test_recipe_by_env_id_and_preset():
     assert v0.env_kwargs == {"obs_mode": "rgb_proprio", "image_size": 64}
     assert v0.warm_start is None
     assert recipe.env_recipe("CartPole-v1") == recipe.Recipe()
+    # the final policy: a snapshot ensemble of a checkpoint every tenth of the run (at most every
+    # 5000 env steps), those from a fifth of the run and 10k env steps on
+    want = recipe.Snapshot(checkpoints=10, min_freq=5000, start=0.2, min_start=10_000)
+    assert v1.snapshot == want
+    assert recipe.env_recipe("BinGrasp-v1", "paper").snapshot is None and v0.snapshot is None
+    assert (v1.snapshot.checkpoint_freq(50_000), v1.snapshot.first(50_000, 5000)) == (5000, 10_000)
+    assert (v1.snapshot.checkpoint_freq(100_000), v1.snapshot.first(100_000, 10_000)) == (
+        10_000,
+        20_000,
+    )
+    assert (v1.snapshot.checkpoint_freq(1000), v1.snapshot.first(12_000, 3000)) == (5000, 12_000)
     # the dataset's id reads what it holds, and another env setting is another dataset
     kwargs = {"obs_mode": "rgb_wrist_proprio", "image_size": 64}
     first = v1.warm_start.dataset_id("BinGrasp-v1", kwargs)
@@ -480,6 +498,29 @@ def test_distributed_runs_without_the_recipes_warm_start(capsys):
     warm = cli._recipe_warm_start(args, bin_grasp, {"obs_mode": "rgb_wrist_proprio"})
     assert (warm.episodes, args.pretrain_steps) == (2000, 1000)
     assert args.pretrain == warm.dataset_id("BinGrasp-v1", {"obs_mode": "rgb_wrist_proprio"})
+
+
+@pytest.mark.parametrize(
+    "flags, freq, start",
+    [
+        ([], 5000, 10_000),  # the recipe's: a tenth, and the first checkpoint from 10k on
+        (["--timesteps", "15000"], 5000, 10_000),  # 10k and 15k
+        (["--timesteps", "14999"], 5000, None),  # one checkpoint from 10k on: the last model
+        (["--timesteps", "1000"], 5000, None),  # the main job's
+        (["--timesteps", "200000"], 20_000, 40_000),
+        (["--snapshot-from", "20000"], 5000, 20_000),
+        (["--checkpoint-freq", "3000"], 3000, 12_000),
+        (["--no-snapshot"], cli.CHECKPOINT_FREQ, None),
+        (["--preset", "paper"], cli.CHECKPOINT_FREQ, None),
+        (["--env", "Pendulum-v1"], cli.CHECKPOINT_FREQ, None),  # no recipe: the last model
+        (["--env", "Pendulum-v1", "--snapshot-from", "20000"], cli.CHECKPOINT_FREQ, 20_000),
+    ],
+)
+def test_the_recipes_final_policy_is_a_snapshot_ensemble(flags, freq, start):
+    args = cli.build_parser().parse_args(["train", "--timesteps", "50000", *flags])
+    args.env = args.env or cli.DEFAULT_ENV
+    cli._resolve_snapshot(args, recipe.env_recipe(args.env, args.preset))
+    assert (args.checkpoint_freq, args.snapshot_from) == (freq, start)
 
 
 def test_train_and_eval_a_critic_ensemble_on_another_env(tmp_path, capsys):
@@ -514,7 +555,7 @@ def test_train_saves_its_snapshot_ensemble_and_refuses_one_it_cannot_make(tmp_pa
     argv += ["--checkpoint-freq", "10", "--out", str(out), "--no-progress"]
     assert cli.main([*argv, "--snapshot-from", "10"]) == 0
     printed = capsys.readouterr().out
-    assert "snapshot ensemble of 3 models from 10 env steps on, the same episodes:" in printed
+    assert "the snapshot ensemble of 3 models from 10 env steps on, the same episodes:" in printed
     ensemble = Q2Opt.load(out / "ensemble.zip")
     assert ensemble.policy.n_critics == 3 and ensemble.num_timesteps == 30  # 10, 20, 30
     assert cli.main(["eval", str(out / "ensemble.zip"), "--episodes", "1", "--no-progress"]) == 0
