@@ -5,6 +5,7 @@ the one-line errors. ReachEnv, vector observations: the point is the system, not
 from __future__ import annotations
 
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -343,6 +344,10 @@ def test_q2opt_train_distributed_on_the_command_line(tmp_path):
         "3",
         "--final-episodes",
         "3",
+        "--checkpoint-freq",
+        "50",
+        "--snapshot-from",
+        "50",
         "--out",
         str(tmp_path / "out"),
     ]
@@ -355,6 +360,13 @@ def test_q2opt_train_distributed_on_the_command_line(tmp_path):
     )
     assert out.returncode == 0, out.stderr[-3000:]
     assert "success rate" in out.stdout and (tmp_path / "out" / "model.zip").exists()
+    # the learner's checkpoints from 50 env steps on, and its final model where whole episodes
+    # took it past the last checkpoint, as one snapshot ensemble
+    saved = sorted((tmp_path / "out" / "checkpoints").glob("q2opt_*_steps.zip"))
+    assert len(saved) >= 3, saved  # 50, 100, 150
+    members = re.search(r"the snapshot ensemble of (\d+) models from 50 env steps on", out.stdout)
+    assert members and int(members[1]) in (len(saved), len(saved) + 1), out.stdout
+    assert (tmp_path / "out" / "ensemble.zip").exists()
     # not a terminal: progress lines (no bar) with the distributed numbers
     progress = [line for line in out.stdout.splitlines() if line.startswith("DistributedQ2Opt:")]
     assert progress and all(field in progress[-1] for field in LINE_FIELDS)
