@@ -21,8 +21,11 @@ policy, and nothing learns from near-optimal data alone.
 Every model is kept (``<out>/models/<method>_<dataset>.zip``, the online run's as
 ``online_qtopt.zip``). A rerun with the same ``--out`` reuses the datasets that are complete
 (the same episode count; the online one with its model) and rebuilds the others; ``--fresh``
-rebuilds all. ``--obs-mode`` and ``--set KEY=VALUE`` give every model the observation and the
-``Q2Opt`` settings of a recipe (``benchmarks/reproduce.py batch_rl`` passes its own).
+rebuilds all. It also reuses each offline model that an earlier run finished with the same
+settings (``<method>_<dataset>.json``: its curve and time), so an interrupted run resumes at the
+first model it had not finished. ``--obs-mode`` and ``--set KEY=VALUE`` give every model the
+observation and the ``Q2Opt`` settings of a recipe (``benchmarks/reproduce.py batch_rl``
+passes its own).
 
     python benchmarks/batch_rl.py --quick                     # smoke test, about a minute
     python benchmarks/batch_rl.py                             # the run in docs/batch_rl.md
@@ -239,10 +242,31 @@ def oracle_success(args: argparse.Namespace, split: str, episodes: int) -> float
     return _success_rate(env, oracle, list(range(episodes)), f"oracle {split}", args)
 
 
+#: what an offline model depends on beyond its dataset's settings: a model saved with other
+#: values is trained again
+TRAIN_SETTINGS = ("gradient_steps", "eval_every", "curve_episodes", "eval_episodes")
+
+
+def _trained_with(args: argparse.Namespace) -> dict[str, Any]:
+    return {k: vars(args)[k] for k in (*DATA_SETTINGS, *TRAIN_SETTINGS)}
+
+
 def train_offline(
     variant: str, dataset: Any, name: str, args: argparse.Namespace
-) -> list[tuple[int, float]]:
-    """Offline training with a learning curve: (gradient steps, test success) pairs."""
+) -> tuple[list[tuple[int, float]], float]:
+    """Offline training with a learning curve: (gradient steps, test success) pairs, and the
+    seconds it took. A model an earlier run finished with the same settings (its
+    ``models/<variant>_<name>.json`` beside the ``.zip``) is reused with its curve, so an
+    interrupted experiment resumes at the first model it had not finished."""
+    models = Path(args.out) / "models"
+    record = models / f"{variant}_{name}.json"
+    if record.is_file() and record.with_suffix(".zip").is_file():
+        done = json.loads(record.read_text())
+        if done.get("settings") == json.loads(json.dumps(_trained_with(args))):
+            print(f"  {variant:5s} on {name:8s}: reusing {record.with_suffix('.zip')}", flush=True)
+            return [(int(n), float(v)) for n, v in done["curve"]], float(done["seconds"])
+    record.unlink(missing_ok=True)
+    start = time.time()
     env = _make_vec(args, "train", args.seed)
     model = _new_model(variant, env, args, learning_starts=0, exploration_steps=0)
     curve: list[tuple[int, float]] = []
@@ -256,11 +280,13 @@ def train_offline(
         success = evaluate(model, args, episodes, desc=f"eval {variant}/{name}@{done}")
         curve.append((done, success))
         print(f"  {variant:5s} on {name:8s}: {done:5d} gradient steps -> {success:.2f}", flush=True)
-    models = Path(args.out) / "models"
     models.mkdir(parents=True, exist_ok=True)
-    model.save(models / f"{variant}_{name}.zip")
+    model.save(record.with_suffix(".zip"))
     env.close()
-    return curve
+    seconds = time.time() - start
+    done = {"settings": _trained_with(args), "curve": curve, "seconds": seconds}
+    record.write_text(json.dumps(done, indent=1))  # after the model: only now is it finished
+    return curve, seconds
 
 
 def results_table(
@@ -343,7 +369,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default=0.0,
         help="share of random actions in the oracle's dataset (the paper's is 89%% successful)",
     )
-    p.add_argument("--fresh", action="store_true", help="rebuild the datasets of an earlier run")
+    p.add_argument(
+        "--fresh", action="store_true", help="rebuild the datasets and models of an earlier run"
+    )
     p.add_argument("--episodes", type=int, default=120, help="episodes per collected dataset")
     p.add_argument("--online-steps", type=int, default=600, help="env steps of the online run")
     p.add_argument(
@@ -418,7 +446,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         args.fresh or not record.is_file() or json.loads(record.read_text()) != made_with
     ):
         shutil.rmtree(data_path)  # other settings (or --fresh): no dataset of it is reused
-        (out / "models" / "online_qtopt.json").unlink(missing_ok=True)
+        for made in (out / "models").glob("*.json"):  # nor a model trained on one
+            made.unlink()
     data_path.mkdir(parents=True, exist_ok=True)
     record.write_text(json.dumps(made_with, indent=1))
     t0 = time.time()
@@ -446,9 +475,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     summary: dict[str, Any] = {}
     for d, ds in datasets.items():
         for m in args.methods:
-            start = time.time()
-            curves[(m, d)] = train_offline(m, ds, d, args)
-            timings[f"{m} on {d}"] = time.time() - start
+            curves[(m, d)], timings[f"{m} on {d}"] = train_offline(m, ds, d, args)
             # Written after every method, so an interrupted run keeps what finished.
             header, table, summary = write_results(
                 args,

@@ -42,8 +42,8 @@ def test_oracle_dataset_round_trip_and_offline_step(args, tmp_path):
         obs = episode.observations  # the recipe's rgb_proprio by default: image and state
         assert isinstance(obs, dict) and np.asarray(obs["image"]).dtype == np.uint8
     args.gradient_steps, args.eval_every, args.eval_episodes = 1, 1, 1
-    curve = batch_rl.train_offline("q2f", ds, "oracle", args)
-    assert len(curve) == 1 and curve[0][0] == 1 and curve[0][1] in (0.0, 1.0)
+    curve, seconds = batch_rl.train_offline("q2f", ds, "oracle", args)
+    assert len(curve) == 1 and curve[0][0] == 1 and curve[0][1] in (0.0, 1.0) and seconds > 0
     kept = Path(args.out) / "models" / "q2f_oracle.zip"
     assert kept.is_file()  # every offline model is kept
 
@@ -135,3 +135,37 @@ def test_a_bad_online_run_is_one_line(args, tmp_path):
     with pytest.raises(SystemExit, match="its model does not fit this run's --image-size 48") as e:
         batch_rl.main([*argv, "--datasets", "online", "--methods", "qtopt"])
     assert "\n" not in str(e.value)
+
+
+def test_an_interrupted_run_resumes_at_its_first_unfinished_model(args, tmp_path, monkeypatch):
+    argv = ["--quick", "--no-progress", "--out", str(tmp_path / "b"), "--datasets", "scripted"]
+    argv += ["--methods", "qtopt", "q2r"]
+    first = batch_rl.main(argv)
+    models = tmp_path / "b" / "models"
+    assert sorted(f.name for f in models.glob("*.json")) == [
+        "q2r_scripted.json",
+        "qtopt_scripted.json",
+    ]
+    (models / "q2r_scripted.json").unlink()  # as if stopped while q2r trained
+    trained = []
+    real = batch_rl.Q2Opt.learn_offline
+
+    def counted(self, *a, **kw):
+        trained.append(self.variant)
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(batch_rl.Q2Opt, "learn_offline", counted)
+    again = batch_rl.main(argv)
+    assert set(trained) == {"q2r"}  # qtopt's model and curve were reused
+    assert again["final"]["qtopt/scripted"] == first["final"]["qtopt/scripted"]
+    assert again["timings_s"]["qtopt on scripted"] == first["timings_s"]["qtopt on scripted"]
+    # other training settings, or --fresh: trained again
+    more = batch_rl.parse_args(argv)
+    more.gradient_steps += 1
+    ds = datasets.load("bingrasp/scripted-v0", data_path=tmp_path / "b" / "datasets")
+    trained.clear()
+    assert batch_rl.train_offline("qtopt", ds, "scripted", more)[0][-1][0] == 5
+    assert set(trained) == {"qtopt"}
+    trained.clear()
+    batch_rl.main([*argv, "--fresh"])
+    assert set(trained) == {"qtopt", "q2r"}
