@@ -486,13 +486,11 @@ def _snapshot_ensemble(
     are missing (said in a line; the model is kept)."""
     if args.snapshot_from is None:
         return None
-    from sb3_q2opt.ensemble import checkpoint_files, ensemble_of
+    from sb3_q2opt.ensemble import ensemble_of
 
-    found = checkpoint_files(out / "checkpoints", args.snapshot_from, prefix="q2opt")
-    ours = [(n, p) for n, p in found if n <= model.num_timesteps and p.stat().st_mtime >= started]
-    paths = [p for _, p in ours]
-    if not ours or ours[-1][0] < model.num_timesteps:
-        paths.append(out / "model.zip")
+    # a resumed distributed run's checkpoints from before the resume are its own too
+    since = None if args.distributed and args.resume else started
+    paths = _snapshot_members(out, args.snapshot_from, model.num_timesteps, since)
     if len(paths) < 2:
         print(f"snapshot ensemble: {len(paths)} model(s) of this run from {args.snapshot_from} on")
         return None
@@ -500,6 +498,23 @@ def _snapshot_ensemble(
     setattr(ensemble, ENV_INFO_KEY, {"id": args.env, "kwargs": env_kwargs})
     ensemble.save(out / "ensemble.zip", include=[ENV_INFO_KEY])
     return paths, _final_eval(args, ensemble, env, seed, "q2opt snapshot ensemble")
+
+
+def _snapshot_members(out: Path, start: int, steps: int, since: float | None) -> list[Path]:
+    """The snapshot ensemble's models: ``out/checkpoints/q2opt_<N>_steps.zip`` from ``start``
+    to ``steps`` env steps, saved at or after the time ``since`` (None: whenever; older ones are
+    an earlier run's in the same ``--out``), and ``out/model.zip`` where no checkpoint was saved
+    at ``steps``."""
+    from sb3_q2opt.ensemble import checkpoint_files
+
+    found = checkpoint_files(out / "checkpoints", start, prefix="q2opt")
+    ours = [
+        (n, p) for n, p in found if n <= steps and (since is None or p.stat().st_mtime >= since)
+    ]
+    paths = [p for _, p in ours]
+    if not ours or ours[-1][0] < steps:
+        paths.append(out / "model.zip")
+    return paths
 
 
 def _print_regrasp(episodes: list[Episode]) -> None:

@@ -523,6 +523,30 @@ def test_the_recipes_final_policy_is_a_snapshot_ensemble(flags, freq, start):
     assert (args.checkpoint_freq, args.snapshot_from) == (freq, start)
 
 
+def test_snapshot_members_are_this_runs_checkpoints_and_its_last_model(tmp_path):
+    folder = tmp_path / "checkpoints"
+    folder.mkdir()
+    for n, when in ((5, 100), (10, 100), (15, 300), (20, 300), (25, 300)):
+        path = folder / f"q2opt_{n}_steps.zip"
+        path.write_text("x")
+        os.utime(path, (when, when))
+    names = lambda paths: [p.name for p in paths]  # noqa: E731
+    # from 10 on, to 20 env steps, saved since time 200: 15 and 20 (10 is an earlier run's)
+    assert names(cli._snapshot_members(tmp_path, 10, 20, 200.0)) == [
+        "q2opt_15_steps.zip",
+        "q2opt_20_steps.zip",
+    ]
+    # a run that ended between checkpoints adds its last model
+    assert names(cli._snapshot_members(tmp_path, 10, 22, 200.0))[-1] == "model.zip"
+    # a resumed run's (since None): its checkpoints from before the resume count too
+    assert names(cli._snapshot_members(tmp_path, 10, 25, None)) == [
+        "q2opt_10_steps.zip",
+        "q2opt_15_steps.zip",
+        "q2opt_20_steps.zip",
+        "q2opt_25_steps.zip",
+    ]
+
+
 def test_train_and_eval_a_critic_ensemble_on_another_env(tmp_path, capsys):
     from sb3_q2opt import Q2Opt
     from sb3_q2opt.ensemble import CriticEnsemble
