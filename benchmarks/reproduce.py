@@ -858,8 +858,10 @@ def _run_tool(tool: Path, argv: list[str]) -> None:
 def work_train(spec: dict[str, Any]) -> None:
     """learn_bingrasp.py for one variant and seed, then its result as ``result.csv``."""
     run = Path(slug(spec["key"]))
-    if run.exists() and not (run / "checkpoints" / "resume.json").is_file():
-        shutil.rmtree(run)  # interrupted before its first checkpoint: it starts again
+    if not (run / "checkpoints" / "resume.json").is_file():  # it starts (again) from nothing
+        if run.exists():
+            shutil.rmtree(run)  # interrupted before its first checkpoint
+        drop_stale_evaluations(spec)
     # else learn_bingrasp.py --resume continues from the last checkpoint
     start = time.time()
     _run_tool(LEARN, spec["argv"])
@@ -878,6 +880,29 @@ def work_train(spec: dict[str, Any]) -> None:
             print(f"{then['kind']} evaluation after training failed: {exc!r}", flush=True)
         finally:
             os.chdir(here)
+
+
+def drop_stale_evaluations(spec: dict[str, Any]) -> list[Path]:
+    """Delete the csvs that a training job's follow-ups (``spec["then"]``) made of an earlier
+    model of the same run (a rerun after its folder was moved away, or an ``--out`` that holds
+    another machine's results): the safety and acting jobs skip a csv that is there, and this
+    run's model is not the one they scored. Paths are relative to the job's folder, the
+    current directory. Returns what it deleted."""
+    stale = []
+    for then in spec.get("then", []):
+        names = {"safety": then.get("policies", []), "acting": then.get("risks", [])}
+        for name in names.get(then["kind"], []):
+            path = Path(then["folder"]) / f"{slug(name)}.csv"
+            if path.is_file():
+                path.unlink()
+                stale.append(path)
+    if stale:
+        print(
+            f"a fresh start: deleted {len(stale)} evaluation(s) of an earlier model: "
+            + ", ".join(str(p) for p in stale),
+            flush=True,
+        )
+    return stale
 
 
 def _result_row(spec: dict[str, Any], saved: dict[str, Any], wall: float, run: str) -> dict:

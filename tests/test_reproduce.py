@@ -777,3 +777,26 @@ def test_batch_rl_takes_the_replay_of_experiment_1s_qtopt_run_of_its_seed(tmp_pa
         "model.zip is missing; its replay data is experiment 1's QT-Opt run of seed 2: run "
         "`reproduce.py variants --seeds 2 --variants qtopt` with this --out first"
     )
+
+
+def test_a_training_that_starts_over_deletes_the_evaluations_of_an_earlier_model(
+    tmp_path, monkeypatch
+):
+    # experiment 1's Q2F-Opt of seed 0 rerun in an --out that holds the safety and acting csvs
+    # of an earlier model (its folder moved away): those jobs would skip them as done
+    args = reproduce.parse_args(["variants", "--seeds", "0", "--variants", "q2f", "--quick"])
+    args.out = tmp_path
+    ((train,),) = [p for p in reproduce.plan(args) if p[0].spec["kind"] == "train"]
+    kinds = [t["kind"] for t in train.spec["then"]]
+    assert kinds == ["safety", "acting", "checkpoints"]
+    stale = [tmp_path / "safety" / "seed0" / "q2f.csv", tmp_path / "safety" / "seed0" / "q2r.csv"]
+    stale += [tmp_path / "acting" / "seed0" / f"{reproduce.slug(r)}.csv" for r in ("neutral",)]
+    for path in stale:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("an earlier model's\n")
+    train.folder.mkdir(parents=True)
+    monkeypatch.chdir(train.folder)
+    dropped = {p.resolve() for p in reproduce.drop_stale_evaluations(train.spec)}
+    assert dropped == {stale[0].resolve(), stale[2].resolve()}  # its own policy's rows only
+    assert stale[1].is_file() and not stale[0].exists() and not stale[2].exists()
+    assert reproduce.drop_stale_evaluations(train.spec) == []  # nothing left to delete
