@@ -21,8 +21,8 @@ the env lives here, in the app layer that knows both packages. For BinGrasp (doc
   (:class:`Snapshot`): a checkpoint every tenth of the run (at most every 5000 env steps), and
   those from a fifth of the run on, and from 10 000 env steps on, acting as one model
   (``ensemble.zip``; the last model alone stays ``model.zip``). At 50 000 env steps it grasps
-  0.72-0.73 where the last model grasps 0.48-0.51 (1ab, 1ad). Shorter runs (under 15 000 env
-  steps) keep their last model.
+  0.70-0.73 on four runs where their last models grasp 0.47-0.64 (1ab, 1ad, 1ae). Shorter runs
+  (under 15 000 env steps) keep their last model.
 
 At 10 000 online steps, over seeds 0-2, this recipe grasps 0.57 ± 0.09 of the unseen objects
 with Q2F-Opt, 0.52 ± 0.07 with Q2R-Opt and 0.38 ± 0.16 with QT-Opt, against the scripted
@@ -148,10 +148,11 @@ class Snapshot:
 
     Snapshot ensembles are Huang et al.'s (ICLR 2017, "Snapshot Ensembles: Train 1, Get M for
     Free"). On BinGrasp at 50 000 env steps the single models of a run level off from ~10 000 on
-    at ~0.5 and scatter by ±0.05 from one checkpoint to the next, while their nine checkpoints
-    from 10 000 on, every 5000, grasp 0.72-0.73 of the unseen objects together (docs/results.md
-    1ab, 1ad). Before a run levels off its early checkpoints pull the ensemble down: in the
-    1000-step main job the ensemble from 200 steps on grasps less than the last model alone.
+    at 0.5-0.6 and scatter by ±0.05 from one checkpoint to the next, while their nine
+    checkpoints from 10 000 on, every 5000, grasp 0.70-0.73 of the unseen objects together on
+    four runs (docs/results.md 1ab, 1ad, 1ae). Before a run levels off its early checkpoints
+    pull the ensemble down: in the 1000-step main job the ensemble from 200 steps on grasps less
+    than the last model alone.
 
     :param checkpoints: checkpoints per run: one every ``timesteps // checkpoints`` env steps ...
     :param min_freq: ... but not more often than every ``min_freq``
