@@ -261,10 +261,10 @@ def train_offline(
     models = Path(args.out) / "models"
     record = models / f"{variant}_{name}.json"
     if record.is_file() and record.with_suffix(".zip").is_file():
-        done = json.loads(record.read_text())
-        if done.get("settings") == json.loads(json.dumps(_trained_with(args))):
+        earlier = json.loads(record.read_text())
+        if earlier.get("settings") == json.loads(json.dumps(_trained_with(args))):
             print(f"  {variant:5s} on {name:8s}: reusing {record.with_suffix('.zip')}", flush=True)
-            return [(int(n), float(v)) for n, v in done["curve"]], float(done["seconds"])
+            return [(int(n), float(v)) for n, v in earlier["curve"]], float(earlier["seconds"])
     record.unlink(missing_ok=True)
     start = time.time()
     env = _make_vec(args, "train", args.seed)
@@ -284,8 +284,8 @@ def train_offline(
     model.save(record.with_suffix(".zip"))
     env.close()
     seconds = time.time() - start
-    done = {"settings": _trained_with(args), "curve": curve, "seconds": seconds}
-    record.write_text(json.dumps(done, indent=1))  # after the model: only now is it finished
+    finished = {"settings": _trained_with(args), "curve": curve, "seconds": seconds}
+    record.write_text(json.dumps(finished, indent=1))  # after the model: only now is it finished
     return curve, seconds
 
 

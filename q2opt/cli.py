@@ -62,6 +62,7 @@ from q2opt.distributed_cli import add_distributed_arguments, distributed_run
 from q2opt.evaluation import (
     EvalCsvCallback,
     evaluate,
+    mean_return,
     plot_learning_curve,
     regrasp_after_empty_close,
     reports_success,
@@ -359,7 +360,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     seed = args.seed + 20_000  # the final episodes: the model's and the scripted policy's
     episodes = _final_eval(args, model, eval_env, seed, "q2opt final eval")
     final = success_rate(episodes)
-    rows.add_row(final, _mean_return(episodes), len(episodes))
+    rows.add_row(final, mean_return(episodes), len(episodes))
     scripted = scripted_success(
         eval_env,
         args.final_episodes,
@@ -377,10 +378,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         + (f" {env_kwargs['image_size']}px" if env_kwargs.get("image_size") else "")
     )
     metric = "success_rate" if reports_success(episodes) else "mean_reward"
+    members, ensemble_episodes = snapshot or ([], [])
     ensemble_point = None
     if snapshot is not None:
-        value = success_rate(snapshot[1]) if metric == "success_rate" else _mean_return(snapshot[1])
-        ensemble_point = (f"snapshot ensemble ({len(snapshot[0])} models)", value)
+        score = success_rate if metric == "success_rate" else mean_return
+        ensemble_point = (f"snapshot ensemble ({len(members)} models)", score(ensemble_episodes))
     plot_learning_curve(
         out / "eval.csv",
         out / "learning_curve.png",
@@ -395,17 +397,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         print(f"scripted exploration policy on the same episodes: {scripted:.3f}")
     if snapshot is not None:
         print(
-            f"final policy, the snapshot ensemble of {len(snapshot[0])} models from "
-            f"{args.snapshot_from} env steps on, the same episodes: {result_line(snapshot[1])}"
+            f"final policy, the snapshot ensemble of {len(members)} models from "
+            f"{args.snapshot_from} env steps on, the same episodes: "
+            + result_line(ensemble_episodes)
         )
-        _print_regrasp(snapshot[1])
+        _print_regrasp(ensemble_episodes)
         print(f"ensemble: {out / 'ensemble.zip'}")
     print(f"model: {model_path}\neval csv: {out / 'eval.csv'}\nplot: {out / 'learning_curve.png'}")
     return 0
-
-
-def _mean_return(episodes: list[Episode]) -> float:
-    return sum(ep.total_reward for ep in episodes) / len(episodes)
 
 
 def _final_eval(

@@ -29,6 +29,7 @@ __all__ = [
     "acting_through",
     "EvalCsvCallback",
     "evaluate",
+    "mean_return",
     "plot_learning_curve",
     "regrasp_after_empty_close",
     "reports_success",
@@ -50,6 +51,13 @@ def success_rate(episodes: Sequence[Episode]) -> float:
     if not episodes:
         return float("nan")
     return float(np.mean([bool(ep.success) for ep in episodes]))
+
+
+def mean_return(episodes: Sequence[Episode]) -> float:
+    """Mean undiscounted return of ``episodes`` (nan for none)."""
+    if not episodes:
+        return float("nan")
+    return float(np.mean([ep.total_reward for ep in episodes]))
 
 
 def reports_success(episodes: Sequence[Episode]) -> bool:
@@ -221,7 +229,7 @@ class EvalCsvCallback(EventCallback):
         episodes = evaluate(self.model, self.eval_env, self.n_eval_episodes, self.seed)
         row = self.add_row(
             success_rate(episodes),
-            float(np.mean([ep.total_reward for ep in episodes])),
+            mean_return(episodes),
             len(episodes),
         )
         if self.write is not None:

@@ -20,6 +20,7 @@ from q2opt import cli, recipe
 from q2opt.evaluation import (
     EVAL_CSV_FIELDS,
     evaluate,
+    mean_return,
     result_line,
     scripted_success,
     success_rate,
@@ -232,6 +233,11 @@ def _episode(success: bool | None, reward: float = 0.0) -> Episode:
 def test_success_rate():
     assert success_rate([_episode(True), _episode(False), _episode(True), _episode(None)]) == 0.5
     assert np.isnan(success_rate([]))
+
+
+def test_mean_return():
+    assert mean_return([_episode(True, 1.0), _episode(False, -0.5)]) == 0.25
+    assert np.isnan(mean_return([]))
 
 
 def test_result_line_is_a_success_rate_or_for_envs_without_one_the_mean_return():
