@@ -33,7 +33,8 @@ run completes), and the same command run again continues from the last checkpoin
 with its optimizer and target networks, the replay, the evaluations and training curve up to
 that step, the best model and the training time so far. The lost part since that checkpoint is
 done again; the continuation is not bit-identical to an uninterrupted run (random states are not
-saved), as for any SB3 model saved and loaded.
+saved), as for any SB3 model saved and loaded. A run killed after its training, while its test
+episodes ran, keeps ``model.zip`` and ``trained.json``; the same command then only scores it.
 
     python benchmarks/learn_bingrasp.py --timesteps 50000 --checkpoint-freq 5000 --resume
 """
@@ -117,9 +118,7 @@ class ResumableCheckpoint(CheckpointCallback):
             "steps": int(self.num_timesteps),
             "train_s": self.train_s_before + time.time() - self.t0,
         }
-        tmp = folder / "resume.json.tmp"
-        tmp.write_text(json.dumps(state) + "\n")
-        tmp.replace(folder / "resume.json")  # only now is this checkpoint the one to resume
+        write_atomic(folder / "resume.json", state)  # only now is this checkpoint the one to resume
         keep = Path(self._checkpoint_path("replay_buffer_", extension="pkl")).name
         for old in folder.glob(f"{self.name_prefix}_replay_buffer_*_steps.pkl"):
             if old.name != keep:
@@ -127,8 +126,22 @@ class ResumableCheckpoint(CheckpointCallback):
         return True
 
 
-def resume_point(run_dir: Path) -> tuple[Path, Path, dict] | None:
-    """(model, replay, resume.json's contents) of the run's last complete checkpoint, or None."""
+TRAINED = "trained.json"  # beside model.zip: the training is complete, only the scoring is left
+
+
+def write_atomic(path: Path, state: dict) -> None:
+    """``state`` as ``path``'s json, the whole file or nothing (a kill leaves the old one)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(state) + "\n")
+    tmp.replace(path)
+
+
+def resume_point(run_dir: Path) -> tuple[Path, Path | None, dict] | None:
+    """(model, replay, saved state) to continue the run from, or None to start it afresh: the
+    finished model (``trained.json``, no replay: only its test episodes are left) or else the
+    last complete checkpoint (``resume.json``)."""
+    if (run_dir / TRAINED).is_file() and (run_dir / "model.zip").is_file():
+        return run_dir / "model.zip", None, json.loads((run_dir / TRAINED).read_text())
     folder = run_dir / "checkpoints"
     if not (folder / "resume.json").is_file():
         return None
@@ -157,8 +170,17 @@ def _resume(run_dir: Path, env: Any, point: tuple) -> tuple:
     at that step. Returns (model, what pretrain() reported, train_s so far, eval rows)."""
     model_path, replay_path, state = point
     steps = int(state["steps"])
-    print(f"{run_dir.name}: resuming at env step {steps} from {model_path}", flush=True)
+    if replay_path is None:
+        print(
+            f"{run_dir.name}: trained to env step {steps} already; scoring {model_path}", flush=True
+        )
+    else:
+        print(f"{run_dir.name}: resuming at env step {steps} from {model_path}", flush=True)
     model = Q2Opt.load(model_path, env=env)
+    if replay_path is None:  # finished: its eval rows and best model are the run's own
+        rows = _keep_rows_until(run_dir / "eval.csv", steps, "timesteps")
+        pretrained = json.loads((run_dir / "pretrain.json").read_text())
+        return model, pretrained, float(state["train_s"]), _typed(rows)
     model.load_replay_buffer(replay_path)
     saved_best = model_path.parent / "best_model.zip"
     if saved_best.is_file():
@@ -173,12 +195,15 @@ def _resume(run_dir: Path, env: Any, point: tuple) -> tuple:
             writer = csv.DictWriter(fh, fieldnames=list(kept[0]))
             writer.writeheader()
             writer.writerows(kept)
-    rows = [
-        {k: (int(float(v)) if k in ("timesteps", "episodes") else float(v)) for k, v in r.items()}
-        for r in _keep_rows_until(run_dir / "eval.csv", steps, "timesteps")
-    ]
+    rows = _keep_rows_until(run_dir / "eval.csv", steps, "timesteps")
     pretrained = json.loads((run_dir / "pretrain.json").read_text())
-    return model, pretrained, float(state["train_s"]), rows
+    return model, pretrained, float(state["train_s"]), _typed(rows)
+
+
+def _typed(rows: list[dict[str, str]]) -> list[dict[str, float]]:
+    """eval.csv's rows as EvalCsvCallback keeps them."""
+    counts = ("timesteps", "episodes")
+    return [{k: (int(float(v)) if k in counts else float(v)) for k, v in r.items()} for r in rows]
 
 
 def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out: Path) -> dict:
@@ -206,13 +231,21 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
             **model_settings(args),
         )
         train_s_before, eval_rows = 0.0, []
-        for stale in ("eval.csv", "best_model.zip", "logs/progress.csv"):
+        for stale in ("eval.csv", "best_model.zip", "logs/progress.csv", TRAINED):
             (run_dir / stale).unlink(missing_ok=True)
         for stale in run_dir.glob("logs/progress_part*.csv"):
             stale.unlink()
         model.set_logger(configure(str(run_dir / "logs"), ["csv"]))
         pretrained = pretrain(model, args)
         (run_dir / "pretrain.json").write_text(json.dumps(pretrained) + "\n")
+    elif point[1] is None:  # finished already (trained.json): only the scoring is left
+        if int(point[2]["steps"]) < args.timesteps:
+            raise SystemExit(
+                f"--resume: {run_dir} is trained to {point[2]['steps']} env steps, fewer than "
+                f"--timesteps {args.timesteps}, and a finished run keeps no replay to go on "
+                f"with; remove {run_dir} to train it again"
+            )
+        model, pretrained, train_s_before, eval_rows = _resume(run_dir, env, point)
     else:
         model, pretrained, train_s_before, eval_rows = _resume(run_dir, env, point)
         model.set_logger(configure(str(run_dir / "logs"), ["csv"]))
@@ -243,10 +276,14 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
             reset_num_timesteps=point is None,
             progress_bar=not args.no_progress,
         )
-    train_s = train_s_before + time.time() - t0
-    model.save(run_dir / "model.zip")
-    if args.keep_replay:  # the replay the run ended with, for stop_probe.py --replay
-        model.save_replay_buffer(run_dir / "replay_buffer.pkl")
+    finished_before = point is not None and point[1] is None
+    train_s = train_s_before + (0.0 if finished_before else time.time() - t0)
+    if not finished_before:  # (else model.zip is this model already)
+        model.save(run_dir / "model.zip")
+        if args.keep_replay:  # the replay the run ended with, for stop_probe.py --replay
+            model.save_replay_buffer(run_dir / "replay_buffer.pkl")
+        if args.resume:  # killed while scoring, the same command scores this model again
+            write_atomic(run_dir / TRAINED, {"steps": int(model.num_timesteps), "train_s": train_s})
     for replay in run_dir.glob("checkpoints/rl_model_replay_buffer_*_steps.pkl"):
         replay.unlink()  # the run is complete: its replay is not needed to resume any more
     (run_dir / "checkpoints" / "resume.json").unlink(missing_ok=True)

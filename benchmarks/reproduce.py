@@ -858,11 +858,12 @@ def _run_tool(tool: Path, argv: list[str]) -> None:
 def work_train(spec: dict[str, Any]) -> None:
     """learn_bingrasp.py for one variant and seed, then its result as ``result.csv``."""
     run = Path(slug(spec["key"]))
-    if not (run / "checkpoints" / "resume.json").is_file():  # it starts (again) from nothing
+    # learn_bingrasp.py --resume goes on from the last checkpoint, or scores a finished model
+    resumable = (run / "checkpoints" / "resume.json", run / "trained.json")
+    if not any(path.is_file() for path in resumable):  # it starts (again) from nothing
         if run.exists():
             shutil.rmtree(run)  # interrupted before its first checkpoint
         drop_stale_evaluations(spec)
-    # else learn_bingrasp.py --resume continues from the last checkpoint
     start = time.time()
     _run_tool(LEARN, spec["argv"])
     saved = json.loads(Path("results.json").read_text())

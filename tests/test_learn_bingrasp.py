@@ -106,6 +106,43 @@ def test_a_killed_resumable_run_continues_from_its_last_checkpoint(tmp_path):
     assert (out / "results.md").is_file()
 
 
+def test_a_finished_run_killed_while_scoring_is_scored_again_not_retrained(tmp_path):
+    """What a kill between the end of training and the results leaves (model.zip and
+    trained.json, no results): the same command scores that model, and trains nothing again; a
+    longer --timesteps than it was trained for is refused in one line, and nothing is deleted."""
+    import hashlib
+    import json
+
+    out = tmp_path / "run"
+    argv = [*TINY, "--checkpoint-freq", "20", "--resume", "--out", str(out)]
+    first = _run(*argv)
+    assert first.returncode == 0, first.stderr[-2000:]
+    run = out / "qtopt"
+    trained = json.loads((run / "trained.json").read_text())
+    assert trained["steps"] == 40 and trained["train_s"] > 0
+    assert not (run / "checkpoints" / "resume.json").exists()
+    digest = hashlib.sha256((run / "model.zip").read_bytes()).hexdigest()
+    results = json.loads((out / "results.json").read_text())["results"][0]
+    for name in ("results.json", "results.md"):
+        (out / name).unlink()  # as if killed while its test episodes ran
+
+    again = _run(*argv)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert "qtopt: trained to env step 40 already; scoring" in again.stdout
+    assert hashlib.sha256((run / "model.zip").read_bytes()).hexdigest() == digest
+    rescored = json.loads((out / "results.json").read_text())["results"][0]
+    # the same model on the same episodes, and the first run's training time and curves
+    assert json.dumps(rescored, sort_keys=True) == json.dumps(results, sort_keys=True)
+
+    longer = _run(*[a if a != "40" else "80" for a in argv])
+    assert longer.returncode == 1
+    assert longer.stderr.splitlines()[-1] == (
+        f"--resume: {run} is trained to 40 env steps, fewer than --timesteps 80, and a finished "
+        f"run keeps no replay to go on with; remove {run} to train it again"
+    )
+    assert hashlib.sha256((run / "model.zip").read_bytes()).hexdigest() == digest
+
+
 def test_resume_without_checkpoints_is_one_line(tmp_path):
     proc = _run("--resume", "--out", str(tmp_path / "run"), *TINY)
     assert proc.returncode == 2 and proc.stdout == ""

@@ -378,6 +378,28 @@ def test_recipe_and_obs_mode_reach_learn_bingrasp(tmp_path):
     ]
 
 
+def test_a_training_job_whose_model_is_trained_is_scored_not_deleted(tmp_path, monkeypatch, capfd):
+    """A job killed after its training and before its result (trained.json beside model.zip)
+    goes to learn_bingrasp.py --resume, which scores that model: the folder is kept (here the
+    marker says fewer steps than the job's, so the resume stops with one line)."""
+    cfg = reproduce.parse_args(
+        ["variants", "--seeds", "0", "--variants", "qtopt", "--quick", "--out", str(tmp_path)]
+        + ["--pretrain-episodes", "0"]
+    )
+    (job,) = reproduce.plan(cfg)[0]
+    run = job.folder / "qtopt"
+    run.mkdir(parents=True)
+    (run / "model.zip").write_bytes(b"the trained model")
+    (run / "trained.json").write_text('{"steps": 1, "train_s": 1.0}')
+    monkeypatch.chdir(job.folder)
+    with pytest.raises(SystemExit) as stop:
+        reproduce.work_train(job.spec)
+    assert stop.value.code == 1
+    assert (run / "model.zip").read_bytes() == b"the trained model"
+    err = capfd.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("--resume: qtopt is trained to 1 env steps, fewer than --timesteps ")
+
+
 def test_a_training_job_with_a_resumable_checkpoint_is_continued_not_deleted(
     tmp_path, monkeypatch, capfd
 ):
