@@ -260,6 +260,7 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
         n_eval_episodes=args.eval_episodes,
         seed=args.seed + 1,
         callback_after_eval=keep_best,
+        wall_before=train_s_before,  # a resumed run's column counts from its start
     )
     rows.rows = eval_rows
     callbacks: list[BaseCallback] = [rows]

@@ -196,6 +196,8 @@ class EvalCsvCallback(EventCallback):
     :param seed: first reset seed of every evaluation (None: unseeded)
     :param callback_after_eval: an SB3 callback run after each evaluation
     :param write: called with a one-line summary of each evaluation (None: silent)
+    :param wall_before: seconds added to each row's ``wall_s`` (a resumed run: the wall-clock
+        time of its earlier parts, so that the column counts from the run's start)
     """
 
     def __init__(
@@ -208,10 +210,12 @@ class EvalCsvCallback(EventCallback):
         seed: int | None = None,
         callback_after_eval: BaseCallback | None = None,
         write: Callable[[str], None] | None = None,
+        wall_before: float = 0.0,
     ) -> None:
         super().__init__(callback_after_eval)
         self.eval_env = eval_env
         self.path = Path(csv_path)
+        self.wall_before = float(wall_before)
         self.eval_freq = int(eval_freq)
         self.n_eval_episodes = int(n_eval_episodes)
         self.seed = seed
@@ -257,7 +261,7 @@ class EvalCsvCallback(EventCallback):
             "success_rate": float(success),
             "mean_reward": float(mean_reward),
             "episodes": int(episodes),
-            "wall_s": round(time.time() - self.start, 1),
+            "wall_s": round(self.wall_before + time.time() - self.start, 1),
         }
         self.rows.append(row)
         with self.path.open("w", newline="") as fh:

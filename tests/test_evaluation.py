@@ -68,3 +68,20 @@ def test_acting_through_switches_the_network_and_restores_it(reach_env):
         with acting_through(model, "neither"):
             pass
     assert model.policy.cem_config.acting_critic == "average"  # a bad name changes nothing
+
+
+def test_eval_csv_wall_clock_counts_from_the_start_of_a_resumed_run(tmp_path, env):
+    """A resumed run's rows go on from its earlier parts' time (``wall_before``), not from 0."""
+    import csv
+
+    from q2opt.evaluation import EvalCsvCallback
+
+    fresh = EvalCsvCallback(env, tmp_path / "a.csv", eval_freq=0, n_eval_episodes=1)
+    resumed = EvalCsvCallback(
+        env, tmp_path / "b.csv", eval_freq=0, n_eval_episodes=1, wall_before=2874.8
+    )
+    assert fresh.add_row(0.5, 0.4, 20)["wall_s"] < 60
+    row = resumed.add_row(0.5, 0.4, 20)
+    assert 2874.8 <= row["wall_s"] < 2874.8 + 60
+    with open(tmp_path / "b.csv") as fh:
+        assert float(next(csv.DictReader(fh))["wall_s"]) == row["wall_s"]
