@@ -1,4 +1,5 @@
 """Run a training job's safety follow-up again (its csv was a stale copy): argv job.json."""
+
 import importlib.util
 import json
 import os
