@@ -503,16 +503,17 @@ def follow_ups(cfg: Config, key: str, seed: int, folder: Path) -> list[dict[str,
     """What a training job evaluates as soon as its model exists: every checkpoint and the
     snapshot ensemble of those from :func:`snapshot_from` on, on the run's own test episodes
     (``checkpoint_test.py``: ``<run>/checkpoint_test.csv``); its policy under the safety
-    protocol; and for the neutral Q2F-Opt the acting-time table under every distortion
+    protocol, with the scripted policy's row of the seed if it has none yet; and for the
+    neutral Q2F-Opt the acting-time table under every distortion
     (:func:`acting_risks`). The safety and acting ones write the csvs that the safety /
     acting job of the seed would, so that those jobs find them done and need no model: an
     ``--out`` copied without its models (26 MB each) to another machine resumes there."""
-    safety = safety_job(cfg, seed)  # the seed's job, for this one policy
+    safety = safety_job(cfg, seed)  # the seed's job, for this policy and the scripted one
     then = [
         {
             **safety.spec,
             "folder": os.path.relpath(safety.folder, folder),
-            "policies": [key],
+            "policies": [key, "scripted"],  # (the first run of the seed to end makes its row)
             "models": {key: os.path.relpath(model_path(cfg, key, seed), safety.folder)},
         },
     ]
@@ -891,7 +892,8 @@ def drop_stale_evaluations(spec: dict[str, Any]) -> list[Path]:
     current directory. Returns what it deleted."""
     stale = []
     for then in spec.get("then", []):
-        names = {"safety": then.get("policies", []), "acting": then.get("risks", [])}
+        policies = [p for p in then.get("policies", []) if p != "scripted"]  # (no model)
+        names = {"safety": policies, "acting": then.get("risks", [])}
         for name in names.get(then["kind"], []):
             path = Path(then["folder"]) / f"{slug(name)}.csv"
             if path.is_file():

@@ -237,6 +237,9 @@ def test_a_training_records_the_safety_protocol_it_ran(capsys, tmp_path, monkeyp
     assert code == 0 and ran
     ((train,),) = [p for p in ran[0] if p[0].spec["kind"] == "train"]
     assert train.spec["then"][0]["kind"] == "safety"  # the training's own follow-up
+    # with the seed's scripted row (the first run to end makes it; it needs no model)
+    assert train.spec["then"][0]["policies"] == ["qtopt", "scripted"]
+    assert list(train.spec["then"][0]["models"]) == ["qtopt"]
     assert reproduce.saved_settings(tmp_path)["safety"]["rounds"] == 1
     argv = ["safety", "--seeds", "0", "--variants", "qtopt", "--quick", "--rounds", "3"]
     code, stdout, err = _run(capsys, [*argv, "--out", str(tmp_path)])
@@ -813,6 +816,7 @@ def test_a_training_that_starts_over_deletes_the_evaluations_of_an_earlier_model
     assert kinds == ["safety", "acting", "checkpoints"]
     stale = [tmp_path / "safety" / "seed0" / "q2f.csv", tmp_path / "safety" / "seed0" / "q2r.csv"]
     stale += [tmp_path / "acting" / "seed0" / f"{reproduce.slug(r)}.csv" for r in ("neutral",)]
+    stale += [tmp_path / "safety" / "seed0" / "scripted.csv"]  # no model's: kept
     for path in stale:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text("an earlier model's\n")
@@ -821,4 +825,5 @@ def test_a_training_that_starts_over_deletes_the_evaluations_of_an_earlier_model
     dropped = {p.resolve() for p in reproduce.drop_stale_evaluations(train.spec)}
     assert dropped == {stale[0].resolve(), stale[2].resolve()}  # its own policy's rows only
     assert stale[1].is_file() and not stale[0].exists() and not stale[2].exists()
+    assert stale[3].is_file()
     assert reproduce.drop_stale_evaluations(train.spec) == []  # nothing left to delete
