@@ -923,10 +923,23 @@ def _result_row(spec: dict[str, Any], saved: dict[str, Any], wall: float, run: s
         "empty_close": r.get("empty_close", float("nan")),
         "regrasp": r.get("regrasp", float("nan")),
         "mean_length": r.get("mean_length", float("nan")),
+        "train_min_after": r.get("train_min_after", float("nan")),
         "train_s": r["train_s"],
         "wall_s": wall,
         "run": run,
     }
+
+
+def train_min_after(out: Path, key: str, row: dict[str, Any]) -> float | None:
+    """A run's lowest training success (SB3's last-100 ``rollout/success_rate``) from
+    learn_bingrasp's ``--no-collapse-after`` step on: its result row's, or (rows written before
+    the column) its results.json's; None when the run has no step that late."""
+    value = _float(row.get("train_min_after", "nan"))
+    if math.isnan(value):
+        saved = out / "train" / slug(key) / f"seed{row['seed']}" / "results.json"
+        if saved.is_file():
+            value = _float(json.loads(saved.read_text())["results"][0].get("train_min_after"))
+    return None if math.isnan(value) else value
 
 
 #: learn_bingrasp.py's results.json header (its main()), what :func:`adopt` checks a run by.
@@ -1431,9 +1444,9 @@ def table_variants(out: Path, runs: dict[str, list[dict[str, Any]]]) -> str | No
         CI_NOTE,
         "",
         "| method | seeds | test success | 95% CI (t) | median | best-eval checkpoint | "
-        "snapshot ensemble | scripted, same episodes | paper, sim: success ± std (median) | "
-        "paper, real robot |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "snapshot ensemble | lowest training success after 10k | scripted, same episodes | "
+        "paper, sim: success ± std (median) | paper, real robot |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     train = saved_settings(out).get("train", {})
     start = snapshot_from(
@@ -1447,12 +1460,14 @@ def table_variants(out: Path, runs: dict[str, list[dict[str, Any]]]) -> str | No
         best = Stat([_float(r["test_success_best"]) for r in rows])
         snapshot = Stat([v for r in rows if (v := snapshot_success(out, k, r, start)) is not None])
         scripted = Stat([_float(r["scripted"]) for r in rows])
+        lows = [v for r in rows if (v := train_min_after(out, k, r)) is not None]
+        low = f"{min(lows):.2f} (lowest of {len(lows)})" if lows else "—"
         paper = PAPER_SIM.get(k)
         paper_text = f"{paper[0]:.3f} ± {paper[1]:.3f} ({paper[2]:.3f})" if paper else "—"
         real = f"{PAPER_REAL[k]:.3f}" if k in PAPER_REAL else "—"
         lines.append(
             f"| {label(k)} | {s.n} | {s.pm()} | {s.ci()} | {_num(s.median)} | {best.pm()} | "
-            f"{snapshot.pm()} | {scripted.pm()} | {paper_text} | {real} |"
+            f"{snapshot.pm()} | {low} | {scripted.pm()} | {paper_text} | {real} |"
         )
     lines += [
         "",
@@ -1460,6 +1475,10 @@ def table_variants(out: Path, runs: dict[str, list[dict[str, Any]]]) -> str | No
         "policy on the mean of their scores ψ, on the same test episodes (`checkpoint_test.py "
         "--ensemble`; `q2opt ensemble` saves it as one model; "
         "docs/results.md 1ab). Not in the paper.",
+        "",
+        "*Lowest training success after 10k*: the lowest of SB3's `rollout/success_rate` (the "
+        "last 100 training episodes, a fifth of them scripted) from env step 10 000 on, over the "
+        "method's runs: issue 11's no-collapse target is 0.2 (— : no run that long).",
     ]
     return "\n".join(lines)
 

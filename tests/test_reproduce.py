@@ -706,6 +706,7 @@ def _learn_bingrasp_run(folder: Path, cfg, seed: int, name: str = "q2r", **chang
     )
     row = {"name": name, "test_success": 0.47, "test_success_best": 0.4, "best_eval": 0.55}
     row |= {"empty_close": 0.3, "regrasp": 0.9, "mean_length": 9.0, "train_s": 100.0}
+    row |= {"train_min_after": 0.23}
     row["csv"] = f"{name}/eval.csv"
     (folder / name / "logs").mkdir(parents=True)
     (folder / "results.json").write_text(
@@ -741,6 +742,14 @@ def test_adopt_joins_a_run_made_by_hand_with_the_same_settings(tmp_path, capsys)
     assert (out / "train" / "q2r" / "seed3" / "q2r" / "logs" / "progress.csv").is_file()
     rows = _table_rows(out / "tables" / "variants.md")
     assert rows[0][:3] == ["Q2R-Opt", "1", "0.470 (1 seed)"]
+    assert rows[0][7] == "0.23 (lowest of 1)"  # the no-collapse reading (issue 11)
+    # a result.csv written before that column: the run's results.json has it
+    result = out / "train" / "q2r" / "seed3" / "result.csv"
+    (old,) = reproduce.read_csv(result)
+    reproduce.write_csv(result, [{k: v for k, v in old.items() if k != "train_min_after"}])
+    assert reproduce.train_min_after(out, "q2r", reproduce.read_csv(result)[0]) == 0.23
+    (out / "train" / "q2r" / "seed3" / "results.json").unlink()
+    assert reproduce.train_min_after(out, "q2r", reproduce.read_csv(result)[0]) is None
     # twice, other settings, not a run: one line each, nothing changed
     code, _, err = _run(capsys, ["adopt", str(run), "--out", str(out)])
     assert code == 2 and "has Q2R-Opt seed 3 already" in err
