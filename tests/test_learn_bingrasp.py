@@ -97,8 +97,11 @@ def test_a_killed_resumable_run_continues_from_its_last_checkpoint(tmp_path):
     model = Q2Opt.load(out / "qtopt" / "model.zip")
     assert model.num_timesteps == 240
     with open(out / "qtopt" / "eval.csv") as fh:
-        steps = [int(r["timesteps"]) for r in csv.DictReader(fh)]
+        rows = list(csv.DictReader(fh))
+    steps = [int(r["timesteps"]) for r in rows]
     assert steps == list(range(40, 241, 40))  # every evaluation once, none from the lost part
+    walls = [float(r["wall_s"]) for r in rows]
+    assert walls == sorted(walls)  # the wall clock counts from the run's start, over the resume
     assert (out / "qtopt" / "logs" / "progress_part0.csv").is_file()
     # the finished run keeps its models, not its replay or its resume marker
     assert not list((out / "qtopt" / "checkpoints").glob("*replay_buffer*.pkl"))
