@@ -85,13 +85,17 @@ def test_quick_pipeline_writes_every_table_and_plot(pipeline):
     # risk reused the variants' neutral Q2F-Opt runs instead of training them again
     assert "skip (done): train Q2F-Opt seed 0" in logs["risk"]
     assert "start: train Q2F-Opt CVaR(0.4) seed 1" in logs["risk"]
-    # each training evaluated its own model under the safety protocol at once, so the safety
-    # command's jobs only ran the scripted policy
+    # each training evaluated its own model under the safety protocol at once, and the first of
+    # a seed's trainings the scripted policy too, so the safety command's jobs found all done
     for seed in (0, 1):
-        log = (out / "safety" / f"seed{seed}" / "log.txt").read_text()
-        assert "scripted: success" in log and "qtopt: success" not in log
-        train_log = (out / "train" / "qtopt" / f"seed{seed}" / "log.txt").read_text()
-        assert "qtopt: success" in train_log
+        assert f"skip (done): safety protocol, seed {seed}" in logs["safety"]
+        assert not (out / "safety" / f"seed{seed}" / "log.txt").exists()
+        train_logs = {
+            run: (out / "train" / run / f"seed{seed}" / "log.txt").read_text()
+            for run in ("qtopt", "q2f", "q2f-cvar0.4")
+        }
+        assert "qtopt: success" in train_logs["qtopt"]
+        assert sum("scripted: success" in log for log in train_logs.values()) == 1
     # every run kept its csv and its model
     for run in ("qtopt", "q2f", "q2f-cvar0.4"):
         for seed in (0, 1):
