@@ -239,11 +239,17 @@ def train_variant(variant: str, risk: str | None, args: argparse.Namespace, out:
         pretrained = pretrain(model, args)
         (run_dir / "pretrain.json").write_text(json.dumps(pretrained) + "\n")
     elif point[1] is None:  # finished already (trained.json): only the scoring is left
-        if int(point[2]["steps"]) < args.timesteps:
+        trained = int(point[2]["steps"])
+        if trained < args.timesteps:
             raise SystemExit(
-                f"--resume: {run_dir} is trained to {point[2]['steps']} env steps, fewer than "
+                f"--resume: {run_dir} is trained to {trained} env steps, fewer than "
                 f"--timesteps {args.timesteps}, and a finished run keeps no replay to go on "
                 f"with; remove {run_dir} to train it again"
+            )
+        if trained > args.timesteps:  # its results would carry the wrong budget
+            raise SystemExit(
+                f"--resume: {run_dir} is trained to {trained} env steps, more than --timesteps "
+                f"{args.timesteps}; pass --timesteps {trained} to score it, or another --out"
             )
         model, pretrained, train_s_before, eval_rows = _resume(run_dir, env, point)
     else:

@@ -112,7 +112,7 @@ def test_a_killed_resumable_run_continues_from_its_last_checkpoint(tmp_path):
 def test_a_finished_run_killed_while_scoring_is_scored_again_not_retrained(tmp_path):
     """What a kill between the end of training and the results leaves (model.zip and
     trained.json, no results): the same command scores that model, and trains nothing again; a
-    longer --timesteps than it was trained for is refused in one line, and nothing is deleted."""
+    --timesteps other than it was trained for is refused in one line, and nothing is deleted."""
     import hashlib
     import json
 
@@ -137,11 +137,18 @@ def test_a_finished_run_killed_while_scoring_is_scored_again_not_retrained(tmp_p
     # the same model on the same episodes, and the first run's training time and curves
     assert json.dumps(rescored, sort_keys=True) == json.dumps(results, sort_keys=True)
 
-    longer = _run(*[a if a != "40" else "80" for a in argv])
+    at = argv.index("--timesteps") + 1  # (40 is the image size too)
+    longer = _run(*argv[:at], "80", *argv[at + 1 :])
     assert longer.returncode == 1
     assert longer.stderr.splitlines()[-1] == (
         f"--resume: {run} is trained to 40 env steps, fewer than --timesteps 80, and a finished "
         f"run keeps no replay to go on with; remove {run} to train it again"
+    )
+    shorter = _run(*argv[:at], "20", *argv[at + 1 :])
+    assert shorter.returncode == 1
+    assert shorter.stderr.splitlines()[-1] == (
+        f"--resume: {run} is trained to 40 env steps, more than --timesteps 20; pass "
+        "--timesteps 40 to score it, or another --out"
     )
     assert hashlib.sha256((run / "model.zip").read_bytes()).hexdigest() == digest
 
