@@ -1,5 +1,6 @@
 #!/bin/bash
-# 10k probe (VARIANT, default qtopt): the recipe's 10k run (reproduce.py's argv) with one change, then close_anatomy.
+# Session 39's probe: the recipe's run (reproduce.py's argv, checkpoints every 5000) of VARIANT
+# (default qtopt) for TIMESTEPS env steps (default 10000) with one change, then close_anatomy.
 # usage: probe.sh TAG SEED [KEY=VALUE ...]   (extra Q2Opt settings; later keys win)
 tag=$1; seed=$2; shift 2
 v=${VARIANT:-qtopt}
@@ -8,7 +9,7 @@ out=runs/s39/${tag}_s${seed}
 mkdir -p "$out"
 echo "$(date) start $v $tag s$seed $*" >> runs/s39/chain.log
 OMP_NUM_THREADS=1 .venv/bin/python benchmarks/learn_bingrasp.py --env BinGrasp-v1 --variants "$v" \
-  --seed "$seed" --timesteps 10000 --image-size 64 --obs-mode rgb_wrist_proprio --eval-freq 2500 \
+  --seed "$seed" --timesteps "${TIMESTEPS:-10000}" --image-size 64 --obs-mode rgb_wrist_proprio --eval-freq 2500 \
   --eval-episodes 20 --test-episodes 100 --threads 1 --no-progress --out "$out" --checkpoint-freq 5000 \
   --resume --pretrain q2opt-recipe/bingrasp_rgb_wrist_proprio_64px_scripted2000_eps20_s0_c14d3dbb-v0 \
   --pretrain-steps "${PRETRAIN_STEPS:-1000}" --data-path runs/repro10k/datasets \
