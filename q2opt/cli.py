@@ -270,6 +270,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         **recipe.settings,
         **(warm.settings if warm is not None else {}),
         **PRESETS[args.preset],
+        **recipe.variant_settings.get(args.variant, {}),
         "variant": args.variant,
         "risk": args.risk,
         "seed": args.seed,

@@ -17,6 +17,11 @@ the env lives here, in the app layer that knows both packages. For BinGrasp (doc
 - after it, 20% of the episodes are still the teacher's, itself 20% random, and random actions
   terminate with probability 0.05 (not 0.5) so that exploration does not end half the episodes
   (issue 11, item 3);
+- QT-Opt learns at Adam 3e-4, not ``Q2Opt``'s 1e-3 (:attr:`Recipe.variant_settings`): at 1e-3
+  its critic's mean Q falls after the warm start on some seeds, which then grip off-centre or
+  close on nothing; at 3e-4 it grasps 0.59 ± 0.10 at 10 000 env steps over five seeds against
+  0.40 ± 0.13, each seed better (1ag). The quantile critics do not gain from it (Q2F-Opt: 0.50
+  and 0.43 against 0.46 and 0.62) and keep 1e-3;
 - in runs long enough to level off, the final policy is a snapshot ensemble
   (:class:`Snapshot`): a checkpoint every tenth of the run (at most every 5000 env steps), and
   those from a fifth of the run on, and from 10 000 env steps on, acting as one model
@@ -178,12 +183,17 @@ class Snapshot:
 @dataclass(frozen=True)
 class Recipe:
     """env kwargs, ``Q2Opt`` settings, an optional warm start and an optional snapshot
-    ensemble as the final policy."""
+    ensemble as the final policy.
+
+    :param variant_settings: per variant name, ``Q2Opt`` settings over ``settings``, the warm
+        start's and the preset's (``--set`` still overrides them)
+    """
 
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
     settings: Mapping[str, Any] = field(default_factory=dict)
     warm_start: WarmStart | None = None
     snapshot: Snapshot | None = None
+    variant_settings: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
 
 #: By env id and preset.
@@ -204,6 +214,7 @@ _RECIPES: Mapping[str, Mapping[str, Recipe]] = MappingProxyType(
                     settings={"exploration_steps": 0, "learning_starts": 0},
                 ),
                 snapshot=Snapshot(),
+                variant_settings={"qtopt": {"learning_rate": 3e-4}},  # docs/results.md 1ag
             ),
             # the paper's state: the over-the-shoulder image, gripper status and height
             "paper": Recipe(env_kwargs={"obs_mode": "rgb_proprio"}),

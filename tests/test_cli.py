@@ -385,6 +385,20 @@ def test_train_uses_the_recipe_and_eval_reads_the_model(trained, capsys):
     assert "success rate" in shown and "closed on nothing in" in shown
 
 
+def test_qtopt_learns_at_its_own_rate_in_the_recipe_unless_set(tmp_path):
+    """The recipe's per-variant settings: QT-Opt at Adam 3e-4 (docs/results.md 1ag), the others
+    at Q2Opt's 1e-3 (the fixture's Q2F-Opt run above); ``--set`` overrides it."""
+    v1 = recipe.env_recipe("BinGrasp-v1")
+    assert v1.variant_settings == {"qtopt": {"learning_rate": 3e-4}}
+    argv = [*TINY_TRAIN, "--variant", "qtopt", "--threads", "1"]
+    argv[argv.index("--pretrain-steps") + 1] = "1"
+    assert cli.main([*argv, "--out", str(tmp_path / "a")]) == 0
+    assert Q2Opt.load(tmp_path / "a" / "model.zip").learning_rate == 3e-4
+    set_lr = ["--set", "learning_rate=0.002"]
+    assert cli.main([*argv, "--out", str(tmp_path / "b"), *set_lr]) == 0
+    assert Q2Opt.load(tmp_path / "b" / "model.zip").learning_rate == 0.002
+
+
 def test_paper_preset(tmp_path, capsys):
     argv = [*TINY_TRAIN, "--preset", "paper", "--out", str(tmp_path), "--threads", "1"]
     argv[argv.index("--batch-size") + 1] = "4"  # the preset's 4096, overridden for a tiny run
@@ -468,6 +482,10 @@ def test_recipe_by_env_id_and_preset():
     assert v0.env_kwargs == {"obs_mode": "rgb_proprio", "image_size": 64}
     assert v0.warm_start is None
     assert recipe.env_recipe("CartPole-v1") == recipe.Recipe()
+    # QT-Opt's own learning rate is the CPU recipe's: the paper's preset and v0 have none
+    assert v1.variant_settings == {"qtopt": {"learning_rate": 3e-4}}
+    assert recipe.env_recipe("BinGrasp-v1", "paper").variant_settings == {}
+    assert v0.variant_settings == {}
     # the final policy: a snapshot ensemble of a checkpoint every tenth of the run (at most every
     # 5000 env steps), those from a fifth of the run and 10k env steps on
     want = recipe.Snapshot(checkpoints=10, min_freq=5000, start=0.2, min_start=10_000)
