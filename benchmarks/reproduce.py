@@ -13,11 +13,12 @@ interrupted command, or the same command days later with more seeds, continues w
     python benchmarks/reproduce.py export --to DIR        --out runs/repro   # results, no models
     python benchmarks/reproduce.py variants --seeds 0 1 --quick   # tiny budget: runs/repro_quick
 
-The runs use ``q2opt train``'s recipe (q2opt/recipe.py): the wrist view, ``RECIPE``'s settings,
-and a warm start, 2000 scripted episodes (20% random steps) that the first job records into
-``<out>/datasets`` and every training run starts its replay with (1000 offline gradient steps,
-then no scripted hand-over). ``--pretrain-episodes 0`` turns it off, ``--pretrain DATASET`` uses
-a dataset of yours instead.
+The runs use ``q2opt train``'s recipe (q2opt/recipe.py): the wrist view, ``RECIPE``'s settings
+(with ``RECIPE_BY_VARIANT``'s in place: QT-Opt at Adam 3e-4; batch_rl's offline methods keep
+``RECIPE``'s), and a warm start, 2000 scripted episodes (20% random steps) that the first job
+records into ``<out>/datasets`` and every training run starts its replay with (1000 offline
+gradient steps, then no scripted hand-over). ``--pretrain-episodes 0`` turns it off,
+``--pretrain DATASET`` uses a dataset of yours instead.
 
 ``--quick`` is a budget that checks the pipeline in about ten CPU-seconds a run (40 px, a warm
 start of 3 episodes and 5 offline steps, 60 env steps, 2 test episodes, 2 objects x 2 attempts
@@ -98,6 +99,11 @@ RECIPE: dict[str, str] = {
     "exploration_epsilon": "0.2",
     "exploration_mix": "0.2",
 }
+
+#: Per variant, the RECIPE values that are its own (q2opt/recipe.py's ``variant_settings``):
+#: QT-Opt learns at Adam 3e-4 (docs/results.md 1ag). A key that ``--set`` names is the user's for
+#: every variant. An ``--out`` made before this keeps its runs' settings (settings.json).
+RECIPE_BY_VARIANT: dict[str, dict[str, str]] = {"qtopt": {"learning_rate": "0.0003"}}
 
 #: The budget of the real runs (each a default of a flag) and of ``--quick`` (tiny: the pipeline,
 #: not the numbers). learn_bingrasp's default CNN trunks need images of at least 36 px.
@@ -274,6 +280,8 @@ class Config:
     episodes: int | None = None
     gradient_steps: int | None = None
     settings: list[str] = field(default_factory=list)
+    #: per variant, the ``settings`` values that are its own (RECIPE_BY_VARIANT)
+    by_variant: dict[str, dict[str, str]] = field(default_factory=dict)
     pretrain: str | None = None
     data_path: str | None = None
     pretrain_steps: int = 1000
@@ -296,11 +304,17 @@ class Config:
             "eval_episodes": self.eval_episodes,
             "test_episodes": self.test_episodes,
             "set": self.settings,
+            # only when there is any, so that folders made before it existed still match
+            **({"by_variant": self.by_variant} if self.by_variant else {}),
             "quick": self.quick,
             # only when given, so that folders made before the flag existed still match
             **({"pretrain": self.pretrain_argv()} if self.pretrain else {}),
             **({"warm_start": self.warm_start} if self.warm_start else {}),
         }
+
+    def variant_settings(self, variant: str) -> list[str]:
+        """``settings`` as a training run of ``variant`` has them (learn_bingrasp's ``--set``)."""
+        return variant_settings(self.settings, self.by_variant, variant)
 
     def pretrain_argv(self, resolve: bool = False) -> list[str]:
         """learn_bingrasp.py's ``--pretrain`` flags: the replay starts with a dataset (none: []).
@@ -362,6 +376,23 @@ def recipe_settings(extra: Sequence[str]) -> list[str]:
             raise UserError(f"--set: settings are KEY=VALUE, got {pair!r}")
         merged[key] = value
     return [f"{k}={v}" for k, v in merged.items()]
+
+
+def variant_settings(
+    settings: Sequence[str], by_variant: dict[str, dict[str, str]], variant: str
+) -> list[str]:
+    """``KEY=VALUE`` ``settings`` with ``variant``'s own values of ``by_variant`` in place (a key
+    they do not have comes last)."""
+    merged = dict(pair.partition("=")[::2] for pair in settings)
+    merged.update(by_variant.get(variant, {}))
+    return [f"{k}={v}" for k, v in merged.items()]
+
+
+def recipe_by_variant(given: Iterable[str]) -> dict[str, dict[str, str]]:
+    """RECIPE_BY_VARIANT without the keys of the ``given`` ``KEY=VALUE`` settings (the user's)."""
+    keys = {pair.partition("=")[0] for pair in given}
+    own = {v: {k: x for k, x in d.items() if k not in keys} for v, d in RECIPE_BY_VARIANT.items()}
+    return {v: d for v, d in own.items() if d}
 
 
 def check_settings(out: Path, section: str, wanted: Any, write: bool = True) -> None:
@@ -454,7 +485,7 @@ def train_job(cfg: Config, variant: str, risk: str | None, seed: int) -> Job:
         # its replay, kept: experiment 4's replay data (batch_job)
         *(["--keep-replay"] if variant == "qtopt" and risk in (None, "neutral") else []),
         *cfg.pretrain_argv(resolve=True),
-        *("--set", *cfg.settings),
+        *("--set", *cfg.variant_settings(variant)),
     ]
     spec = {"kind": "train", "key": key, "variant": variant, "risk": risk, "seed": seed}
     spec["argv"] = argv
@@ -996,6 +1027,9 @@ def adopt(out: Path, run_dir: Path) -> tuple[str, int, Path]:
             + (")" if match else ", header not learn_bingrasp.py's)")
         )
     row, m = rows[0], match
+    variant, _, risk = str(row["name"]).partition("-")
+    if variant not in VARIANTS:
+        raise UserError(f"{path}: unknown variant {variant!r}")
     pre = _flag_pairs(saved.get("pretrain") or [])
     warm = saved.get("warm_start")
     theirs = {
@@ -1010,7 +1044,7 @@ def adopt(out: Path, run_dir: Path) -> tuple[str, int, Path]:
     }
     ours = {
         **{k: saved[k] for k in ("env", "image_size", "timesteps", "obs_mode", "test_episodes")},
-        "set": parse_settings(saved["set"]),
+        "set": parse_settings(variant_settings(saved["set"], saved.get("by_variant", {}), variant)),
         "pretrain_episodes": warm["episodes"] if warm else None,
         "pretrain_steps": int(pre["--pretrain-steps"]) if pre else None,
     }
@@ -1026,9 +1060,6 @@ def adopt(out: Path, run_dir: Path) -> tuple[str, int, Path]:
         diff += [f"{k}={a.get(k, 'default')!r} there, {b.get(k, 'default')!r} here" for k in keys]
     if diff:
         raise UserError(f"{run_dir} was made with other settings than {out}'s: {'; '.join(diff)}")
-    variant, _, risk = str(row["name"]).partition("-")
-    if variant not in VARIANTS:
-        raise UserError(f"{path}: unknown variant {variant!r}")
     risk = canonical_risk(risk) if risk else None
     key, seed = run_key(variant, risk), int(m["seed"])
     folder = out / "train" / slug(key) / f"seed{seed}"
@@ -2276,9 +2307,13 @@ def parse_args(argv: Sequence[str] | None = None) -> Config:
     # the budget's settings after the warm start's, so that --quick's 30 scripted steps and
     # learning from step 20 override the warm start's 0 and 0 (its dataset is still loaded)
     if args.set is not None:
-        settings = recipe_settings([*warm_set, *budget["set"], *args.set])
+        given = [*warm_set, *budget["set"], *args.set]
+        settings, by_variant = recipe_settings(given), recipe_by_variant(given)
+    elif saved_set:  # an --out's runs: what they were made with
+        settings, by_variant = saved_set, saved.get("by_variant", {})
     else:
-        settings = saved_set or recipe_settings([*warm_set, *budget["set"]])
+        given = [*warm_set, *budget["set"]]
+        settings, by_variant = recipe_settings(given), recipe_by_variant(given)
     return Config(
         experiment=args.experiment,
         out=out,
@@ -2298,6 +2333,7 @@ def parse_args(argv: Sequence[str] | None = None) -> Config:
         episodes=pick("episodes"),
         gradient_steps=pick("gradient_steps"),
         settings=settings,
+        by_variant=by_variant,
         **pretrain,
         variants=list(dict.fromkeys(variants)),
         risks=list(dict.fromkeys(risks)),

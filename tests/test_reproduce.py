@@ -766,6 +766,57 @@ def test_adopt_joins_a_run_made_by_hand_with_the_same_settings(tmp_path, capsys)
     assert sorted(p.name for p in (out / "train").glob("*/seed*")) == ["seed3"]
 
 
+def test_qtopt_runs_at_its_own_learning_rate_unless_set_or_the_out_is_older(tmp_path, capsys):
+    """RECIPE_BY_VARIANT: QT-Opt's training runs get Adam 3e-4 in place of RECIPE's 1e-3 (the
+    same key order), the other variants RECIPE's; ``--set learning_rate=`` is every variant's;
+    an --out made before it keeps 1e-3 for QT-Opt; adopt checks a run against its variant's."""
+    from q2opt.recipe import env_recipe, parse_settings
+
+    own = env_recipe(reproduce.ENV_ID).variant_settings
+    assert {
+        v: parse_settings(f"{k}={x}" for k, x in d.items())
+        for v, d in reproduce.RECIPE_BY_VARIANT.items()
+    } == {v: dict(d) for v, d in own.items()}
+
+    def lr(cfg, variant):
+        (job,) = [j for j in reproduce.plan(cfg)[1] if j.spec["variant"] == variant]
+        argv = job.spec["argv"]
+        pairs = argv[argv.index("--set") + 1 :]
+        assert [p.partition("=")[0] for p in pairs] == [p.partition("=")[0] for p in cfg.settings]
+        return parse_settings(pairs)["learning_rate"]
+
+    out = tmp_path / "new"
+    cfg = reproduce.parse_args(
+        ["variants", "--seeds", "0", "--timesteps", "5000", "--out", str(out)]
+    )
+    assert (lr(cfg, "qtopt"), lr(cfg, "q2r"), lr(cfg, "q2f")) == (3e-4, 1e-3, 1e-3)
+    assert cfg.train_settings()["by_variant"] == {"qtopt": {"learning_rate": "0.0003"}}
+    mine = reproduce.parse_args(
+        ["variants", "--seeds", "0", "--set", "learning_rate=0.002", "--out", str(tmp_path / "m")]
+    )
+    assert (lr(mine, "qtopt"), lr(mine, "q2r")) == (0.002, 0.002)
+    assert "by_variant" not in mine.train_settings()
+    # an --out whose settings.json predates RECIPE_BY_VARIANT: its QT-Opt runs stay at 1e-3
+    old = tmp_path / "old"
+    reproduce.check_settings(old, "train", {**cfg.train_settings(), "by_variant": None})
+    saved = json.loads((old / "settings.json").read_text())
+    del saved["train"]["by_variant"]
+    (old / "settings.json").write_text(json.dumps(saved))
+    again = reproduce.parse_args(["variants", "--seeds", "1", "--out", str(old)])
+    assert lr(again, "qtopt") == 1e-3
+    reproduce.check_settings(old, "train", again.train_settings())  # the same settings
+    # adopt: a QT-Opt run at 3e-4 joins the new --out, one at 1e-3 is refused in one line
+    reproduce.check_settings(out, "train", cfg.train_settings())
+    run = _learn_bingrasp_run(tmp_path / "qt", cfg, 2, name="qtopt", learning_rate=0.0003)
+    code, stdout, err = _run(capsys, ["adopt", str(run), "--out", str(out)])
+    assert code == 0 and "adopted QT-Opt seed 2" in stdout, err
+    at_1e3 = _learn_bingrasp_run(tmp_path / "qt1e-3", cfg, 3, name="qtopt")
+    code, _, err = _run(capsys, ["adopt", str(at_1e3), "--out", str(out)])
+    assert (
+        code == 2 and err.count("\n") == 1 and "learning_rate='default' there, 0.0003 here" in err
+    )
+
+
 def test_the_snapshot_ensemble_starts_at_the_first_checkpoint_from_a_fifth_of_the_run():
     def cfg(timesteps, eval_freq):
         return reproduce.Config("variants", Path("."), timesteps=timesteps, eval_freq=eval_freq)
