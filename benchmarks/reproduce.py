@@ -69,6 +69,7 @@ from __future__ import annotations
 import argparse
 import ast
 import csv
+import inspect
 import json
 import math
 import os
@@ -80,7 +81,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -982,14 +983,17 @@ _HEADER = re.compile(
 )
 
 
+def _q2opt_params() -> Mapping[str, inspect.Parameter]:
+    """``Q2Opt.__init__``'s parameters (lazily: sb3_q2opt imports torch)."""
+    from sb3_q2opt import Q2Opt
+
+    return inspect.signature(Q2Opt.__init__).parameters
+
+
 def _effective(settings: dict[str, Any]) -> dict[str, Any]:
     """``Q2Opt`` settings without those that equal its default now (``acting_critic="average"``
     given explicitly is the same run as the default's)."""
-    import inspect
-
-    from sb3_q2opt import Q2Opt
-
-    params = inspect.signature(Q2Opt.__init__).parameters
+    params = _q2opt_params()
     return {
         k: v
         for k, v in settings.items()
@@ -1057,7 +1061,12 @@ def adopt(out: Path, run_dir: Path) -> tuple[str, int, Path]:
         a, b = theirs["set"], ours["set"]
         keys = sorted(k for k in set(a) | set(b) if a.get(k, "default") != b.get(k, "default"))
         diff = [d for d in diff if not d.startswith("set ")]
-        diff += [f"{k}={a.get(k, 'default')!r} there, {b.get(k, 'default')!r} here" for k in keys]
+        default = {k: v.default for k, v in _q2opt_params().items()}
+        shown = [
+            [repr(d[k]) if k in d else f"{default.get(k)!r} (Q2Opt's default)" for d in (a, b)]
+            for k in keys
+        ]
+        diff += [f"{k}={x} there, {y} here" for k, (x, y) in zip(keys, shown, strict=True)]
     if diff:
         raise UserError(f"{run_dir} was made with other settings than {out}'s: {'; '.join(diff)}")
     risk = canonical_risk(risk) if risk else None

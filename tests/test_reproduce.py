@@ -760,7 +760,7 @@ def test_adopt_joins_a_run_made_by_hand_with_the_same_settings(tmp_path, capsys)
     other = _learn_bingrasp_run(tmp_path / "other", cfg, seed=4, gradient_steps=2)
     code, _, err = _run(capsys, ["adopt", str(other), "--out", str(out)])
     assert code == 2 and err.count("\n") == 1
-    assert "other settings" in err and "gradient_steps=2 there, 'default' here" in err
+    assert "other settings" in err and "gradient_steps=2 there, 1 (Q2Opt's default) here" in err
     code, _, err = _run(capsys, ["adopt", str(tmp_path / "nothing"), "--out", str(out)])
     assert code == 2 and "no results.json" in err
     assert sorted(p.name for p in (out / "train").glob("*/seed*")) == ["seed3"]
@@ -813,7 +813,9 @@ def test_qtopt_runs_at_its_own_learning_rate_unless_set_or_the_out_is_older(tmp_
     at_1e3 = _learn_bingrasp_run(tmp_path / "qt1e-3", cfg, 3, name="qtopt")
     code, _, err = _run(capsys, ["adopt", str(at_1e3), "--out", str(out)])
     assert (
-        code == 2 and err.count("\n") == 1 and "learning_rate='default' there, 0.0003 here" in err
+        code == 2
+        and err.count("\n") == 1
+        and "learning_rate=0.001 (Q2Opt's default) there, 0.0003 here" in err
     )
 
 
