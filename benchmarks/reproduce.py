@@ -1080,6 +1080,11 @@ def adopt(out: Path, run_dir: Path) -> tuple[str, int, Path]:
         "logs/progress.csv": [run_dir / name / "logs" / "progress.csv", run_dir / "progress.csv"],
         "model.zip": [run_dir / name / "model.zip"],
         "best_model.zip": [run_dir / name / "best_model.zip"],
+        # each checkpoint's and the snapshot ensemble's test success (checkpoint_test.py)
+        "checkpoint_test.csv": [
+            run_dir / name / "checkpoint_test.csv",
+            run_dir / "checkpoint_test.csv",
+        ],
     }
     run = folder / slug(key)
     for target, sources in found.items():
@@ -1456,10 +1461,15 @@ def _settings_line(out: Path) -> str:
     if not train:
         return ""
     quick = " **--quick: a tiny budget, the numbers mean nothing.**" if train.get("quick") else ""
+    by_variant = train.get("by_variant", {})
+    own = "".join(
+        f" ({label(run_key(v, None))}: {' '.join(f'{k}={x}' for k, x in d.items())})"
+        for v, d in by_variant.items()
+    )
     return (
         f"{train['env']} {train['image_size']}×{train['image_size']}, obs {train['obs_mode']}, "
         f"{train['timesteps']} env steps per run, learn_bingrasp.py --set "
-        f"{' '.join(train['set'])}; {train['test_episodes']} unseen-object test episodes per "
+        f"{' '.join(train['set'])}{own}; {train['test_episodes']} unseen-object test episodes per "
         f"model (deterministic CEM).{quick}"
     )
 

@@ -808,8 +808,15 @@ def test_qtopt_runs_at_its_own_learning_rate_unless_set_or_the_out_is_older(tmp_
     # adopt: a QT-Opt run at 3e-4 joins the new --out, one at 1e-3 is refused in one line
     reproduce.check_settings(out, "train", cfg.train_settings())
     run = _learn_bingrasp_run(tmp_path / "qt", cfg, 2, name="qtopt", learning_rate=0.0003)
+    start = reproduce.snapshot_from(cfg)  # its checkpoints' scores come with it
+    scores = f"checkpoint,env_steps,test_success\nfinal,,0.5\nensemble_{start}-5000,,0.625\n"
+    (run / "qtopt" / "checkpoint_test.csv").write_text(scores)
     code, stdout, err = _run(capsys, ["adopt", str(run), "--out", str(out)])
     assert code == 0 and "adopted QT-Opt seed 2" in stdout, err
+    table = (out / "tables" / "variants.md").read_text()
+    assert "exploration_steps=0 learning_starts=0 (QT-Opt: learning_rate=0.0003);" in table
+    (row,) = _table_rows(out / "tables" / "variants.md")
+    assert row[:3] == ["QT-Opt", "1", "0.470 (1 seed)"] and row[6] == "0.625 (1 seed)"
     at_1e3 = _learn_bingrasp_run(tmp_path / "qt1e-3", cfg, 3, name="qtopt")
     code, _, err = _run(capsys, ["adopt", str(at_1e3), "--out", str(out)])
     assert (
