@@ -29,9 +29,9 @@ the env lives here, in the app layer that knows both packages. For BinGrasp (doc
   0.70-0.73 on four runs where their last models grasp 0.47-0.64 (1ab, 1ad, 1ae). Shorter runs
   (under 15 000 env steps) keep their last model.
 
-At 10 000 online steps, over seeds 0-2, this recipe grasps 0.57 ± 0.09 of the unseen objects
-with Q2F-Opt, 0.52 ± 0.07 with Q2R-Opt and 0.38 ± 0.16 with QT-Opt, against the scripted
-teacher's 0.34-0.39 (docs/reproduction.md, experiment 1).
+At 10 000 online steps, over seeds 0-4, this recipe grasps 0.55 ± 0.10 of the unseen objects
+with Q2F-Opt, 0.45 ± 0.13 with Q2R-Opt and 0.59 ± 0.10 with QT-Opt (at its 3e-4), against the
+scripted teacher's 0.38 ± 0.05 (docs/reproduction.md, experiment 1; QT-Opt: 1ag).
 ``--preset paper`` is the paper's: its settings, its observation, no warm start.
 """
 
