@@ -1001,12 +1001,22 @@ def _effective(settings: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def _link_or_copy(source: Path, target: Path) -> None:
+    """``target`` as a hard link to ``source`` (the same file system), else a copy."""
+    try:
+        os.link(source, target)
+    except OSError:
+        shutil.copy2(source, target)
+
+
 def adopt(out: Path, run_dir: Path) -> tuple[str, int, Path]:
     """Join a finished ``learn_bingrasp.py`` run made outside reproduce.py (its ``--out``, or a
     copy of its csvs: results.json, eval.csv, progress.csv) to ``out`` as the training job of
     its variant and seed, if its settings are ``out``'s: env, image size, env steps, obs mode,
     test episodes, ``--set`` settings, and the warm start's size and offline steps (its
-    dataset's id may differ: the header names it, and ``adopted.json`` keeps the header).
+    dataset's id may differ: the header names it, and ``adopted.json`` keeps the header). Its
+    models, ``checkpoint_test.csv`` and kept replay (``--keep-replay``: a QT-Opt run's is
+    experiment 4's replay data; hard-linked where it can be) come with it.
 
     :return: its policy key, seed and new folder
     :raises UserError: not such a run, other settings, or ``out`` has this run already
@@ -1085,6 +1095,8 @@ def adopt(out: Path, run_dir: Path) -> tuple[str, int, Path]:
             run_dir / name / "checkpoint_test.csv",
             run_dir / "checkpoint_test.csv",
         ],
+        # the replay it ended with (--keep-replay): a QT-Opt run's is experiment 4's replay data
+        "replay_buffer.pkl": [run_dir / name / "replay_buffer.pkl"],
     }
     run = folder / slug(key)
     for target, sources in found.items():
@@ -1093,7 +1105,9 @@ def adopt(out: Path, run_dir: Path) -> tuple[str, int, Path]:
             raise UserError(f"{run_dir}: no eval.csv (its learning curve)")
         if source is not None:
             (run / target).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(source, run / target)
+            # a replay is gigabytes: a hard link where it can be one
+            copy = _link_or_copy if target == "replay_buffer.pkl" else shutil.copy2
+            copy(source, run / target)
     shutil.copy2(path, folder / "results.json")
     about = {"adopted_from": str(run_dir), "header": data["header"]}
     _write_text(folder / "adopted.json", json.dumps(about, indent=1) + "\n")

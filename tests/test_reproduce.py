@@ -811,8 +811,17 @@ def test_qtopt_runs_at_its_own_learning_rate_unless_set_or_the_out_is_older(tmp_
     start = reproduce.snapshot_from(cfg)  # its checkpoints' scores come with it
     scores = f"checkpoint,env_steps,test_success\nfinal,,0.5\nensemble_{start}-5000,,0.625\n"
     (run / "qtopt" / "checkpoint_test.csv").write_text(scores)
+    (run / "qtopt" / "model.zip").write_bytes(b"model")
+    (run / "qtopt" / "replay_buffer.pkl").write_bytes(b"replay")  # --keep-replay's
+    batch = reproduce.parse_args(["batch_rl", "--seeds", "2", "--out", str(out)])
+    assert reproduce.plan(batch)[0][0].missing_needs()  # no QT-Opt run of seed 2 yet
     code, stdout, err = _run(capsys, ["adopt", str(run), "--out", str(out)])
     assert code == 0 and "adopted QT-Opt seed 2" in stdout, err
+    # its replay comes with it: experiment 4's replay data for the seed
+    assert (out / "train" / "qtopt" / "seed2" / "qtopt" / "replay_buffer.pkl").read_bytes() == (
+        b"replay"
+    )
+    assert reproduce.plan(batch)[0][0].missing_needs() == []
     table = (out / "tables" / "variants.md").read_text()
     assert "exploration_steps=0 learning_starts=0 (QT-Opt: learning_rate=0.0003);" in table
     (row,) = _table_rows(out / "tables" / "variants.md")
