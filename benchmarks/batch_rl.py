@@ -23,9 +23,10 @@ Every model is kept (``<out>/models/<method>_<dataset>.zip``, the online run's a
 (the same episode count; the online one with its model) and rebuilds the others; ``--fresh``
 rebuilds all. It also reuses each offline model that an earlier run finished with the same
 settings (``<method>_<dataset>.json``: its curve and time), so an interrupted run resumes at the
-first model it had not finished. ``--obs-mode`` and ``--set KEY=VALUE`` give every model the
-observation and the ``Q2Opt`` settings of a recipe (``benchmarks/reproduce.py batch_rl``
-passes its own).
+first model it had not finished, and that model at its last curve point (every ``--eval-every``
+gradient steps it is saved as ``<method>_<dataset>.partial.zip``). ``--obs-mode`` and
+``--set KEY=VALUE`` give every model the observation and the ``Q2Opt`` settings of a recipe
+(``benchmarks/reproduce.py batch_rl`` passes its own).
 
     python benchmarks/batch_rl.py --quick                     # smoke test, about a minute
     python benchmarks/batch_rl.py                             # the run in docs/batch_rl.md
@@ -257,7 +258,8 @@ def train_offline(
     """Offline training with a learning curve: (gradient steps, test success) pairs, and the
     seconds it took. A model an earlier run finished with the same settings (its
     ``models/<variant>_<name>.json`` beside the ``.zip``) is reused with its curve, so an
-    interrupted experiment resumes at the first model it had not finished."""
+    interrupted experiment resumes at the first model it had not finished, and that model at its
+    last curve point (:func:`_resume`)."""
     models = Path(args.out) / "models"
     record = models / f"{variant}_{name}.json"
     if record.is_file() and record.with_suffix(".zip").is_file():
@@ -268,9 +270,13 @@ def train_offline(
     record.unlink(missing_ok=True)
     start = time.time()
     env = _make_vec(args, "train", args.seed)
-    model = _new_model(variant, env, args, learning_starts=0, exploration_steps=0)
-    curve: list[tuple[int, float]] = []
-    done = 0
+    partial = models / f"{variant}_{name}.partial.json"
+    model, curve, before = _resume(partial, env, args)
+    if model is None:
+        model = _new_model(variant, env, args, learning_starts=0, exploration_steps=0)
+    else:
+        print(f"  {variant:5s} on {name:8s}: resuming at {curve[-1][0]} gradient steps", flush=True)
+    done = curve[-1][0] if curve else 0
     while done < args.gradient_steps:
         n = min(args.eval_every, args.gradient_steps - done)
         model.learn_offline(dataset, gradient_steps=n, progress_bar=not args.no_progress)
@@ -280,13 +286,40 @@ def train_offline(
         success = evaluate(model, args, episodes, desc=f"eval {variant}/{name}@{done}")
         curve.append((done, success))
         print(f"  {variant:5s} on {name:8s}: {done:5d} gradient steps -> {success:.2f}", flush=True)
+        if not final:  # a model stopped here goes on from this point, not from step 0
+            models.mkdir(parents=True, exist_ok=True)
+            model.save(partial.with_suffix(".zip"))
+            seconds = before + time.time() - start
+            made = {"settings": _trained_with(args), "curve": curve, "seconds": seconds}
+            partial.write_text(json.dumps(made, indent=1))  # after its model, as below
     models.mkdir(parents=True, exist_ok=True)
     model.save(record.with_suffix(".zip"))
     env.close()
-    seconds = time.time() - start
+    seconds = before + time.time() - start
     finished = {"settings": _trained_with(args), "curve": curve, "seconds": seconds}
     record.write_text(json.dumps(finished, indent=1))  # after the model: only now is it finished
+    partial.unlink(missing_ok=True)
+    partial.with_suffix(".zip").unlink(missing_ok=True)
     return curve, seconds
+
+
+def _resume(
+    partial: Path, env: Any, args: argparse.Namespace
+) -> tuple[Q2Opt | None, list[tuple[int, float]], float]:
+    """The model, curve and seconds that an interrupted :func:`train_offline` saved at its last
+    curve point (``<method>_<dataset>.partial.zip`` and ``.json``) with these settings, or
+    ``(None, [], 0.0)``. The resumed model has its optimiser, target network and update count;
+    its dataset sampler starts a new stream, so its later batches are not those an uninterrupted
+    run would have drawn."""
+    zipped = partial.with_suffix(".zip")
+    if partial.is_file() and zipped.is_file():
+        made = json.loads(partial.read_text())
+        if made.get("settings") == json.loads(json.dumps(_trained_with(args))):
+            model = Q2Opt.load(zipped, env=env)
+            return model, [(int(n), float(v)) for n, v in made["curve"]], float(made["seconds"])
+    partial.unlink(missing_ok=True)
+    zipped.unlink(missing_ok=True)
+    return None, [], 0.0
 
 
 def results_table(

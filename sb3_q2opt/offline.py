@@ -79,7 +79,9 @@ def learn_offline(
         model.action_space,
         device=model.device,
         cache_bytes=cache_bytes,
-        seed=None if seed is None else int(seed) + 7919,
+        # a new stream per call: offset by the updates made, so training in chunks (an eval
+        # between calls, a resumed run) does not draw the first chunk's batches again
+        seed=None if seed is None else int(seed) + 7919 + int(getattr(model, "_n_updates", 0)),
         # the model's n-step returns (its buffer's n, or Q2Opt's n_steps), as online
         n_steps=int(getattr(model.replay_buffer, "n_steps", getattr(model, "n_steps", 1)) or 1),
         gamma=float(getattr(model, "gamma", 0.99)),

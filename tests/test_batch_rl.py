@@ -169,3 +169,54 @@ def test_an_interrupted_run_resumes_at_its_first_unfinished_model(args, tmp_path
     trained.clear()
     batch_rl.main([*argv, "--fresh"])
     assert set(trained) == {"qtopt", "q2r"}
+
+
+def test_a_model_stopped_mid_training_resumes_at_its_last_curve_point(tmp_path, monkeypatch):
+    argv = ["--quick", "--no-progress", "--out", str(tmp_path / "b"), "--datasets", "scripted"]
+    args = batch_rl.parse_args([*argv, "--methods", "qtopt"])  # 4 gradient steps, eval every 2
+    batch_rl.main([*argv, "--methods", "qtopt"])  # builds the dataset
+    ds = datasets.load("bingrasp/scripted-v0", data_path=tmp_path / "b" / "datasets")
+    models = tmp_path / "b" / "models"
+    (models / "qtopt_scripted.json").unlink()
+    calls = []
+    real = batch_rl.Q2Opt.learn_offline
+
+    def killed_on_the_second_chunk(self, *a, **kw):
+        calls.append(kw["gradient_steps"])
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # as a session's end stops the run
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(batch_rl.Q2Opt, "learn_offline", killed_on_the_second_chunk)
+    with pytest.raises(KeyboardInterrupt):
+        batch_rl.train_offline("qtopt", ds, "scripted", args)
+    partial = json.loads((models / "qtopt_scripted.partial.json").read_text())
+    assert [n for n, _ in partial["curve"]] == [2]
+    assert (models / "qtopt_scripted.partial.zip").is_file()
+    assert not (models / "qtopt_scripted.json").exists()  # not finished
+
+    def counted(self, *a, **kw):
+        calls.append(kw["gradient_steps"])
+        return real(self, *a, **kw)
+
+    calls.clear()
+    monkeypatch.setattr(batch_rl.Q2Opt, "learn_offline", counted)
+    curve, _ = batch_rl.train_offline("qtopt", ds, "scripted", args)
+    assert calls == [2]  # only the last two gradient steps were trained again
+    assert curve[0] == tuple(partial["curve"][0]) and [n for n, _ in curve] == [2, 4]
+    model = batch_rl.Q2Opt.load(models / "qtopt_scripted.zip")
+    assert model._n_updates == 4  # the resumed model carried its update count on
+    assert not (models / "qtopt_scripted.partial.json").exists()
+    assert not (models / "qtopt_scripted.partial.zip").exists()
+    # a partial model made with other settings is not resumed: trained from step 0
+    (models / "qtopt_scripted.json").unlink()
+    calls.clear()
+    monkeypatch.setattr(batch_rl.Q2Opt, "learn_offline", killed_on_the_second_chunk)
+    with pytest.raises(KeyboardInterrupt):
+        batch_rl.train_offline("qtopt", ds, "scripted", args)
+    other = batch_rl.parse_args([*argv, "--methods", "qtopt"])
+    other.curve_episodes += 1
+    calls.clear()
+    monkeypatch.setattr(batch_rl.Q2Opt, "learn_offline", counted)
+    batch_rl.train_offline("qtopt", ds, "scripted", other)
+    assert calls == [2, 2]

@@ -1043,9 +1043,14 @@ def _offline_setup(dataset_id: str, episodes: int, **model_kwargs):
         dataset_id=dataset_id,
         progress_bar=False,
     )
+    return ds, _tiny_model(**model_kwargs)
+
+
+def _tiny_model(**model_kwargs) -> Q2Opt:
+    """A small, seeded Q2Opt model of the 36-px TinyImageEnv."""
     env = make_vec_env(IMAGE_ID, n_envs=1, seed=0, env_kwargs={"image_size": 36})
     settings = dict(batch_size=8, cem_samples=8, cem_iterations=1, seed=0, device="cpu")
-    return ds, Q2Opt("CnnPolicy", env, **{**settings, **model_kwargs})
+    return Q2Opt("CnnPolicy", env, **{**settings, **model_kwargs})
 
 
 def test_learn_offline_uses_the_models_n_step_returns(datasets_path, monkeypatch):
@@ -1062,6 +1067,28 @@ def test_learn_offline_uses_the_models_n_step_returns(datasets_path, monkeypatch
     monkeypatch.setattr(offline, "DatasetReplay", Spy)
     learn_offline(model, ds, 2)
     assert [(r.n_steps, r.gamma) for r in made] == [(3, 0.8)]
+
+
+def test_learn_offline_in_chunks_draws_new_batches_each_call(datasets_path, monkeypatch):
+    import copy
+
+    import sb3_q2opt.offline as offline
+
+    ds, model = _offline_setup("tiny/chunks-v1", 3, variant="qtopt")
+    first_draws = []
+
+    class Spy(DatasetReplay):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            first_draws.append(copy.deepcopy(self.rng).integers(0, 1 << 30, size=8).tolist())
+
+    monkeypatch.setattr(offline, "DatasetReplay", Spy)
+    learn_offline(model, ds, 2)
+    learn_offline(model, ds, 2)  # as batch_rl.py trains between its evaluations
+    assert model._n_updates == 4
+    assert first_draws[0] != first_draws[1]  # not the first call's batches again
+    learn_offline(_tiny_model(variant="qtopt"), ds, 2)
+    assert first_draws[2] == first_draws[0]  # a fresh model's stream is the seed's, as before
 
 
 @pytest.mark.parametrize("rows", ["all", "last_on", "before_end"])
