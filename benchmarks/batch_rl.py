@@ -308,9 +308,10 @@ def _resume(
 ) -> tuple[Q2Opt | None, list[tuple[int, float]], float]:
     """The model, curve and seconds that an interrupted :func:`train_offline` saved at its last
     curve point (``<method>_<dataset>.partial.zip`` and ``.json``) with these settings, or
-    ``(None, [], 0.0)``. The resumed model has its optimiser, target network and update count;
-    its dataset sampler starts a new stream, so its later batches are not those an uninterrupted
-    run would have drawn."""
+    ``(None, [], 0.0)``. The resumed model has its optimiser, target network and update count,
+    so its dataset sampler draws the batches an uninterrupted run would (``learn_offline`` seeds
+    it from the seed and the updates made); torch's random state (CEM, quantile fractions) starts
+    anew, so the run is not bit-identical to one that was not stopped."""
     zipped = partial.with_suffix(".zip")
     if partial.is_file() and zipped.is_file():
         made = json.loads(partial.read_text())
