@@ -262,11 +262,10 @@ def train_offline(
     last curve point (:func:`_resume`)."""
     models = Path(args.out) / "models"
     record = models / f"{variant}_{name}.json"
-    if record.is_file() and record.with_suffix(".zip").is_file():
-        earlier = json.loads(record.read_text())
-        if earlier.get("settings") == json.loads(json.dumps(_trained_with(args))):
-            print(f"  {variant:5s} on {name:8s}: reusing {record.with_suffix('.zip')}", flush=True)
-            return [(int(n), float(v)) for n, v in earlier["curve"]], float(earlier["seconds"])
+    earlier = _made_with(record, args)
+    if earlier is not None:
+        print(f"  {variant:5s} on {name:8s}: reusing {record.with_suffix('.zip')}", flush=True)
+        return _curve(earlier), float(earlier["seconds"])
     record.unlink(missing_ok=True)
     start = time.time()
     env = _make_vec(args, "train", args.seed)
@@ -287,20 +286,42 @@ def train_offline(
         curve.append((done, success))
         print(f"  {variant:5s} on {name:8s}: {done:5d} gradient steps -> {success:.2f}", flush=True)
         if not final:  # a model stopped here goes on from this point, not from step 0
-            models.mkdir(parents=True, exist_ok=True)
-            model.save(partial.with_suffix(".zip"))
-            seconds = before + time.time() - start
-            made = {"settings": _trained_with(args), "curve": curve, "seconds": seconds}
-            partial.write_text(json.dumps(made, indent=1))  # after its model, as below
-    models.mkdir(parents=True, exist_ok=True)
-    model.save(record.with_suffix(".zip"))
+            _save(model, partial, args, curve, before + time.time() - start)
     env.close()
     seconds = before + time.time() - start
-    finished = {"settings": _trained_with(args), "curve": curve, "seconds": seconds}
-    record.write_text(json.dumps(finished, indent=1))  # after the model: only now is it finished
+    _save(model, record, args, curve, seconds)  # only now is it finished
     partial.unlink(missing_ok=True)
     partial.with_suffix(".zip").unlink(missing_ok=True)
     return curve, seconds
+
+
+def _made_with(record: Path, args: argparse.Namespace) -> dict[str, Any] | None:
+    """A model's record (``.json``, written by :func:`_save`) if it and its ``.zip`` exist and it
+    was made with these settings, else None."""
+    if record.is_file() and record.with_suffix(".zip").is_file():
+        made = json.loads(record.read_text())
+        if made.get("settings") == json.loads(json.dumps(_trained_with(args))):
+            return made
+    return None
+
+
+def _curve(made: dict[str, Any]) -> list[tuple[int, float]]:
+    return [(int(n), float(v)) for n, v in made["curve"]]
+
+
+def _save(
+    model: Q2Opt,
+    record: Path,
+    args: argparse.Namespace,
+    curve: list[tuple[int, float]],
+    seconds: float,
+) -> None:
+    """The model beside its record (settings, curve, seconds), the record last: a record means
+    its model is whole."""
+    record.parent.mkdir(parents=True, exist_ok=True)
+    model.save(record.with_suffix(".zip"))
+    made = {"settings": _trained_with(args), "curve": curve, "seconds": seconds}
+    record.write_text(json.dumps(made, indent=1))
 
 
 def _resume(
@@ -312,14 +333,15 @@ def _resume(
     so its dataset sampler draws the batches an uninterrupted run would (``learn_offline`` seeds
     it from the seed and the updates made); torch's random state (CEM, quantile fractions) starts
     anew, so the run is not bit-identical to one that was not stopped."""
-    zipped = partial.with_suffix(".zip")
-    if partial.is_file() and zipped.is_file():
-        made = json.loads(partial.read_text())
-        if made.get("settings") == json.loads(json.dumps(_trained_with(args))):
-            model = Q2Opt.load(zipped, env=env)
-            return model, [(int(n), float(v)) for n, v in made["curve"]], float(made["seconds"])
+    made = _made_with(partial, args)
+    if made is not None:
+        return (
+            Q2Opt.load(partial.with_suffix(".zip"), env=env),
+            _curve(made),
+            float(made["seconds"]),
+        )
     partial.unlink(missing_ok=True)
-    zipped.unlink(missing_ok=True)
+    partial.with_suffix(".zip").unlink(missing_ok=True)
     return None, [], 0.0
 
 
